@@ -1,0 +1,3 @@
+"""semslam-app: placeholder replaced below."""
+def main():
+    return 0

@@ -1,0 +1,3 @@
+inherit_from: ../base.yaml
+dataset:
+  spec: synthetic/room0

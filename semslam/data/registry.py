@@ -1,0 +1,113 @@
+"""One entry point for every dataset: ``open_dataset(spec, root=None, format=None, **options)``.
+
+A loader is a function ``(folder: Path, name: str, **options) -> FrameSequence`` registered under a
+format name. ``spec`` is either ``name/scene`` (resolved under the data root: ``root``, then
+``$SEMSLAM_DATA``, then ``./data``; ``synthetic/*`` comes from the generated cache) or a folder path
+with ``format`` naming the loader.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+from semslam.data.base import FrameSequence
+from semslam.errors import DatasetError
+
+Loader = Callable[..., FrameSequence]
+
+_LOADERS: Dict[str, Loader] = {}
+
+#: format name -> module that registers it (imported on first use)
+_MODULES = {
+    "synthetic": "semslam.data.synthetic",
+    "replica": "semslam.data.replica",
+    "tum": "semslam.data.tum",
+    "scannet": "semslam.data.scannet",
+    "7scenes": "semslam.data.sevenscenes",
+    "azure": "semslam.data.azure",
+}
+
+#: folder names tried under the data root for each dataset name (first that exists wins)
+_ROOT_DIRS = {
+    "replica": ["replica", "Replica"],
+    "tum": ["tum", "TUM_RGBD", "TUM"],
+    "scannet": ["scannet", "ScanNet", "scannet/scans"],
+    "7scenes": ["7scenes", "7-scenes", "7Scenes"],
+    "azure": ["azure", "Apartment", "apartment"],
+}
+
+
+def register_format(name: str) -> Callable[[Loader], Loader]:
+    """Decorator: register ``fn`` as the loader of format ``name``."""
+
+    def deco(fn: Loader) -> Loader:
+        _LOADERS[name] = fn
+        return fn
+
+    return deco
+
+
+def known_formats() -> List[str]:
+    """Names accepted by ``format=`` and as the first part of a ``name/scene`` spec."""
+    return list(_MODULES)
+
+
+def get_loader(fmt: str) -> Loader:
+    """The registered loader of ``fmt`` (imports its module on first use)."""
+    if fmt not in _MODULES:
+        raise DatasetError(f"unknown dataset format '{fmt}' (known: {', '.join(_MODULES)})")
+    if fmt not in _LOADERS:
+        importlib.import_module(_MODULES[fmt])
+    return _LOADERS[fmt]
+
+
+def data_root(root: Optional[str | Path] = None) -> Path:
+    """The data root: ``root``, then ``$SEMSLAM_DATA``, then ``./data``."""
+    if root is not None:
+        return Path(root)
+    env = os.environ.get("SEMSLAM_DATA")
+    return Path(env) if env else Path("data")
+
+
+def _scene_folder(name: str, scene: str, root: Path) -> Path:
+    tried = []
+    for d in _ROOT_DIRS.get(name, [name]):
+        for s in (scene, f"rgbd_dataset_freiburg{scene[2:]}" if name == "tum" and scene.startswith("fr") else None):
+            if s is None:
+                continue
+            cand = root / d / s
+            tried.append(cand)
+            if cand.is_dir():
+                return cand
+    raise DatasetError(f"dataset folder '{tried[0]}' does not exist (data root '{root}'; set --data-root or $SEMSLAM_DATA)")
+
+
+def open_dataset(spec: str | Path, root: Optional[str | Path] = None, format: Optional[str] = None, **options) -> FrameSequence:
+    """Open a dataset by ``name/scene`` or folder path. Options: ``stride``, ``max_frames``,
+    ``depth_sparsity`` (every loader) and loader-specific ones. Prints nothing on stdout."""
+    spec_str = str(spec)
+    path = Path(spec_str)
+    if format is not None:
+        loader = get_loader(format)
+        if format == "synthetic" and not path.is_dir():
+            return loader(None, spec_str.split("/", 1)[-1], **options)
+        if not path.is_dir():
+            raise DatasetError(f"dataset folder '{path}' does not exist")
+        return loader(path, path.name, **options)
+    parts = spec_str.strip("/").split("/")
+    if len(parts) == 2 and parts[0] in _MODULES and not path.is_dir():
+        name, scene = parts
+        loader = get_loader(name)
+        if name == "synthetic":
+            return loader(None, scene, **options)
+        return loader(_scene_folder(name, scene, data_root(root)), f"{name}/{scene}", **options)
+    if path.is_dir():
+        raise DatasetError(f"dataset folder '{path}' needs --format (one of: {', '.join(_MODULES)})")
+    if len(parts) == 2 or path.is_absolute() or spec_str.startswith("."):
+        if parts[0] not in _MODULES and len(parts) == 2 and not path.is_absolute() and not spec_str.startswith("."):
+            raise DatasetError(f"unknown dataset '{spec_str}' (known names: {', '.join(n + '/<scene>' for n in _MODULES)})")
+        raise DatasetError(f"dataset folder '{path}' does not exist")
+    raise DatasetError(f"unknown dataset '{spec_str}' (known names: {', '.join(n + '/<scene>' for n in _MODULES)})")

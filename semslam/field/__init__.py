@@ -1,0 +1,1 @@
+"""Neural fields: hash-grid encoding, SDF network, colour and semantic heads."""

@@ -1,0 +1,27 @@
+"""Rigid transforms and the pinhole camera model (OpenCV axes: x right, y down, z forward)."""
+
+from semslam.geometry.camera import Intrinsics
+from semslam.geometry.se3 import (
+    check_rigid,
+    invert_T,
+    is_rigid,
+    make_T,
+    quat_to_rot,
+    rot_to_quat,
+    T_from_tum,
+    transform_points,
+    tum_from_T,
+)
+
+__all__ = [
+    "Intrinsics",
+    "check_rigid",
+    "invert_T",
+    "is_rigid",
+    "make_T",
+    "quat_to_rot",
+    "rot_to_quat",
+    "T_from_tum",
+    "transform_points",
+    "tum_from_T",
+]

@@ -1,0 +1,1 @@
+"""Transport: message schemas, msgpack codec, shared-memory rings and stores, node base class."""

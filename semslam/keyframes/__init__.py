@@ -1,0 +1,1 @@
+"""Keyframe manager core: keyframe set, subspaces, Atlas."""

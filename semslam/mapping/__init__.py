@@ -1,0 +1,1 @@
+"""Keyframe optimisation of the neural field."""

@@ -1,0 +1,1 @@
+"""Semantic label encoding (palette colours) and label sources."""

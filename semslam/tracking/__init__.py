@@ -1,0 +1,1 @@
+"""Camera tracking: one interface, several backends (``gt`` stub, ``orbslam3``)."""

@@ -91,12 +91,13 @@ def open_dataset(spec: str | Path, root: Optional[str | Path] = None, format: Op
     spec_str = str(spec)
     path = Path(spec_str)
     if format is not None:
-        loader = get_loader(format)
+        if format not in _MODULES:
+            raise DatasetError(f"unknown dataset format '{format}' (known: {', '.join(_MODULES)})")
         if format == "synthetic" and not path.is_dir():
-            return loader(None, spec_str.split("/", 1)[-1], **options)
+            return get_loader(format)(None, spec_str.split("/", 1)[-1], **options)
         if not path.is_dir():
             raise DatasetError(f"dataset folder '{path}' does not exist")
-        return loader(path, path.name, **options)
+        return get_loader(format)(path, path.name, **options)
     parts = spec_str.strip("/").split("/")
     if len(parts) == 2 and parts[0] in _MODULES and not path.is_dir():
         name, scene = parts

@@ -1,1 +1,26 @@
 """Semantic label encoding (palette colours) and label sources."""
+
+from semslam.semantics.labels import (
+    DatasetLabels,
+    FolderLabels,
+    InconsistencyConfig,
+    InconsistentLabels,
+    LabelSource,
+    make_inconsistent,
+    make_label_source,
+)
+from semslam.semantics.palette import DEFAULT_MAX_DISTANCE, Palette, PaletteError, PanopticPalette
+
+__all__ = [
+    "DEFAULT_MAX_DISTANCE",
+    "DatasetLabels",
+    "FolderLabels",
+    "InconsistencyConfig",
+    "InconsistentLabels",
+    "LabelSource",
+    "Palette",
+    "PaletteError",
+    "PanopticPalette",
+    "make_inconsistent",
+    "make_label_source",
+]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Literal, Tuple
+from typing import List, Literal, Optional, Tuple
 
 from semslam.errors import ConfigError
 
@@ -51,8 +51,53 @@ class GtTrackerConfig:
 
 
 @dataclass
+class OrbSlam3Config:
+    """The ``orbslam3`` backend (ORB-SLAM3 through the ``orbslam3-python`` binding).
+
+    - ``vocabulary``: a DBoW2 text vocabulary (``.txt`` or ``.txt.gz``, e.g. the official ORBvoc.txt);
+      None = the one shipped with semslam (trained on the project's synthetic scenes).
+    - ``settings_file``: an ORB-SLAM3 v1.0 settings file to use as is; None = generated from the
+      dataset's intrinsics into the run folder (the ORB parameters below then apply).
+    - ``monocular``: RGB only (scale unknown; evaluate with Sim3).
+    - ``baseline`` (m) and ``depth_threshold`` (baselines): ORB-SLAM3's ``Stereo.b`` / ``Stereo.ThDepth``;
+      points deeper than their product count as far.
+    - Bookkeeping thresholds: a keyframe moved by more than ``pose_update_translation`` (m) or
+      ``pose_update_rotation_deg`` is sent as a pose update; at least ``loop_min_keyframes`` keyframes
+      moved by more than ``loop_min_translation`` (m) at once make a loop closure.
+    """
+
+    vocabulary: Optional[str] = None
+    settings_file: Optional[str] = None
+    monocular: bool = False
+    orb_features: int = 1000
+    orb_scale_factor: float = 1.2
+    orb_levels: int = 8
+    fast_threshold: int = 20
+    fast_min_threshold: int = 7
+    baseline: float = 0.08
+    depth_threshold: float = 40.0
+    pose_update_translation: float = 1e-4
+    pose_update_rotation_deg: float = 0.01
+    loop_min_keyframes: int = 5
+    loop_min_translation: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("baseline", "depth_threshold", "loop_min_translation"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"tracking.orbslam3.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("pose_update_translation", "pose_update_rotation_deg"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"tracking.orbslam3.{name} must be >= 0, got {getattr(self, name)}")
+        if self.orb_features < 100:
+            raise ConfigError(f"tracking.orbslam3.orb_features must be >= 100, got {self.orb_features}")
+        if self.loop_min_keyframes < 1:
+            raise ConfigError(f"tracking.orbslam3.loop_min_keyframes must be >= 1, got {self.loop_min_keyframes}")
+
+
+@dataclass
 class TrackingConfig:
     """Which tracker backend runs, and its settings."""
 
     backend: Literal["gt", "orbslam3"] = "gt"
     gt: GtTrackerConfig = field(default_factory=GtTrackerConfig)
+    orbslam3: OrbSlam3Config = field(default_factory=OrbSlam3Config)

@@ -1,0 +1,147 @@
+"""Mesh reconstruction metrics against a reference mesh, in cm.
+
+- accuracy: mean distance from points sampled on the predicted mesh to the reference;
+- completion: mean distance from reference points to the predicted mesh samples;
+- completion ratio: fraction of reference points within ``ratio_threshold`` (5 cm) of the prediction.
+
+Both sides are point samples drawn uniformly by area (seeded) and matched with a k-d tree, as in
+the usual NICE-SLAM / Co-SLAM protocol. The reference is restricted to what the cameras observed
+(``observed_reference_points``): no camera sees the ceiling or hidden faces, so they must not
+count as incomplete.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Dict, Sequence, Union
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from semslam.errors import SemslamError
+from semslam.geometry import Intrinsics
+from semslam.geometry.camera import backproject_depth
+
+
+class MeshMetricError(SemslamError):
+    """A mesh metric got an empty mesh or arrays of the wrong shape."""
+
+
+@dataclass(frozen=True)
+class MeshScores:
+    """``accuracy_cm`` and ``completion_cm`` in cm, ``completion_ratio`` a fraction in [0, 1]."""
+
+    accuracy_cm: float
+    completion_cm: float
+    completion_ratio: float
+
+    def to_dict(self) -> Dict[str, float]:
+        """Keys of ``metrics.json``'s ``mesh`` section."""
+        return asdict(self)
+
+
+def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int = 0) -> np.ndarray:
+    """``(count, 3)`` float64 points uniform over the surface of ``mesh`` (faces chosen by area,
+    uniform barycentric coordinates), deterministic for a seed."""
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise TypeError(f"expected a trimesh.Trimesh, got {type(mesh).__name__}")
+    if len(mesh.faces) == 0:
+        raise MeshMetricError("cannot sample an empty mesh (no faces)")
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    tri = mesh.vertices.view(np.ndarray)[mesh.faces.view(np.ndarray)]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    if not total > 0:
+        raise MeshMetricError("cannot sample a mesh of zero area")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(area), size=count, p=area / total)
+    r1, r2 = rng.random(count), rng.random(count)
+    flip = r1 + r2 > 1  # fold the unit square onto the triangle
+    r1, r2 = np.where(flip, 1 - r1, r1), np.where(flip, 1 - r2, r2)
+    t = tri[face]
+    return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+
+
+def _points(x: Union[trimesh.Trimesh, np.ndarray], count: int, seed: int, name: str) -> np.ndarray:
+    if isinstance(x, trimesh.Trimesh):
+        return sample_surface(x, count, seed)
+    pts = np.asarray(x, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise MeshMetricError(f"{name} points must be (N, 3), got {pts.shape}")
+    if len(pts) == 0:
+        raise MeshMetricError(f"{name} has no points")
+    return pts
+
+
+def mesh_scores(
+    pred: Union[trimesh.Trimesh, np.ndarray],
+    reference: Union[trimesh.Trimesh, np.ndarray],
+    num_samples: int = 200_000,
+    ratio_threshold: float = 0.05,
+    seed: int = 0,
+) -> MeshScores:
+    """Accuracy, completion (cm) and completion ratio of ``pred`` against ``reference``.
+
+    Each is a ``trimesh.Trimesh`` (sampled with ``num_samples`` points) or ``(N, 3)`` points already
+    sampled, e.g. ``observed_reference_points``. ``ratio_threshold`` is in metres.
+    """
+    p = _points(pred, num_samples, seed, "predicted mesh")
+    r = _points(reference, num_samples, seed + 1, "reference")
+    d_acc, _ = cKDTree(r).query(p, k=1, workers=1)
+    d_comp, _ = cKDTree(p).query(r, k=1, workers=1)
+    return MeshScores(
+        accuracy_cm=float(100.0 * d_acc.mean()),
+        completion_cm=float(100.0 * d_comp.mean()),
+        completion_ratio=float(np.mean(d_comp < ratio_threshold)),
+    )
+
+
+def observed_reference_points(
+    reference: trimesh.Trimesh,
+    depths: Union[np.ndarray, Sequence[np.ndarray]],
+    T_world_cams: np.ndarray,
+    intrinsics: Intrinsics,
+    max_dist: float = 0.02,
+    num_samples: int = 200_000,
+    pixel_stride: int = 2,
+    seed: int = 0,
+) -> np.ndarray:
+    """Reference surface samples ``(M, 3)`` float64 lying within ``max_dist`` metres of some frame's
+    back-projected depth (the observed part of the reference).
+
+    - ``depths``: (K, H, W) float32 metres (0 = invalid), or a sequence of K such maps;
+    - ``T_world_cams``: (K, 4, 4) camera-to-world poses;
+    - ``pixel_stride``: back-project every n-th pixel in each direction (1 = all); at 2 the back-projected
+      points of a 640x480 Kinect frame are ~1 cm apart at 3 m, well inside ``max_dist``.
+    """
+    T = np.asarray(T_world_cams, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise MeshMetricError(f"T_world_cams must be (K, 4, 4), got {T.shape}")
+    depth_list = list(depths)
+    if len(depth_list) != len(T):
+        raise MeshMetricError(f"{len(depth_list)} depth maps but {len(T)} poses")
+    if len(T) == 0:
+        raise MeshMetricError("observed_reference_points needs at least one frame")
+    clouds = []
+    for k, (depth, T_wc) in enumerate(zip(depth_list, T)):
+        depth = np.asarray(depth)
+        if depth.shape != (intrinsics.height, intrinsics.width):
+            raise MeshMetricError(
+                f"depth map {k} is {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]}, "
+                f"intrinsics say {intrinsics.width}x{intrinsics.height}"
+            )
+        pts = backproject_depth(depth, intrinsics)[::pixel_stride, ::pixel_stride].reshape(-1, 3)
+        pts = pts[pts[:, 2] > 0]
+        clouds.append(pts @ T_wc[:3, :3].T + T_wc[:3, 3])
+    cloud = np.concatenate(clouds)
+    if len(cloud) == 0:
+        raise MeshMetricError("no valid depth pixel in any frame")
+    # overlapping frames repeat points; keeping one per 5 mm cell bounds the tree's size
+    cell = min(0.005, max_dist / 4)
+    _, keep = np.unique(np.floor(cloud / cell).astype(np.int64), axis=0, return_index=True)
+    tree = cKDTree(cloud[keep])
+    ref = sample_surface(reference, num_samples, seed)
+    d, _ = tree.query(ref, k=1, distance_upper_bound=max_dist, workers=1)
+    return ref[np.isfinite(d)]

@@ -1,4 +1,4 @@
-"""Runtime section of the config (pacing, supervision)."""
+"""Runtime section of the config (``runtime:``): pacing, mapping schedule, supervision, evaluation."""
 
 from __future__ import annotations
 
@@ -7,6 +7,61 @@ from dataclasses import dataclass
 
 @dataclass
 class RuntimeConfig:
-    """Orchestrator settings. ``realtime`` plays the source at the dataset's frame rate."""
+    """Orchestrator and process settings.
+
+    Pace: ``realtime`` plays the source at the dataset's frame rate and the tracker never waits for
+    mapping. Without it the source runs as fast as tracking goes (lossless backpressure) and every
+    mapper worker trains ``iterations_per_keyframe`` iterations for each keyframe it receives before
+    the tracker may hand over the next keyframe; ``final_iterations`` more per worker at the end.
+
+    Workers: at most ``max_training_workers`` train at once (the most recently fed ones); the others
+    are parked (checkpointed, idle until they get keyframes again). Workers run at ``worker_nice``
+    (added to their OS niceness) so the tracker keeps its pace on a small CPU.
+
+    Supervision: a process silent for ``transport.heartbeat_timeout_s`` counts as dead; a dead mapper
+    worker is restarted from its checkpoint at most ``max_restarts`` times; a stop request ends
+    everything within ``stop_timeout_s`` (children still alive then are killed).
+    """
 
     realtime: bool = False
+    iterations_per_keyframe: int = 20
+    final_iterations: int = 100
+    max_training_workers: int = 2
+    worker_nice: int = 10
+    # mapper worker schedule (seconds of wall time)
+    checkpoint_every_s: float = 30.0
+    preview_every_s: float = 10.0
+    mesh_every_s: float = 30.0
+    preview_scale: float = 0.25
+    live_mesh_voxel: float = 0.10
+    mesh_voxel: float = 0.04
+    # supervision
+    max_restarts: int = 3
+    stop_timeout_s: float = 10.0
+    # viewer feed: every n-th frame's images go to the viewer, downscaled by this factor
+    viewer_frame_every: int = 5
+    viewer_image_scale: float = 0.5
+    # held-out evaluation after the run: every n-th non-keyframe frame, at most max frames, rendered
+    # at this scale of the camera resolution (1.0 = full size)
+    heldout_every: int = 5
+    heldout_max_frames: int = 10
+    heldout_scale: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("iterations_per_keyframe", "final_iterations", "max_restarts"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"runtime.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("max_training_workers", "viewer_frame_every", "heldout_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"runtime.{name} must be >= 1, got {getattr(self, name)}")
+        if self.heldout_max_frames < 0:
+            raise ValueError(f"runtime.heldout_max_frames must be >= 0, got {self.heldout_max_frames}")
+        for name in ("checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s",
+                     "live_mesh_voxel", "mesh_voxel"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"runtime.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("preview_scale", "viewer_image_scale", "heldout_scale"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"runtime.{name} must be in (0, 1], got {getattr(self, name)}")
+        if not 0 <= self.worker_nice <= 19:
+            raise ValueError(f"runtime.worker_nice must be in [0, 19], got {self.worker_nice}")

@@ -1,0 +1,146 @@
+"""The run folder: its layout and the writers of its files (pure functions over arrays and paths).
+
+Layout (``--output``)::
+
+    config.yaml              the resolved config
+    processes.json           role -> pid while the run is alive (replaced atomically)
+    run.log                  what the orchestrator did (starts, restarts, stops, errors)
+    trajectory.txt           final pose of every tracked frame (TUM)
+    trajectory_online.txt    pose of every frame when it was tracked (TUM)
+    keyframes.txt            final keyframe poses (TUM)
+    reference.txt            the dataset's reference poses (TUM), when it has them
+    maps/<map>/<subspace>/{checkpoint.pt, mesh.ply, mesh_semantic.ply}
+                             sub-meshes in the subspace's local frame (t_S = t_G - c)
+    mesh.ply, mesh_semantic.ply   merged global meshes of the main map
+    recording.rrd            the viewer's recording (viewer mode ``save``)
+    metrics.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from semslam.geometry import tum_from_T
+
+PROCESSES_JSON = "processes.json"
+RUN_LOG = "run.log"
+TRAJECTORY = "trajectory.txt"
+TRAJECTORY_ONLINE = "trajectory_online.txt"
+KEYFRAMES = "keyframes.txt"
+REFERENCE = "reference.txt"
+METRICS = "metrics.json"
+RECORDING = "recording.rrd"
+MESH = "mesh.ply"
+MESH_SEMANTIC = "mesh_semantic.ply"
+CHECKPOINT = "checkpoint.pt"
+
+
+def subspace_dir(run: Path, map_id: int, subspace: str) -> Path:
+    """``maps/<map>/<subspace>`` of a run folder."""
+    return Path(run) / "maps" / str(int(map_id)) / subspace
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` so a reader sees the old or the new content, never a part."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    write_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def tum_line(timestamp: float, T_world_cam: np.ndarray) -> str:
+    """One TUM row ``t tx ty tz qx qy qz qw`` of a (4, 4) camera-to-world pose."""
+    v = tum_from_T(np.asarray(T_world_cam, dtype=np.float64))
+    return f"{timestamp:.6f} " + " ".join(f"{x:.9f}" for x in v)
+
+
+def write_tum(path: Path, rows: Iterable[Tuple[float, np.ndarray]]) -> int:
+    """Write ``(timestamp, T_world_cam (4, 4))`` rows in TUM format, sorted by time; returns the count."""
+    rows = sorted(rows, key=lambda r: r[0])
+    text = "".join(tum_line(t, T) + "\n" for t, T in rows)
+    write_atomic(Path(path), text)
+    return len(rows)
+
+
+def read_tum_rows(path: Path) -> List[Tuple[float, np.ndarray]]:
+    """``(timestamp, (7,) tx ty tz qx qy qz qw)`` rows of a TUM file (comments and blanks skipped)."""
+    out = []
+    for line in Path(path).read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        v = np.array([float(x) for x in line.split()])
+        out.append((float(v[0]), v[1:8]))
+    return out
+
+
+def map_megabytes(run: Path) -> float:
+    """Size on disk of every checkpoint of the run, in MB (10^6 bytes)."""
+    total = sum(p.stat().st_size for p in (Path(run) / "maps").glob(f"*/*/{CHECKPOINT}"))
+    return total / 1e6
+
+
+def subspace_folders(run: Path) -> List[Tuple[int, str, Path]]:
+    """``(map_id, subspace, folder)`` of every worker folder of the run, sorted."""
+    out = []
+    maps = Path(run) / "maps"
+    if not maps.is_dir():
+        return out
+    for mdir in maps.iterdir():
+        if not mdir.is_dir() or not mdir.name.lstrip("-").isdigit():
+            continue
+        for sdir in mdir.iterdir():
+            if sdir.is_dir():
+                out.append((int(mdir.name), sdir.name, sdir))
+    return sorted(out, key=lambda r: (r[0], r[1]))
+
+
+def shm_bytes(ring_slots: int, height: int, width: int, with_labels: bool, keyframe_budget_bytes: int) -> int:
+    """Shared memory a run needs: the frame ring (rgb uint8 x3 + depth float32 [+ semantic and
+    instance int32] per pixel, per slot) plus the keyframe store's RAM budget."""
+    per_pixel = 3 + 4 + (8 if with_labels else 0)
+    return int(ring_slots) * int(height) * int(width) * per_pixel + int(keyframe_budget_bytes)
+
+
+def run_block(*, frames: int, tracked: int, keyframes: int, maps: int, subspaces: int, restarts: int,
+              wall_s: float, map_mb: float) -> Dict[str, object]:
+    """The ``run`` block of metrics.json."""
+    return {
+        "frames": int(frames), "tracked": int(tracked), "keyframes": int(keyframes), "maps": int(maps),
+        "subspaces": int(subspaces), "restarts": int(restarts), "wall_s": round(float(wall_s), 3),
+        "fps": round(float(frames) / wall_s, 3) if wall_s > 0 else 0.0, "map_mb": round(float(map_mb), 3),
+    }
+
+
+class RunLog:
+    """Append-only run.log: one line per event, each flushed (a crash keeps what was logged)."""
+
+    def __init__(self, path: Path, echo=None) -> None:
+        self.path = Path(path)
+        self._f = open(self.path, "a", buffering=1)
+        self._echo = echo
+
+    def __call__(self, line: str) -> None:
+        import time
+
+        stamp = time.strftime("%H:%M:%S")
+        self._f.write(f"{stamp} {line}\n")
+        self._f.flush()
+        if self._echo is not None:
+            self._echo(line)
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()

@@ -1,0 +1,175 @@
+"""Pure orchestration pieces, driven without processes: supervisor, worker schedule, training cap,
+run-folder writers, mesh merging and held-out compositing."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from semslam.geometry import T_from_tum, make_T
+from semslam.mapping.worker_core import TrainingCap, WorkerSchedule
+from semslam_app import runfolder
+from semslam_app.heldout import composite_nearest, heldout_indices
+from semslam_app.meshes import global_submesh, merge_meshes, to_local
+from semslam_app.supervisor import Action, Supervisor, mapper_role, parse_mapper_role
+
+
+def test_supervisor_restarts_mapper_and_fails_on_critical():
+    sup = Supervisor(heartbeat_timeout_s=5.0, max_restarts=1)
+    role = mapper_role(0, "1_0_0")
+    assert parse_mapper_role(role) == (0, "1_0_0")
+    for r, pid in (("source", 10), ("tracker", 11), ("viewer", 12), (role, 13)):
+        sup.started(r, pid, now=0.0)
+    assert sup.pids() == {"source": 10, "tracker": 11, "viewer": 12, role: 13}
+    d = sup.exited(role, -9, stopping=False)
+    assert d.action is Action.RESTART and d.message.startswith(f"restart {role}")
+    sup.started(role, 14, now=1.0)
+    assert sup.pids()[role] == 14 and sup.restart_count == 1
+    # a second death is beyond max_restarts
+    assert sup.exited(role, -9, stopping=False).action is Action.FATAL
+    assert sup.exited("viewer", 1, stopping=False).action is Action.NOTHING
+    assert sup.exited("tracker", -15, stopping=False).action is Action.FATAL
+    assert "viewer" not in sup.pids()
+
+
+def test_supervisor_silence_and_stop_order():
+    sup = Supervisor(heartbeat_timeout_s=5.0, max_restarts=3)
+    for r in ("viewer", "source", "mapper/0/0_0_0", "tracker", "keyframes"):
+        sup.started(r, 1, now=0.0)
+    sup.heartbeat("source", 8.0)
+    assert set(sup.silent(9.0)) == {"viewer", "mapper/0/0_0_0", "tracker", "keyframes"}
+    sup.mark_done("tracker")
+    assert "tracker" not in sup.silent(9.0)
+    assert sup.stop_groups() == [["mapper/0/0_0_0"], ["keyframes"], ["tracker"], ["source"], ["viewer"]]
+    # anything exiting while stopping is fine, done + exit 0 is fine
+    assert sup.exited("source", -15, stopping=True).action is Action.NOTHING
+    assert sup.exited("tracker", 0, stopping=False).action is Action.NOTHING
+
+
+def _sched(realtime=False, budget=10):
+    return WorkerSchedule(realtime=realtime, iterations_per_keyframe=budget, checkpoint_every_s=5,
+                          preview_every_s=2, mesh_every_s=3, now=0.0)
+
+
+def test_worker_schedule_lossless_budget_and_acks():
+    s = _sched()
+    assert s.iterations_allowed(4) == 0  # no keyframe yet
+    assert s.on_keyframe(7, is_new=True) == []
+    assert s.iterations_allowed(4) == 4
+    assert s.ran(4) == []
+    assert s.ran(6) == [7]
+    assert s.iterations_allowed(4) == 0  # budget spent: lossless mode waits for the next keyframe
+    assert s.on_keyframe(7, is_new=False) == [7]  # sent again after a restart: ack at once
+    s.on_keyframe(8, is_new=True)
+    assert s.park() == [8]
+    assert s.iterations_allowed(4) == 0
+    s.finish(5)
+    assert s.finishing and not s.finished
+    assert s.iterations_allowed(10) == 5
+    s.ran(5)
+    assert s.finished and s.iterations == 15
+
+
+def test_worker_schedule_realtime_and_due():
+    s = _sched(realtime=True)
+    assert s.on_keyframe(1, is_new=True) == [1]
+    assert s.iterations_allowed(8) == 8
+    assert s.due(10.0) == set()  # nothing trained yet
+    s.ran(8)
+    assert s.due(1.0) == set()
+    assert s.due(3.5) == {"preview", "mesh"}
+    assert s.due(6.0) == {"preview", "mesh", "checkpoint"}
+    s.did("checkpoint", 6.0)
+    assert "checkpoint" not in s.due(7.0)
+    s.park()
+    assert s.iterations_allowed(8) == 0
+
+
+def test_training_cap_keeps_most_recent():
+    cap = TrainingCap(max_training=2)
+    assert cap.fed(["a"]) == ([], ["a"])
+    assert cap.fed(["b"]) == ([], ["b"])
+    assert cap.fed(["c"]) == (["a"], ["c"])
+    assert cap.training == {"b", "c"}
+    assert cap.fed(["a", "b"]) == (["c"], ["a"])
+    cap.retire("a")
+    assert cap.training == {"b"}
+    first = cap.finish_order(["a", "b", "c", "d"])
+    assert len(first) == 2 and "b" in first
+    rest = [cap.next_to_finish(), cap.next_to_finish()]
+    assert sorted(first + rest) == ["a", "b", "c", "d"] and cap.next_to_finish() is None
+
+
+def test_tum_writer_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    rows = []
+    for t in (2.0, 0.5, 1.0):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        T = T_from_tum(np.concatenate([rng.normal(size=3), q]))
+        rows.append((t, T))
+    p = tmp_path / "traj.txt"
+    assert runfolder.write_tum(p, rows) == 3
+    back = runfolder.read_tum_rows(p)
+    assert [r[0] for r in back] == [0.5, 1.0, 2.0]
+    for (t, T), (tb, v) in zip(sorted(rows, key=lambda r: r[0]), back):
+        assert np.allclose(T_from_tum(v), T, atol=1e-6)
+
+
+def test_atomic_json_and_shm_size(tmp_path):
+    p = tmp_path / "processes.json"
+    runfolder.write_json_atomic(p, {"source": 1})
+    runfolder.write_json_atomic(p, {"source": 1, "tracker": 2})
+    assert json.loads(p.read_text()) == {"source": 1, "tracker": 2}
+    assert [x.name for x in tmp_path.iterdir()] == ["processes.json"]  # no temp file left
+    assert runfolder.shm_bytes(8, 480, 640, True, 0) == 8 * 480 * 640 * 15
+    assert runfolder.shm_bytes(2, 10, 10, False, 100) == 2 * 100 * 7 + 100
+
+
+def test_run_block_values():
+    b = runfolder.run_block(frames=100, tracked=90, keyframes=10, maps=1, subspaces=2, restarts=0,
+                            wall_s=50.0, map_mb=1.5)
+    assert b["fps"] == 2.0 and b["tracked"] == 90 and set(b) == {
+        "frames", "tracked", "keyframes", "maps", "subspaces", "restarts", "wall_s", "fps", "map_mb"}
+
+
+def test_merge_clips_each_submesh_to_its_cube():
+    size = 5.0
+    # a 12 m long box spanning cubes x = 0, 1, 2: each worker's mesh covers everything it saw
+    box = trimesh.creation.box(extents=(12.0, 1.0, 1.0))
+    box = box.subdivide().subdivide().subdivide()
+    box.apply_translation((6.0, 0.5, 0.5))
+    parts = []
+    for i in range(3):
+        key = (i, 0, 0)
+        c = (np.array(key) + 0.5) * size
+        parts.append(global_submesh(to_local(box, c), c, key, size))
+        assert np.all(parts[-1].triangles_center[:, 0] >= i * size - 1e-9)
+        assert np.all(parts[-1].triangles_center[:, 0] < (i + 1) * size)
+    merged = merge_meshes(parts)
+    # clipping removed the overlaps: the merged area is the box's area (each face kept once)
+    assert len(merged.faces) == len(box.faces)
+    assert merged.area == pytest.approx(box.area, rel=1e-9)
+
+
+def test_composite_takes_nearest_surface():
+    h, w = 4, 5
+    near = {"rgb": np.full((h, w, 3), 255, np.uint8), "depth": np.full((h, w), 1.0, np.float32),
+            "acc": np.ones((h, w), np.float32)}
+    far = {"rgb": np.zeros((h, w, 3), np.uint8), "depth": np.full((h, w), 3.0, np.float32),
+           "acc": np.ones((h, w), np.float32)}
+    near["acc"][:, :2] = 0.1  # the near network sees nothing in the left columns
+    out = composite_nearest([far, near])
+    assert np.all(out["depth"][:, 2:] == 1.0) and np.all(out["depth"][:, :2] == 3.0)
+    assert np.all(out["rgb"][:, 2:] == 1.0) and np.all(out["rgb"][:, :2] == 0.0)
+    assert np.all(out["source"][:, 2:] == 1)
+
+
+def test_heldout_indices_skip_keyframes_and_lost_frames():
+    idx = heldout_indices(20, keyframe_ids=[0, 10], tracked=[i for i in range(20) if i != 5], every=2, max_frames=100)
+    assert idx == [1, 3, 6, 8, 11, 13, 15, 17, 19]
+    few = heldout_indices(300, keyframe_ids=range(0, 300, 10), tracked=range(300), every=5, max_frames=4)
+    assert len(few) == 4 and few[0] == 1 and few[-1] > 250

@@ -1,0 +1,308 @@
+"""The shell of every runtime process: a ``Node`` with setup / step / teardown and a run loop.
+
+A node owns one ZeroMQ context (made in ``open``, terminated in ``close``). ``run`` connects the
+control SUB (stop requests from the orchestrator) and the heartbeat PUSH, calls ``setup``, then
+``step`` until it returns False or a stop is requested (stop message, SIGTERM via
+``install_signal_handlers``), sends heartbeats every ``transport.heartbeat_period_s`` and a
+``done`` message at the end, and always calls ``teardown``.
+
+Blocking is never unbounded: ``recv``/``poll``/``wait`` poll with a timeout and watch the control
+socket, and ``send`` on a lossless (PUSH) socket waits for room with a timeout, re-checking stop.
+Subclasses keep their pure cores free of sockets: ``step`` reads messages, calls the core, sends.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import time
+from typing import Dict, Iterable, List, Optional
+
+import zmq
+
+from semslam.errors import SemslamError
+from semslam.ipc.codec import decode, encode
+from semslam.ipc.config import TransportConfig
+from semslam.ipc.endpoints import Endpoints
+from semslam.ipc.errors import SendTimeoutError, TransportError
+from semslam.ipc.messages import DoneMsg, HeartbeatMsg, Message, StopMsg
+
+log = logging.getLogger(__name__)
+
+
+class Node:
+    """Base class of a process shell. Override ``setup``, ``step`` and ``teardown`` (and ``summary``).
+
+    ``role``: the process's role name (``tracker``, ``mapper/0/1_0_0``...), used in heartbeats,
+    targeted stop messages and logs.
+    """
+
+    def __init__(self, role: str, endpoints: Endpoints, config: TransportConfig) -> None:
+        self.role = role
+        self.endpoints = endpoints
+        self.config = config
+        self.ctx: Optional[zmq.Context] = None
+        self._sockets: List[zmq.Socket] = []
+        self._control: Optional[zmq.Socket] = None
+        self._heartbeat: Optional[zmq.Socket] = None
+        self._stop_reason: Optional[str] = None
+        self._seq = 0
+        self._next_heartbeat = 0.0
+        self.finished = False  # True when step() said the work is done (not stopped from outside)
+
+    # ---- to override --------------------------------------------------------------------
+    def setup(self) -> None:
+        """Open sockets, attach shared memory, build the core. Called once inside ``run``."""
+
+    def step(self) -> bool:
+        """Do one bounded piece of work (wait at most about one poll timeout); False when done."""
+        raise NotImplementedError
+
+    def teardown(self) -> None:
+        """Release what ``setup`` made (sockets made by the helpers are closed by ``close``)."""
+
+    def summary(self) -> Dict:
+        """What the ``done`` message reports to the orchestrator (msgpack-able values)."""
+        return {}
+
+    # ---- stop handling ------------------------------------------------------------------
+    @property
+    def stopping(self) -> bool:
+        return self._stop_reason is not None
+
+    @property
+    def stop_reason(self) -> Optional[str]:
+        return self._stop_reason
+
+    def request_stop(self, reason: str = "requested") -> None:
+        """Make the run loop end after the current step (safe from a signal handler)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    def install_signal_handlers(self) -> None:
+        """For a child's entry point: SIGTERM stops the node; SIGINT is ignored so a terminal's
+        Ctrl-C (sent to the whole foreground group) reaches only the orchestrator, which then
+        stops the children in order."""
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, lambda signum, frame: self.request_stop("SIGTERM"))
+
+    def check_stop(self) -> bool:
+        """Read pending control messages without waiting; True if the node should stop."""
+        if self._control is not None:
+            while self._control.poll(0):
+                self._on_control(self._control.recv())
+        return self.stopping
+
+    def _on_control(self, data: bytes) -> None:
+        try:
+            msg = decode(data)
+        except TransportError as e:
+            log.warning("%s: ignoring bad control message: %s", self.role, e)
+            return
+        if isinstance(msg, StopMsg) and (not msg.role or msg.role == self.role):
+            self.request_stop(msg.reason or "stop message")
+
+    # ---- lifecycle ----------------------------------------------------------------------
+    def open(self) -> None:
+        """Make the context, the control SUB and the heartbeat PUSH (``run`` calls it)."""
+        if self.ctx is not None:
+            return
+        self.ctx = zmq.Context()
+        self._control = self.socket(zmq.SUB, self.endpoints.control, bind=False, hwm=100)
+        self._control.setsockopt(zmq.SUBSCRIBE, b"")
+        self._heartbeat = self.socket(zmq.PUSH, self.endpoints.heartbeat, bind=False, hwm=100)
+
+    def close(self) -> None:
+        """Close every socket (each has LINGER set) and terminate the context. Idempotent."""
+        for s in self._sockets:
+            s.close()
+        self._sockets.clear()
+        self._control = self._heartbeat = None
+        if self.ctx is not None:
+            self.ctx.term()
+            self.ctx = None
+
+    def run(self) -> None:
+        """setup, step until done or stopped, teardown; heartbeats and a final ``done`` message."""
+        self.open()
+        ok, error = True, ""
+        try:
+            self.setup()
+            self.heartbeat(force=True)
+            while not self.check_stop():
+                self.heartbeat()
+                if not self.step():
+                    self.finished = True
+                    break
+        except BaseException as e:
+            ok, error = False, f"{type(e).__name__}: {e}"
+            raise
+        finally:
+            try:
+                self.teardown()
+            finally:
+                try:
+                    self._send_done(ok, error)
+                finally:
+                    self.close()
+
+    def _send_done(self, ok: bool, error: str) -> None:
+        if self._heartbeat is None:
+            return
+        try:
+            summary = self.summary() if ok else {}
+        except Exception as e:  # a broken summary must not hide the run's outcome
+            summary, ok, error = {}, False, f"summary failed: {e}"
+        msg = DoneMsg(role=self.role, summary=summary, ok=ok, error=error)
+        try:
+            self._heartbeat.send(self._stamp_encode(msg), zmq.NOBLOCK)
+        except zmq.Again:
+            log.warning("%s: could not report done (orchestrator not reading)", self.role)
+
+    def heartbeat(self, force: bool = False) -> None:
+        """Send a heartbeat if one is due (dropped, never blocking, when nobody reads)."""
+        now = time.monotonic()
+        if self._heartbeat is None or (not force and now < self._next_heartbeat):
+            return
+        self._next_heartbeat = now + self.config.heartbeat_period_s
+        try:
+            self._heartbeat.send(self._stamp_encode(HeartbeatMsg(role=self.role, pid=os.getpid())), zmq.NOBLOCK)
+        except zmq.Again:
+            pass
+
+    # ---- socket helpers -----------------------------------------------------------------
+    def socket(self, kind: int, address: str, bind: bool, hwm: Optional[int] = None) -> zmq.Socket:
+        """A socket of ``kind`` bound or connected to ``address``, with LINGER and both HWMs set."""
+        if self.ctx is None:
+            raise RuntimeError("Node.open() (or run()) must be called before making sockets")
+        s = self.ctx.socket(kind)
+        s.setsockopt(zmq.LINGER, self.config.linger_ms)
+        if hwm is not None:
+            s.setsockopt(zmq.SNDHWM, hwm)
+            s.setsockopt(zmq.RCVHWM, hwm)
+        try:
+            if bind:
+                s.bind(address)
+            else:
+                s.connect(address)
+        except zmq.ZMQError as e:
+            s.close(0)
+            raise TransportError(f"{self.role}: cannot {'bind' if bind else 'connect'} {address}: {e}") from None
+        self._sockets.append(s)
+        return s
+
+    def push(self, address: str, bind: bool = False, hwm: Optional[int] = None) -> zmq.Socket:
+        """Lossless sender (bounded queue: ``transport.work_hwm``); send with ``send``."""
+        return self.socket(zmq.PUSH, address, bind, self.config.work_hwm if hwm is None else hwm)
+
+    def pull(self, address: str, bind: bool = False, hwm: Optional[int] = None) -> zmq.Socket:
+        """Lossless receiver; read with ``recv``/``poll``."""
+        return self.socket(zmq.PULL, address, bind, self.config.work_hwm if hwm is None else hwm)
+
+    def pub(self, address: str, bind: bool = False, hwm: Optional[int] = None) -> zmq.Socket:
+        """Droppable feed sender (small HWM: ``transport.viewer_hwm``); send with ``publish``."""
+        return self.socket(zmq.PUB, address, bind, self.config.viewer_hwm if hwm is None else hwm)
+
+    def sub(self, address: str, bind: bool = False, hwm: Optional[int] = None) -> zmq.Socket:
+        """Droppable feed receiver subscribed to everything."""
+        s = self.socket(zmq.SUB, address, bind, self.config.viewer_hwm if hwm is None else hwm)
+        s.setsockopt(zmq.SUBSCRIBE, b"")
+        return s
+
+    def _stamp_encode(self, msg: Message) -> bytes:
+        self._seq += 1
+        msg.seq = self._seq
+        return encode(msg)
+
+    def send(self, sock: zmq.Socket, msg: Message, timeout_s: Optional[float] = None) -> bool:
+        """Send ``msg`` without losing it: wait for queue room, polling so a stop is seen.
+
+        Returns True when sent, False when a stop was requested first. Raises
+        ``SendTimeoutError`` after ``timeout_s`` (default ``transport.send_timeout_s``; pass
+        ``float('inf')`` to wait until stopped).
+        """
+        data = self._stamp_encode(msg)
+        timeout_s = self.config.send_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        poll_ms = self.config.poll_timeout_ms
+        while True:
+            try:
+                sock.send(data, zmq.NOBLOCK)
+                return True
+            except zmq.Again:
+                pass
+            if self.check_stop():
+                return False
+            if time.monotonic() >= deadline:
+                raise SendTimeoutError(f"{self.role}: no room to send '{msg.KIND}' for {timeout_s:.1f} s (peer not reading)")
+            self.heartbeat()  # a long wait for a slow peer must not look like a hang
+            sock.poll(poll_ms, zmq.POLLOUT)
+
+    def publish(self, sock: zmq.Socket, msg: Message) -> bool:
+        """Send on a droppable feed; False when the message was dropped."""
+        try:
+            sock.send(self._stamp_encode(msg), zmq.NOBLOCK)
+            return True
+        except zmq.Again:
+            return False
+
+    def poll(self, sockets: Iterable[zmq.Socket], timeout_ms: Optional[int] = None) -> List[zmq.Socket]:
+        """Sockets of ``sockets`` readable within ``timeout_ms`` (default the poll timeout).
+
+        Returns early (possibly empty) when a stop message arrives; check ``stopping``.
+        """
+        timeout_ms = self.config.poll_timeout_ms if timeout_ms is None else timeout_ms
+        poller = zmq.Poller()
+        socks = list(sockets)
+        for s in socks:
+            poller.register(s, zmq.POLLIN)
+        if self._control is not None:
+            poller.register(self._control, zmq.POLLIN)
+        ready = dict(poller.poll(timeout_ms))
+        if self._control is not None and self._control in ready:
+            self.check_stop()
+        return [s for s in socks if s in ready]
+
+    def recv(self, sock: zmq.Socket, timeout_ms: Optional[int] = None) -> Optional[Message]:
+        """The next message on ``sock`` within ``timeout_ms``, or None (timeout or stop)."""
+        if not self.poll([sock], timeout_ms):
+            return None
+        return decode(sock.recv())
+
+    def recv_nowait(self, sock: zmq.Socket) -> Optional[Message]:
+        """A message already queued on ``sock``, or None."""
+        try:
+            return decode(sock.recv(zmq.NOBLOCK))
+        except zmq.Again:
+            return None
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds`` while watching for stop; False if a stop was requested."""
+        deadline = time.monotonic() + seconds
+        while not self.check_stop():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return True
+            self.heartbeat()
+            if self._control is not None:
+                self._control.poll(max(1, min(int(left * 1000), self.config.poll_timeout_ms)))
+            else:
+                time.sleep(min(left, self.config.poll_timeout_ms / 1000))
+        return False
+
+
+def run_node(node: Node) -> int:
+    """A child process's body: signal handlers, ``run``, and an exit status.
+
+    0 when done or stopped cleanly; 1 with a one-line ``<role>: error: ...`` on stderr for a
+    ``SemslamError``; other exceptions propagate (a traceback is a bug).
+    """
+    node.install_signal_handlers()
+    try:
+        node.run()
+    except SemslamError as e:
+        print(f"{node.role}: error: {e}", file=sys.stderr)
+        return 1
+    return 0

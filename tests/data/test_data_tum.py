@@ -209,3 +209,18 @@ def _edit_line(path: Path, k: int, text: str) -> None:
     lines = path.read_text().splitlines()
     lines[k - 1] = text
     path.write_text("\n".join(lines) + "\n")
+
+
+def test_image_size_not_matching_the_camera(tmp_path):
+    d = tmp_path / "fr1_odd"
+    d.mkdir()
+    (d / "rgb").mkdir()
+    (d / "depth").mkdir()
+    write_rgb(d / "rgb" / "1.png", np.zeros((20, 32, 3), np.uint8))
+    write_depth(d / "depth" / "1.png", np.ones((20, 32), np.float32), 5000.0)
+    (d / "rgb.txt").write_text("1.0 rgb/1.png\n")
+    (d / "depth.txt").write_text("1.0 depth/1.png\n")
+    with pytest.raises(DatasetError, match=r"depth '.*1\.png' is 32x20, not the 640x480 of the camera"):
+        open_dataset(d, format="tum")
+    seq = open_dataset(d, format="tum", intrinsics={"width": 32, "height": 20, "cx": 15.5, "cy": 9.5})
+    assert seq[0].depth.shape == (20, 32) and seq.intrinsics.fx == 517.3

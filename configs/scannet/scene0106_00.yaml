@@ -1,0 +1,6 @@
+# ScanNet scene0106_00 (NICE-SLAM layout: frames/{color,depth,pose}, intrinsic/).
+inherit_from: ../base.yaml
+dataset:
+  spec: scannet/scene0106_00
+  options:
+    invalid_poses: skip

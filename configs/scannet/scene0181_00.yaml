@@ -1,0 +1,6 @@
+# ScanNet scene0181_00 (NICE-SLAM layout: frames/{color,depth,pose}, intrinsic/).
+inherit_from: ../base.yaml
+dataset:
+  spec: scannet/scene0181_00
+  options:
+    invalid_poses: skip

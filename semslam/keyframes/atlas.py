@@ -1,0 +1,86 @@
+"""The Atlas: which map is active, and per map the subspaces and their keyframes.
+
+Only the active map receives new keyframes. A NEW_MAP event parks the active map (its workers
+checkpoint and stop) and activates the new one, whose workers start as its keyframes arrive.
+Re-activating a parked map (a tracker that relocalises into an old map) resumes its workers from
+their checkpoints. A MAP_RESET discards the active map's keyframes; its workers are discarded,
+not checkpointed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Set, Tuple
+
+from semslam.keyframes.subspace import SubspaceKey, sorted_keys
+
+#: a mapper worker's identity: (map id, subspace key)
+WorkerKey = Tuple[int, SubspaceKey]
+
+
+@dataclass
+class MapInfo:
+    """One map: its subspaces with the ids of the keyframes assigned to each."""
+
+    map_id: int
+    subspaces: Dict[SubspaceKey, Set[int]] = field(default_factory=dict)
+
+    def workers(self) -> List[WorkerKey]:
+        """Every (map, subspace) of this map that ever had a keyframe, in key order."""
+        return [(self.map_id, k) for k in sorted_keys(self.subspaces)]
+
+
+@dataclass
+class AtlasChange:
+    """What a map event changes.
+
+    - ``previous_active`` / ``active``: the active map id before and after.
+    - ``stop_workers``: workers of the map that became non-active: checkpoint, then stop.
+    - ``start_workers``: workers of a parked map that became active again: restart from checkpoints.
+    - ``discard_workers``: workers of a map that was reset: stop without keeping their state.
+    - ``removed_keyframes``: keyframe ids dropped with a reset map.
+    """
+
+    previous_active: int
+    active: int
+    stop_workers: List[WorkerKey] = field(default_factory=list)
+    start_workers: List[WorkerKey] = field(default_factory=list)
+    discard_workers: List[WorkerKey] = field(default_factory=list)
+    removed_keyframes: List[int] = field(default_factory=list)
+
+    @property
+    def changed(self) -> bool:
+        return self.previous_active != self.active or bool(self.discard_workers or self.removed_keyframes)
+
+
+@dataclass
+class Atlas:
+    """Maps by id and the active one. Map 0 is active from the start (a tracker's first map)."""
+
+    active_map: int = 0
+    maps: Dict[int, MapInfo] = field(default_factory=lambda: {0: MapInfo(0)})
+
+    def map(self, map_id: int) -> MapInfo:
+        """The map ``map_id`` (created empty if unknown)."""
+        if map_id not in self.maps:
+            self.maps[map_id] = MapInfo(map_id)
+        return self.maps[map_id]
+
+    @property
+    def non_active_maps(self) -> List[int]:
+        return sorted(m for m in self.maps if m != self.active_map)
+
+    def workers(self, map_id: int) -> List[WorkerKey]:
+        """Workers of ``map_id`` (every subspace that ever had a keyframe)."""
+        return self.maps[map_id].workers() if map_id in self.maps else []
+
+    def activate(self, map_id: int) -> AtlasChange:
+        """Make ``map_id`` the active map; the previous one is parked."""
+        prev = self.active_map
+        if map_id == prev:
+            return AtlasChange(prev, prev)
+        stop = self.workers(prev)
+        resume = self.workers(map_id)
+        self.map(map_id)
+        self.active_map = map_id
+        return AtlasChange(prev, map_id, stop_workers=stop, start_workers=resume)

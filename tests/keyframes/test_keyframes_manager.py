@@ -1,0 +1,147 @@
+"""Keyframe manager core: assignment, re-assignment on pose updates, routing, Atlas transitions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from semslam.config.typed import from_dict
+from semslam.data.frame import RGBDFrame
+from semslam.errors import ConfigError, DatasetError
+from semslam.geometry import Intrinsics, make_T
+from semslam.keyframes.config import KeyframesConfig
+from semslam.keyframes.manager import KeyframeManagerCore, Routing
+from semslam.tracking.base import MapEvent, MapEventKind
+from semslam.tracking.config import GtTrackerConfig
+from semslam.tracking.gt import GtTracker
+
+NARROW = Intrinsics(fx=20.0, fy=20.0, cx=3.5, cy=2.5, width=8, height=6)
+R_LOOK_X = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+CFG = KeyframesConfig(subspace_size=5.0, near=0.1, far=4.0, stride=1, margin=0.0)
+
+
+def _depth(value: float) -> np.ndarray:
+    return np.full((NARROW.height, NARROW.width), value, np.float32)
+
+
+def _at(x: float, y: float = 2.5, z: float = 2.5) -> np.ndarray:
+    return make_T(R_LOOK_X, [x, y, z])
+
+
+def test_add_routes_to_touched_subspaces_and_starts_workers():
+    m = KeyframeManagerCore(CFG)
+    r = m.add_keyframe(0, 0, 1.0, _at(2.5), NARROW, _depth(7.0), images={"slot": 3})
+    assert r.added == {(0, (0, 0, 0)): [0], (0, (1, 0, 0)): [0]}
+    assert r.start_workers == [(0, (0, 0, 0)), (0, (1, 0, 0))]
+    assert m.subspaces_of(0) == [(0, 0, 0), (1, 0, 0)]
+    assert m.keyframe(0).images == {"slot": 3}
+    r = m.add_keyframe(1, 0, 2.0, _at(3.0), NARROW, _depth(1.0))
+    assert r.added == {(0, (0, 0, 0)): [1]} and r.start_workers == []  # that worker exists already
+    assert m.keyframes_of(0, (0, 0, 0)) == [0, 1] and m.keyframes_of(0, (1, 0, 0)) == [0]
+    assert m.workers() == [(0, (0, 0, 0)), (0, (1, 0, 0))]
+    np.testing.assert_allclose(m.center((1, 0, 0)), [7.5, 2.5, 2.5])
+
+
+def test_pose_update_reassigns():
+    m = KeyframeManagerCore(CFG)
+    m.add_keyframe(0, 0, 1.0, _at(2.5), NARROW, _depth(7.0))
+    # small move: same cubes, pose updated
+    r = m.update_poses({0: _at(2.6)})
+    assert r.updated == {(0, (0, 0, 0)): [0], (0, (1, 0, 0)): [0]} and not r.added and not r.removed
+    # move by one cube along +x: leaves (0,0,0), keeps (1,0,0), gains (2,0,0)
+    r = m.update_poses({0: _at(7.5)})
+    assert r.removed == {(0, (0, 0, 0)): [0]}
+    assert r.updated == {(0, (1, 0, 0)): [0]}
+    assert r.added == {(0, (2, 0, 0)): [0]} and r.start_workers == [(0, (2, 0, 0))]
+    assert m.keyframes_of(0, (0, 0, 0)) == [] and m.keyframes_of(0, (2, 0, 0)) == [0]
+    np.testing.assert_allclose(m.keyframe(0).T_world_cam, _at(7.5))
+    # the emptied worker still exists (it holds a trained network)
+    assert (0, (0, 0, 0)) in m.workers()
+    r = m.update_poses({42: _at(0.0)})
+    assert r.unknown == [42] and not r.added
+    with pytest.raises(DatasetError, match="keyframe 0"):
+        m.update_poses({0: np.ones((4, 4))})
+
+
+def test_remove_keyframe():
+    m = KeyframeManagerCore(CFG)
+    m.add_keyframe(0, 0, 1.0, _at(2.5), NARROW, _depth(7.0))
+    r = m.remove_keyframe(0)
+    assert r.removed == {(0, (0, 0, 0)): [0], (0, (1, 0, 0)): [0]}
+    assert 0 not in m and len(m) == 0
+    assert m.remove_keyframe(0).unknown == [0]
+
+
+def test_new_map_parks_active_map():
+    m = KeyframeManagerCore(CFG)
+    m.add_keyframe(0, 0, 1.0, _at(2.5), NARROW, _depth(7.0))
+    with pytest.raises(ValueError, match="map 1"):
+        m.add_keyframe(5, 1, 2.0, _at(2.5), NARROW, _depth(1.0))
+    ch = m.on_map_event(MapEvent(MapEventKind.NEW_MAP, 1, 5))
+    assert (ch.previous_active, ch.active) == (0, 1)
+    assert ch.stop_workers == [(0, (0, 0, 0)), (0, (1, 0, 0))] and ch.start_workers == []
+    assert m.active_map == 1 and m.atlas.non_active_maps == [0]
+    r = m.add_keyframe(5, 1, 2.0, _at(2.5), NARROW, _depth(1.0))
+    assert r.start_workers == [(1, (0, 0, 0))]  # same cube, new map: a new worker
+    assert m.keyframes_of(0, (0, 0, 0)) == [0] and m.keyframes_of(1, (0, 0, 0)) == [5]
+    # a correction of a parked map's keyframe is routed to it but starts no worker
+    r = m.update_poses({0: _at(7.5)})
+    assert r.added == {(0, (2, 0, 0)): [0]} and r.start_workers == []
+    # loop closure: nothing changes in the Atlas
+    ch = m.on_map_event(MapEvent(MapEventKind.LOOP_CLOSURE, 1, 9))
+    assert not ch.changed and m.active_map == 1
+    # re-activating the parked map resumes its workers
+    ch = m.on_map_event(MapEvent(MapEventKind.NEW_MAP, 0, 12))
+    assert ch.stop_workers == [(1, (0, 0, 0))]
+    assert ch.start_workers == [(0, (0, 0, 0)), (0, (1, 0, 0)), (0, (2, 0, 0))]
+
+
+def test_map_reset_discards():
+    m = KeyframeManagerCore(CFG)
+    m.add_keyframe(0, 0, 1.0, _at(2.5), NARROW, _depth(1.0))
+    m.add_keyframe(3, 0, 1.5, _at(2.5), NARROW, _depth(7.0))
+    ch = m.on_map_event(MapEvent(MapEventKind.MAP_RESET, 0, 4))
+    assert ch.removed_keyframes == [0, 3] and ch.stop_workers == []
+    assert ch.discard_workers == [(0, (0, 0, 0)), (0, (1, 0, 0))]
+    assert len(m) == 0 and m.workers() == []
+    assert m.add_keyframe(6, 0, 2.0, _at(2.5), NARROW, _depth(1.0)).start_workers == [(0, (0, 0, 0))]
+
+
+def test_routing_merge():
+    a = Routing(added={(0, (0, 0, 0)): [1]}, start_workers=[(0, (0, 0, 0))])
+    b = Routing(added={(0, (0, 0, 0)): [2]}, removed={(0, (1, 0, 0)): [3]}, start_workers=[(0, (0, 0, 0))])
+    a.merge(b)
+    assert a.added == {(0, (0, 0, 0)): [1, 2]} and a.start_workers == [(0, (0, 0, 0))]
+    assert a.workers() == [(0, (0, 0, 0)), (0, (1, 0, 0))] and not a.empty and Routing().empty
+
+
+def test_driven_by_gt_tracker_outputs():
+    """The gt tracker's scripted loss and loop closure, applied through ``apply_output``."""
+    frames = []
+    for i in range(30):
+        frames.append(RGBDFrame(index=i, timestamp=float(i), rgb=np.zeros((6, 8, 3), np.uint8), depth=_depth(3.0),
+                                T_world_cam=_at(2.5 + 0.3 * i)))
+    tr = GtTracker(GtTrackerConfig(keyframe_every=5, keyframe_translation=0, keyframe_rotation_deg=0,
+                                   drift_translation=0.2, seed=2, lose_tracking=[(10, 12)], loop_closures=[27]))
+    m = KeyframeManagerCore(CFG)
+    changes, routings = [], []
+    for f in frames:
+        step = m.apply_output(tr.track(f), NARROW, f.depth, images=f.index)
+        changes += [c for c in step.atlas_changes if c.changed]
+        routings.append(step.routing)
+    assert len(changes) == 1 and (changes[0].previous_active, changes[0].active) == (0, 1)
+    assert changes[0].stop_workers == m.workers(0) and m.workers(0)
+    assert m.keyframe_ids(0) == [0, 5] and m.keyframe_ids(1) == [12, 17, 22, 27]
+    lc = routings[27]
+    moved = set(k for ids in list(lc.updated.values()) + list(lc.added.values()) for k in ids)
+    assert moved >= {12, 17, 22}
+    for k, (_, T, map_id) in tr.keyframe_poses().items():
+        np.testing.assert_allclose(m.keyframe(k).T_world_cam, T)
+        assert m.keyframe(k).map_id == map_id and m.keyframe(k).images == k
+
+
+def test_config_validation():
+    assert from_dict(KeyframesConfig, {"subspace_size": 2}).subspace_size == 2.0
+    for bad in ({"subspace_size": 0}, {"near": 5.0, "far": 1.0}, {"stride": 0}, {"margin": 3.0}):
+        with pytest.raises(ConfigError):
+            from_dict(KeyframesConfig, bad)

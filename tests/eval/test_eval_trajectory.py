@@ -1,0 +1,128 @@
+"""ATE/RPE against evo on the same TUM files, TUM round trip, association and alignment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from semslam.errors import DatasetError
+from semslam.eval.trajectory import Trajectory, associate, ate, read_tum, rpe, umeyama, write_tum
+from semslam.geometry import make_T
+
+evo_sync = pytest.importorskip("evo.core.sync")
+from evo.core import metrics  # noqa: E402
+from evo.tools import file_interface  # noqa: E402
+
+
+def _walk(n: int, seed: int, step: float = 0.01) -> Trajectory:
+    """A smooth random camera path with timestamps at 30 Hz."""
+    rng = np.random.default_rng(seed)
+    pos = np.cumsum(rng.normal(0, step, (n, 3)), axis=0)
+    rot = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0)).as_matrix()
+    return Trajectory(np.arange(n) / 30.0 + 100.0, np.stack([make_T(R, p) for R, p in zip(rot, pos)]))
+
+
+def _noisy_estimate(ref: Trajectory, seed: int, scale: float = 1.0) -> Trajectory:
+    """``ref`` in another frame (rigid + optional scale), with noise, a time jitter and dropped poses."""
+    rng = np.random.default_rng(seed)
+    G = make_T(Rotation.from_rotvec([0.3, -0.5, 1.1]).as_matrix(), [1.0, -2.0, 0.5])
+    poses = []
+    for T in ref.poses:
+        N = make_T(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.005, 3))
+        P = G @ T @ N
+        P[:3, 3] *= scale
+        poses.append(P)
+    keep = np.sort(rng.choice(len(ref), size=int(0.9 * len(ref)), replace=False))
+    t = ref.timestamps + rng.uniform(-0.003, 0.003, len(ref))
+    return Trajectory(t[keep], np.stack(poses)[keep])
+
+
+@pytest.fixture
+def tum_pair(tmp_path):
+    ref = _walk(200, 0)
+    est = _noisy_estimate(ref, 1)
+    return write_tum(tmp_path / "ref.txt", ref), write_tum(tmp_path / "est.txt", est)
+
+
+def _evo_pair(ref_path, est_path):
+    r = file_interface.read_tum_trajectory_file(str(ref_path))
+    e = file_interface.read_tum_trajectory_file(str(est_path))
+    return evo_sync.associate_trajectories(r, e, max_diff=0.01)
+
+
+@pytest.mark.parametrize("align", ["se3", "sim3"])
+def test_ate_matches_evo(tum_pair, align):
+    ref_path, est_path = tum_pair
+    r, e = _evo_pair(ref_path, est_path)
+    e.align(r, correct_scale=(align == "sim3"))
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((r, e))
+    want = ape.get_all_statistics()
+
+    got = ate(read_tum(ref_path), read_tum(est_path), align=align).stats
+    assert got.n == len(r.timestamps)
+    for key in ("rmse", "mean", "median", "std", "min", "max", "sse"):
+        assert getattr(got, key) == pytest.approx(want[key], abs=1e-6), key
+    assert 0.003 < got.rmse < 0.02  # the injected 5 mm noise, not the 2 m frame offset
+
+
+@pytest.mark.parametrize("delta", [1, 5])
+def test_rpe_matches_evo(tum_pair, delta):
+    ref_path, est_path = tum_pair
+    for relation, field in ((metrics.PoseRelation.translation_part, "translation"),
+                            (metrics.PoseRelation.rotation_angle_deg, "rotation_deg")):
+        r, e = _evo_pair(ref_path, est_path)
+        m = metrics.RPE(relation, delta=delta, delta_unit=metrics.Unit.frames, all_pairs=False)
+        m.process_data((r, e))
+        want = m.get_all_statistics()
+        got = getattr(rpe(read_tum(ref_path), read_tum(est_path), delta=delta), field)
+        for key in ("rmse", "mean", "median", "max", "min"):
+            assert getattr(got, key) == pytest.approx(want[key], abs=1e-6), (field, key)
+
+
+def test_sim3_recovers_scale(tmp_path):
+    ref = _walk(150, 2, step=0.05)
+    est = _noisy_estimate(ref, 3, scale=0.37)
+    res = ate(ref, est, align="sim3")
+    assert res.alignment.scale == pytest.approx(1 / 0.37, rel=0.05)
+    assert res.stats.rmse < 0.02
+    assert ate(ref, est, align="se3").stats.rmse > 5 * res.stats.rmse
+
+
+def test_tum_round_trip(tmp_path):
+    traj = _walk(20, 4)
+    back = read_tum(write_tum(tmp_path / "t.txt", traj))
+    np.testing.assert_allclose(back.timestamps, traj.timestamps, atol=1e-6)
+    np.testing.assert_allclose(back.poses, traj.poses, atol=1e-7)
+
+
+def test_umeyama_exact():
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(50, 3))
+    R = Rotation.from_rotvec([0.2, 0.4, -0.1]).as_matrix()
+    dst = 2.5 * src @ R.T + [1, 2, 3]
+    al = umeyama(src, dst, with_scale=True)
+    np.testing.assert_allclose(al.R, R, atol=1e-10)
+    assert al.scale == pytest.approx(2.5)
+    np.testing.assert_allclose(al.t, [1, 2, 3], atol=1e-10)
+
+
+def test_associate_nearest_within_max_diff():
+    ref = np.array([0.0, 0.1, 0.2, 0.3])
+    est = np.array([0.004, 0.105, 0.25, 0.299])
+    ir, ie = associate(ref, est, max_diff=0.01)
+    assert ir.tolist() == [0, 1, 3] and ie.tolist() == [0, 1, 3]
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(DatasetError, match="does not exist"):
+        read_tum(tmp_path / "missing.txt")
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0 1 2 3\n")
+    with pytest.raises(DatasetError, match="line 1"):
+        read_tum(bad)
+    ref = _walk(10, 6)
+    late = Trajectory(ref.timestamps + 50.0, ref.poses)
+    with pytest.raises(DatasetError, match="no estimated pose matches"):
+        ate(ref, late)

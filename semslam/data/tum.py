@@ -11,16 +11,20 @@ every frame of the sequence has a pose (``has_poses`` True); without it the sequ
 Intrinsics: TUM's published colour-camera calibration of freiburg1/2/3 (640x480), picked from the
 folder name (``freiburg1`` / ``fr1`` ...) or the ``camera`` option, scaled to the stored image size
 when that is a same-aspect downsample, overridable with ``intrinsics={fx, fy, cx, cy[, width,
-height, distortion]}`` (width/height default to the image size). TUM depth is already registered to colour by the driver. The
-distortion coefficients are reported in ``Intrinsics.distortion``; images are used as given.
+height, distortion]}`` (width/height default to the image size). TUM depth is already registered to colour by the driver. By default
+images are used as given and the distortion coefficients are reported in ``Intrinsics.distortion``;
+``undistort=True`` remaps colour (bilinear) and depth (nearest) to the same K without distortion
+and returns intrinsics without distortion.
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
+import cv2
 import numpy as np
 
 from semslam.data.base import FrameSequence
@@ -191,6 +195,13 @@ def _fit_to_image(intr: Intrinsics, depth_path: Path, what: str) -> Intrinsics:
     return intr.scaled(w / intr.width)
 
 
+def undistort_maps(intr: Intrinsics) -> Tuple[np.ndarray, np.ndarray]:
+    """``cv2.remap`` maps ``(H, W) float32`` that undistort an image of ``intr`` (same K kept)."""
+    return cv2.initUndistortRectifyMap(
+        intr.K, np.asarray(intr.distortion, np.float64), None, intr.K, (intr.width, intr.height), cv2.CV_32FC1
+    )
+
+
 class TUMSequence(FrameSequence):
     """A TUM RGB-D sequence (see the module docstring for association and pose rules)."""
 
@@ -203,6 +214,7 @@ class TUMSequence(FrameSequence):
         max_pose_dt: float = 0.02,
         camera: Optional[str] = None,
         intrinsics: Optional[Mapping[str, Any]] = None,
+        undistort: bool = False,
         **base_options: Any,
     ) -> None:
         folder = Path(folder)
@@ -241,6 +253,10 @@ class TUMSequence(FrameSequence):
         intr = tum_intrinsics(camera or camera_from_name(folder.name, name), intrinsics, what)
         if not (intrinsics and "width" in intrinsics):
             intr = _fit_to_image(intr, self._depth_paths[0], what)
+        self._undistort_maps = None
+        if undistort and intr.distortion is not None and any(intr.distortion):
+            self._undistort_maps = undistort_maps(intr)
+            intr = replace(intr, distortion=None)
         super().__init__(name, intr, has_poses=self._poses is not None, **base_options)
 
     def _num_raw(self) -> int:
@@ -251,6 +267,11 @@ class TUMSequence(FrameSequence):
         rgb = read_rgb(rgb_path)
         depth = read_depth(depth_path, DEPTH_SCALE)
         check_frame_sizes(rgb, depth, rgb_path, depth_path, self.intrinsics)
+        if self._undistort_maps is not None:
+            mx, my = self._undistort_maps
+            rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            # nearest for depth: interpolating across a depth edge would invent surfaces
+            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
         return RGBDFrame(
             index=raw_index,
             timestamp=float(self._timestamps[raw_index]),
@@ -289,6 +310,6 @@ def _float(s: str, path: Path, lineno: int) -> float:
 def load_tum(folder: Path, name: str, **options: Any) -> TUMSequence:
     """Open a TUM RGB-D sequence folder. Options: ``stride``, ``max_frames``, ``depth_sparsity``,
     ``seed``, ``max_dt`` (rgb-depth association bound, s), ``max_pose_dt`` (pose bound, s),
-    ``camera`` (``fr1``/``fr2``/``fr3``), ``intrinsics`` (dict of overrides)."""
-    check_options("tum", options, ("max_dt", "max_pose_dt", "camera", "intrinsics"))
+    ``camera`` (``fr1``/``fr2``/``fr3``), ``intrinsics`` (dict of overrides), ``undistort``."""
+    check_options("tum", options, ("max_dt", "max_pose_dt", "camera", "intrinsics", "undistort"))
     return TUMSequence(folder, name, **options)

@@ -129,7 +129,7 @@ def test_dataset_configs_load_and_name_valid_options(path):
     cfg = load_config(path)
     fmt = cfg.dataset.format or cfg.dataset.spec.split("/")[0]
     assert fmt == path.parent.name
-    extra = {"tum": ("max_dt", "max_pose_dt", "camera", "intrinsics"), "scannet": ("intrinsics", "invalid_poses"),
+    extra = {"tum": ("max_dt", "max_pose_dt", "camera", "intrinsics", "undistort"), "scannet": ("intrinsics", "invalid_poses"),
              "7scenes": ("intrinsics", "color_intrinsics"), "azure": ("intrinsics",)}[fmt]
     check_options(fmt, cfg.dataset.options, extra)
     if path.stem != "default" and cfg.dataset.format is None:

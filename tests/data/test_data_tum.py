@@ -11,7 +11,7 @@ from semslam.data import open_dataset
 from semslam.data.io import write_depth, write_rgb
 from semslam.data.tum import TUM_CAMERAS, associate, interpolate_poses, read_tum_trajectory
 from semslam.errors import DatasetError
-from semslam.geometry import is_rigid, make_T, quat_to_rot, rot_to_quat
+from semslam.geometry import Intrinsics, is_rigid, make_T, quat_to_rot, rot_to_quat
 
 W, H = 32, 24
 N = 6
@@ -224,3 +224,36 @@ def test_image_size_not_matching_the_camera(tmp_path):
         open_dataset(d, format="tum")
     seq = open_dataset(d, format="tum", intrinsics={"width": 32, "height": 20, "cx": 15.5, "cy": 9.5})
     assert seq[0].depth.shape == (20, 32) and seq.intrinsics.fx == 517.3
+
+
+def test_undistort_moves_pixels_as_opencv_predicts(tmp_path):
+    """A bright dot written at the DISTORTED position of an ideal pixel must land on that ideal
+    pixel after undistortion, in colour and depth alike."""
+    import cv2
+
+    w, h = 64, 48
+    d = tmp_path / "rgbd_dataset_freiburg1_xyz"
+    (d / "rgb").mkdir(parents=True)
+    (d / "depth").mkdir()
+    fx, fy, cx, cy, dist = TUM_CAMERAS["fr1"]
+    intr = Intrinsics(fx, fy, cx, cy, 640, 480, dist).scaled(w / 640)
+    ideal = np.array([[8.0, 6.0]])  # near a corner, where fr1's distortion is large
+    norm = (ideal - [intr.cx, intr.cy]) / [intr.fx, intr.fy]
+    distorted, _ = cv2.projectPoints(np.array([[norm[0, 0], norm[0, 1], 1.0]]), np.zeros(3), np.zeros(3), intr.K, np.array(intr.distortion))
+    ud, vd = np.round(distorted.reshape(2)).astype(int)
+    assert abs(ud - 8) + abs(vd - 6) >= 2  # the test would be empty without a visible shift
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[vd - 1 : vd + 2, ud - 1 : ud + 2] = 255
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[vd - 1 : vd + 2, ud - 1 : ud + 2] = 1.0
+    write_rgb(d / "rgb" / "1.png", rgb)
+    write_depth(d / "depth" / "1.png", depth, 5000.0)
+    (d / "rgb.txt").write_text("1.0 rgb/1.png\n")
+    (d / "depth.txt").write_text("1.0 depth/1.png\n")
+    raw = open_dataset(d, format="tum")
+    assert raw.intrinsics.distortion is not None and raw[0].rgb[vd, ud, 0] == 255
+    seq = open_dataset(d, format="tum", undistort=True)
+    assert seq.intrinsics.distortion is None and seq.intrinsics.fx == raw.intrinsics.fx
+    f = seq[0]
+    assert f.rgb[6, 8, 0] > 200 and f.depth[6, 8] == pytest.approx(1.0)
+    assert set(np.unique(f.depth)) <= {0.0, 1.0, 2.0}  # nearest sampling: no invented depths

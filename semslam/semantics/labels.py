@@ -166,8 +166,8 @@ _TRAILING_INT = re.compile(r"(\d+)(?!.*\d)")
 class FolderLabels:
     """Label PNGs from a folder, one per frame, single-channel 8- or 16-bit ids (0 = unknown).
 
-    A frame's file is found by the colour image's file stem (``<stem>.png``, when ``stems`` is given:
-    ``stems[frame.index]``), else by frame number: the last integer in a file's name (``000042.png``,
+    A frame's file is found by the colour image's file stem when ``stems`` is given (``stems[frame.index]``:
+    ``<stem>.png``, else the PNG numbered like the stem's last integer), else by frame number: the last integer in a file's name (``000042.png``,
     ``frame-000042.label.png``...). The frame number is ``raw_indices[frame.index]`` when given (the
     dataset's own frame numbering under a stride), else ``frame.index``.
     """
@@ -206,7 +206,14 @@ class FolderLabels:
             stem = self.stems[frame_index]
             p = self._by_stem.get(stem)
             if p is None:
-                raise DatasetError(f"label file '{self.folder / (stem + '.png')}' for frame {frame_index} is missing")
+                # a segmenter may keep only the number: frame-000042.color -> 000042.png
+                m = _TRAILING_INT.search(stem)
+                p = self._by_number.get(int(m.group(1))) if m else None
+            if p is None:
+                raise DatasetError(
+                    f"label file '{self.folder / (stem + '.png')}' for frame {frame_index} is missing"
+                    + (f" (nor any PNG numbered {int(m.group(1))})" if m else "")
+                )
             return p
         number = frame_index
         if self.raw_indices is not None:

@@ -112,6 +112,9 @@ def test_folder_source_by_number_stem_and_stride(tmp_path):
     assert np.array_equal(strided.labels(_frame(2)), labs[4])
     by_stem = FolderLabels(tmp_path, stems=[f"frame-{i:06d}.label" for i in (5, 1)])
     assert np.array_equal(by_stem.labels(_frame(0)), labs[5])
+    # 7-Scenes style colour stems: no exact match, found by the stem's number
+    by_number = FolderLabels(tmp_path, stems=[f"frame-{i:06d}.color" for i in (2, 4)])
+    assert np.array_equal(by_number.labels(_frame(1)), labs[4])
 
 
 def test_folder_source_errors(tmp_path):
@@ -128,6 +131,8 @@ def test_folder_source_errors(tmp_path):
         src.labels(_frame(1))
     with pytest.raises(DatasetError, match="missing"):
         FolderLabels(tmp_path, stems=["color-7"]).labels(_frame(0))
+    with pytest.raises(DatasetError, match="no colour file stem for frame 1"):
+        FolderLabels(tmp_path, stems=["color-0"]).labels(_frame(1))
     import cv2
     cv2.imwrite(str(tmp_path / "x_000002.png"), np.zeros((H, W, 3), np.uint8))
     with pytest.raises(DatasetError, match="single-channel"):

@@ -86,6 +86,8 @@ class AzureSequence(FrameSequence):
 
     def __init__(self, folder: Path, name: str, *, intrinsics: Optional[Mapping[str, Any]] = None, **base_options: Any) -> None:
         folder = Path(folder)
+        if not folder.is_dir():
+            raise DatasetError(f"dataset folder '{folder}' does not exist")
         for sub in ("color", "depth"):
             if not (folder / sub).is_dir():
                 raise DatasetError(f"Azure/Apartment folder '{folder}' has no {sub}/ folder")

@@ -145,6 +145,8 @@ class ScanNetSequence(FrameSequence):
         **base_options: Any,
     ) -> None:
         folder = Path(folder)
+        if not folder.is_dir():
+            raise DatasetError(f"dataset folder '{folder}' does not exist")
         if invalid_poses not in ("skip", "error"):
             raise DatasetError(f"invalid_poses must be 'skip' or 'error', got '{invalid_poses}'")
         dirs = {k: folder / "frames" / k for k in ("color", "depth", "pose")}

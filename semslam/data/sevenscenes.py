@@ -85,6 +85,8 @@ class SevenScenesSequence(FrameSequence):
         **base_options: Any,
     ) -> None:
         folder = Path(folder)
+        if not folder.is_dir():
+            raise DatasetError(f"dataset folder '{folder}' does not exist")
         colors: Dict[int, Path] = {}
         for p in folder.iterdir():
             m = _COLOR_RE.match(p.name)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from semslam.data import open_dataset
-from semslam.data.io import write_depth, write_rgb
+from semslam.data.io import write_rgb
 from semslam.errors import DatasetError
 from semslam.geometry import invert_T, make_T, quat_to_rot, transform_points
 from semslam.geometry.camera import backproject_depth, project_points

@@ -72,12 +72,27 @@ def data_root(root: Optional[str | Path] = None) -> Path:
     return Path(env) if env else Path("data")
 
 
+#: TUM short names whose folder is not simply rgbd_dataset_freiburg<N>_<rest>
+_TUM_ALIASES = {
+    "fr3_office": "rgbd_dataset_freiburg3_long_office_household",
+    "fr2_desk": "rgbd_dataset_freiburg2_desk",
+}
+
+
+def _scene_folders(name: str, scene: str) -> List[str]:
+    """Folder names a scene may have on disk, most specific first."""
+    names = [scene]
+    if name == "tum" and scene.startswith("fr"):
+        if scene in _TUM_ALIASES:
+            names.append(_TUM_ALIASES[scene])
+        names.append(f"rgbd_dataset_freiburg{scene[2:]}")
+    return names
+
+
 def _scene_folder(name: str, scene: str, root: Path) -> Path:
     tried = []
     for d in _ROOT_DIRS.get(name, [name]):
-        for s in (scene, f"rgbd_dataset_freiburg{scene[2:]}" if name == "tum" and scene.startswith("fr") else None):
-            if s is None:
-                continue
+        for s in _scene_folders(name, scene):
             cand = root / d / s
             tried.append(cand)
             if cand.is_dir():

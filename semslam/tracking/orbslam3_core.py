@@ -1,0 +1,331 @@
+"""Bookkeeping of the ``orbslam3`` tracker, without the binding.
+
+The binding tells, after each frame, only: the tracking state, the frame's pose ``T_cam_world`` and
+the list of keyframes of the *active* map with their current poses. This core turns that stream of
+snapshots (``BindingStep``) into the tracker interface's outputs, so it can be tested on recorded runs:
+
+- New keyframes: keyframe timestamps are matched to the timestamps of the frames fed so far. ORB-SLAM3
+  inserts a keyframe into the map from its local-mapping thread, so a keyframe usually shows up in
+  the snapshot of the *next* frame: ``TrackingOutput.keyframe_id`` is then the index of the earlier
+  frame that became the keyframe (not ``frame_index``).
+- Pose updates: a keyframe whose pose moved by more than the thresholds since the last pose reported
+  for it (local BA, loop closing, global BA) goes into ``pose_updates``; all of one snapshot form one
+  batch.
+- Loop closures: the binding gives no signal, so a batch is a loop closure when at least
+  ``loop_min_keyframes`` keyframes moved by more than ``loop_min_translation`` each at once (local BA
+  moves a window by millimetres; a loop correction moves the drifted part of the map by the drift).
+  The event's ``detail`` says how many keyframes it moved. A global BA after a loop closure within
+  ``loop_cooldown_frames`` is not counted as a second loop.
+- Culled keyframes: a keyframe that leaves the active map's list while the map stays is reported in
+  ``removed_keyframes``; its pose is kept relative to the nearest remaining keyframe (as ORB-SLAM keeps
+  a culled keyframe's pose relative to its parent), so frames referring to it still get final poses.
+- Map events: when the list is replaced by keyframes none of which were known (ORB-SLAM3 reset the map
+  or started a new one after being lost): MAP_RESET when the old map had at most
+  ``reset_max_keyframes`` keyframes (ORB-SLAM3 discards those; their ids go to ``removed_keyframes``),
+  else NEW_MAP with ``map_id + 1`` (the old map stays, non-active, with its last poses).
+- Trajectory: each tracked frame's pose is stored relative to its reference keyframe (the latest
+  keyframe of the active map at that time, a stand-in for ORB-SLAM's reference keyframe) and composed
+  with that keyframe's final pose, as ORB-SLAM's trajectory saver does.
+
+Poses are converted at the boundary: ``T_world_cam = inv(T_cam_world)``, float64.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+
+from semslam.geometry import invert_T
+from semslam.tracking.base import MapEvent, MapEventKind, TrackingOutput, TrackState
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle in degrees of ``R: (3, 3)``, by atan2 of its skew and trace parts (arccos of the trace
+    alone is ill-conditioned near 0: a float32 rotation times its transpose reads as 0.03 deg)."""
+    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    c = 0.5 * (np.trace(R) - 1.0)
+    return float(np.degrees(np.arctan2(s, c)))
+
+
+@dataclass
+class BindingStep:
+    """What the binding reported after one frame.
+
+    - ``state``: a TrackState.
+    - ``T_cam_world``: (4, 4) pose of the frame as the binding gives it (world-to-camera), or None.
+    - ``keyframes``: ``[(timestamp, T_world_kf (4, 4)), ...]`` of the active map.
+    """
+
+    frame_index: int
+    timestamp: float
+    state: TrackState
+    T_cam_world: Optional[np.ndarray]
+    keyframes: List[Tuple[float, np.ndarray]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class CoreParams:
+    """Thresholds of the bookkeeping (see the module docstring)."""
+
+    pose_update_translation: float = 1e-4  # metres
+    pose_update_rotation_deg: float = 0.01
+    loop_min_keyframes: int = 5
+    loop_min_translation: float = 0.02  # metres, per keyframe
+    loop_cooldown_frames: int = 60
+    reset_max_keyframes: int = 10
+    timestamp_tolerance: float = 1e-4  # seconds
+
+
+@dataclass
+class _Frame:
+    frame_index: int
+    timestamp: float
+    map_id: int
+    ref_keyframe: Optional[int]
+    T_ref_cam: np.ndarray  # relative to the reference keyframe (or the world when it has none)
+
+
+class OrbSlam3Core:
+    """Turns ``BindingStep`` snapshots into ``TrackingOutput``s (pure; no binding)."""
+
+    def __init__(self, params: Optional[CoreParams] = None) -> None:
+        self.params = params or CoreParams()
+        self.map_id = 0
+        self._times: List[float] = []  # timestamps of the frames fed, in order
+        self._indices: List[int] = []
+        self._time_of: Dict[int, float] = {}  # frame index -> timestamp
+        self._kf_pose: Dict[int, np.ndarray] = {}  # last known T_world_kf of every keyframe (any map)
+        self._kf_reported: Dict[int, np.ndarray] = {}  # last pose sent (creation or update)
+        self._kf_time: Dict[int, float] = {}
+        self._kf_map: Dict[int, int] = {}
+        self._kf_parent: Dict[int, Tuple[int, np.ndarray]] = {}  # culled kf -> (kept kf, T_kept_culled)
+        self._active: List[int] = []  # keyframe ids in the active map, in the binding's order
+        self._frames: List[_Frame] = []
+        self._last_loop_frame: Optional[int] = None
+        self.loop_closures = 0
+
+    # --- matching -----------------------------------------------------------------------------
+    def _frame_of(self, t: float) -> Optional[int]:
+        """Index of the fed frame whose timestamp is ``t`` (within the tolerance), else None."""
+        i = bisect.bisect_left(self._times, t - self.params.timestamp_tolerance)
+        if i < len(self._times) and abs(self._times[i] - t) <= self.params.timestamp_tolerance:
+            return self._indices[i]
+        return None
+
+    def _moved(self, A: np.ndarray, B: np.ndarray) -> Tuple[bool, float]:
+        dt = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+        dr = rotation_angle_deg(A[:3, :3].T @ B[:3, :3])
+        return (dt > self.params.pose_update_translation or dr > self.params.pose_update_rotation_deg), dt
+
+    # --- one frame ----------------------------------------------------------------------------
+    def step(self, s: BindingStep) -> TrackingOutput:
+        """Account for one frame; frames must come in order with increasing timestamps."""
+        if self._times and s.timestamp <= self._times[-1]:
+            raise ValueError(f"frame {s.frame_index}: timestamp {s.timestamp} is not after {self._times[-1]}")
+        self._times.append(float(s.timestamp))
+        self._indices.append(int(s.frame_index))
+        self._time_of[int(s.frame_index)] = float(s.timestamp)
+        events: List[MapEvent] = []
+        removed: List[int] = []
+        updates: Dict[int, np.ndarray] = {}
+
+        listed: Dict[int, np.ndarray] = {}
+        for t, T in s.keyframes:
+            kid = self._frame_of(float(t))
+            if kid is None:
+                continue  # not a frame we fed (cannot happen with one binding per tracker)
+            listed[kid] = np.asarray(T, dtype=np.float64)
+
+        known_now = [k for k in listed if k in self._kf_pose]
+        if self._active and listed and not known_now:
+            # the active map was replaced: reset (small map discarded) or a new Atlas map
+            if len(self._active) <= self.params.reset_max_keyframes:
+                removed += list(self._active)
+                for k in self._active:
+                    self._forget(k)
+                events.append(MapEvent(MapEventKind.MAP_RESET, self.map_id, s.frame_index,
+                                       f"map {self.map_id} reset ({len(removed)} keyframes discarded)"))
+            else:
+                old = self.map_id
+                self.map_id += 1
+                events.append(MapEvent(MapEventKind.NEW_MAP, self.map_id, s.frame_index,
+                                       f"map {old} kept with {len(self._active)} keyframes; map {self.map_id} started"))
+            self._active = []
+
+        new_kf: Optional[int] = None
+        moved_big = 0
+        # an empty list (map being reset, nothing new yet) changes nothing: decided when it refills
+        if listed:
+            # culled keyframes: gone from the list while the map stays
+            still = set(listed)
+            for k in self._active:
+                if k not in still and k in self._kf_pose:
+                    parent = self._nearest(k, listed)
+                    if parent is not None:
+                        self._kf_parent[k] = (parent, invert_T(self._kf_pose[parent]) @ self._kf_pose[k])
+                    removed.append(k)
+            # at most one keyframe is born per output: the newest unknown one (an older unknown one,
+            # rare, is taken at the next frame, where it is still listed)
+            unknown = [k for k in listed if k not in self._kf_pose]
+            new_kf = max(unknown) if unknown else None
+            for k, T in listed.items():
+                if k not in self._kf_pose:
+                    if k == new_kf:
+                        self._kf_pose[k] = T
+                        self._kf_reported[k] = T
+                        self._kf_time[k] = self._time_of[k]
+                        self._kf_map[k] = self.map_id
+                    continue
+                moved, dt = self._moved(self._kf_reported[k], T)
+                self._kf_pose[k] = T
+                if moved:
+                    updates[k] = T
+                    self._kf_reported[k] = T
+                    if dt > self.params.loop_min_translation:
+                        moved_big += 1
+            self._active = [k for k in listed if k in self._kf_pose]
+
+        if moved_big >= self.params.loop_min_keyframes:
+            cool = self._last_loop_frame is not None and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
+            if not cool:
+                self.loop_closures += 1
+                events.append(MapEvent(MapEventKind.LOOP_CLOSURE, self.map_id, s.frame_index,
+                                       f"loop closure moved {len(updates)} keyframes ({moved_big} by more than "
+                                       f"{self.params.loop_min_translation * 100:.0f} cm)"))
+            self._last_loop_frame = s.frame_index
+
+        T_world_cam: Optional[np.ndarray] = None
+        if s.state == TrackState.OK and s.T_cam_world is not None:
+            T_cw = np.asarray(s.T_cam_world, dtype=np.float64)
+            if np.all(np.isfinite(T_cw)) and abs(np.linalg.det(T_cw[:3, :3]) - 1.0) < 1e-2:
+                T_world_cam = invert_T(T_cw)
+        if T_world_cam is not None:
+            ref = max((k for k in self._active if k <= s.frame_index), default=None)
+            if s.frame_index in listed:
+                ref = s.frame_index
+            T_ref = self._kf_pose[ref] if ref is not None else np.eye(4)
+            self._frames.append(_Frame(s.frame_index, s.timestamp, self.map_id, ref, invert_T(T_ref) @ T_world_cam))
+
+        return TrackingOutput(
+            frame_index=s.frame_index,
+            timestamp=s.timestamp,
+            state=s.state,
+            map_id=self.map_id,
+            T_world_cam=T_world_cam,
+            keyframe_id=new_kf,
+            pose_updates=updates,
+            removed_keyframes=removed,
+            events=events,
+        )
+
+    def _nearest(self, k: int, listed: Dict[int, np.ndarray]) -> Optional[int]:
+        """The listed keyframe closest in frame index to ``k`` (its stand-in parent)."""
+        return min(listed, key=lambda j: abs(j - k)) if listed else None
+
+    def _forget(self, k: int) -> None:
+        for d in (self._kf_pose, self._kf_reported, self._kf_time, self._kf_map, self._kf_parent):
+            d.pop(k, None)
+
+    # --- final results ------------------------------------------------------------------------
+    def keyframe_pose(self, k: int, _depth: int = 0) -> Optional[np.ndarray]:
+        """Final ``T_world_kf`` of keyframe ``k`` (culled ones through their stand-in parent)."""
+        if k in self._kf_parent and _depth < 1000:
+            parent, T_parent_k = self._kf_parent[k]
+            Tp = self.keyframe_pose(parent, _depth + 1)
+            return None if Tp is None else Tp @ T_parent_k
+        return self._kf_pose.get(k)
+
+    def keyframe_poses(self) -> Dict[int, Tuple[float, np.ndarray, int]]:
+        """``keyframe id -> (timestamp, T_world_cam, map_id)`` of the keyframes not discarded or culled."""
+        return {
+            k: (self._kf_time[k], self._kf_pose[k].copy(), self._kf_map[k])
+            for k in sorted(self._kf_pose)
+            if k not in self._kf_parent
+        }
+
+    def trajectory(self) -> List[Tuple[float, np.ndarray, int]]:
+        """``(timestamp, T_world_cam, map_id)`` of every tracked frame of a kept map, composed with the
+        final pose of its reference keyframe; frames of a discarded (reset) map are left out."""
+        out = []
+        for f in self._frames:
+            if f.ref_keyframe is None:
+                out.append((f.timestamp, f.T_ref_cam.copy(), f.map_id))
+                continue
+            T_kf = self.keyframe_pose(f.ref_keyframe)
+            if T_kf is None:
+                continue  # its map was reset
+            out.append((f.timestamp, T_kf @ f.T_ref_cam, f.map_id))
+        return out
+
+
+# --- recordings (fixtures for tests: what the binding said, without images) ----------------------
+
+_STATE_CODES = {TrackState.NOT_INITIALIZED: 0, TrackState.OK: 1, TrackState.RECENTLY_LOST: 2, TrackState.LOST: 3}
+
+
+def save_steps(path, steps: List[BindingStep], tol: float = 1e-7) -> None:
+    """Save binding snapshots compactly (npz): a keyframe's pose is stored only when it changed by
+    more than ``tol``, its presence in the active map as ``[first, last]`` step intervals."""
+    S = len(steps)
+    T_cw = np.full((S, 12), np.nan)
+    kf_rows: List[List[float]] = []  # step, kf_t, 12 pose values
+    spans: List[List[float]] = []  # kf_t, first step, last step
+    last: Dict[float, np.ndarray] = {}
+    open_span: Dict[float, int] = {}
+    for i, s in enumerate(steps):
+        if s.T_cam_world is not None:
+            T_cw[i] = np.asarray(s.T_cam_world, np.float64)[:3].reshape(12)
+        present = set()
+        for t, T in s.keyframes:
+            t = float(t)
+            present.add(t)
+            v = np.asarray(T, np.float64)[:3].reshape(12)
+            if t not in last or np.abs(last[t] - v).max() > tol:
+                kf_rows.append([i, t, *v])
+                last[t] = v
+            open_span.setdefault(t, i)
+        for t in list(open_span):
+            if t not in present:
+                spans.append([t, open_span.pop(t), i - 1])
+    for t, first in open_span.items():
+        spans.append([t, first, S - 1])
+    np.savez_compressed(
+        path,
+        frame_index=np.array([s.frame_index for s in steps], np.int64),
+        timestamp=np.array([s.timestamp for s in steps], np.float64),
+        state=np.array([_STATE_CODES[s.state] for s in steps], np.int8),
+        T_cam_world=T_cw.astype(np.float32),  # the binding's own precision
+        kf_rows=np.array(kf_rows, np.float64).reshape(-1, 14),
+        kf_spans=np.array(spans, np.float64).reshape(-1, 3),
+    )
+
+
+def load_steps(path) -> List[BindingStep]:
+    """Inverse of ``save_steps``."""
+    z = np.load(path)
+    codes = {v: k for k, v in _STATE_CODES.items()}
+    S = len(z["frame_index"])
+    pose_at: Dict[float, List[Tuple[int, np.ndarray]]] = {}
+    for row in z["kf_rows"]:
+        T = np.eye(4)
+        T[:3] = row[2:].reshape(3, 4)
+        pose_at.setdefault(float(row[1]), []).append((int(row[0]), T))
+    members: List[List[float]] = [[] for _ in range(S)]
+    for t, first, last in z["kf_spans"]:
+        for i in range(int(first), int(last) + 1):
+            members[i].append(float(t))
+    steps = []
+    for i in range(S):
+        T_cw = None
+        if np.all(np.isfinite(z["T_cam_world"][i])):
+            T_cw = np.eye(4)
+            T_cw[:3] = z["T_cam_world"][i].reshape(3, 4)
+        kfs = []
+        for t in sorted(members[i]):
+            hist = [T for step, T in pose_at[t] if step <= i]
+            kfs.append((t, hist[-1]))
+        steps.append(BindingStep(int(z["frame_index"][i]), float(z["timestamp"][i]), codes[int(z["state"][i])], T_cw, kfs))
+    return steps

@@ -1,0 +1,168 @@
+"""The orbslam3 bookkeeping on a recorded binding run (no binding needed).
+
+Fixture ``data/orbslam3_kitchen_steps.npz``: what ``orbslam3-python`` 2.0.0 reported (state, frame
+pose, active-map keyframe list; no pixels) on the 7-Scenes redkitchen frames 0-129, then 95 blank
+frames (tracking lost for > 3 s with 18 keyframes: ORB-SLAM3 starts a new map), frames 200-239,
+10 blank frames (lost with 6 keyframes: the map is reset), frames 260-299; timestamps k / 30.
+Recorded with ``OrbSlam3Tracker(..., record=True)`` and ``save_steps(path, tracker.steps)``.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from semslam.geometry import invert_T, make_T
+from semslam.tracking.base import MapEventKind, TrackState
+from semslam.tracking.orbslam3_core import BindingStep, CoreParams, OrbSlam3Core, load_steps, save_steps
+
+FIXTURE = Path(__file__).parent / "data" / "orbslam3_kitchen_steps.npz"
+
+
+@pytest.fixture(scope="module")
+def steps():
+    return load_steps(FIXTURE)
+
+
+def _run(steps, params=None):
+    core = OrbSlam3Core(params)
+    return core, [core.step(s) for s in steps]
+
+
+def test_fixture_round_trip(steps, tmp_path):
+    save_steps(tmp_path / "again.npz", steps)
+    again = load_steps(tmp_path / "again.npz")
+    assert len(again) == len(steps) == 315
+    for a, b in zip(steps, again):
+        assert a.state == b.state and len(a.keyframes) == len(b.keyframes)
+        for (ta, Ta), (tb, Tb) in zip(a.keyframes, b.keyframes):
+            assert ta == tb
+            np.testing.assert_allclose(Ta, Tb, atol=1e-6)
+
+
+def test_keyframes_match_frames(steps):
+    core, outs = _run(steps)
+    kf_outs = [o for o in outs if o.is_keyframe]
+    assert kf_outs[0].frame_index == 0 and kf_outs[0].keyframe_id == 0
+    # every keyframe id is a frame whose timestamp the binding listed, reported a frame or so late
+    listed = {round(t * 30) for s in steps for t, _ in s.keyframes}
+    assert {o.keyframe_id for o in kf_outs} == listed
+    lags = [o.frame_index - o.keyframe_id for o in kf_outs]
+    assert min(lags) >= 0 and max(lags) <= 3 and lags.count(1) > len(lags) // 2
+    assert len(kf_outs) == len(set(o.keyframe_id for o in kf_outs))
+
+
+def test_map_events(steps):
+    core, outs = _run(steps)
+    events = [(o.frame_index, e) for o in outs for e in o.events]
+    kinds = [e.kind for _, e in events]
+    assert kinds == [MapEventKind.NEW_MAP, MapEventKind.MAP_RESET]
+    (f_new, new), (f_reset, reset) = events
+    assert new.map_id == 1 and 225 <= f_new <= 227  # first frame back after the long blank run
+    assert reset.map_id == 1 and f_reset > 265
+    removed = next(o.removed_keyframes for o in outs if o.frame_index == f_reset)
+    map1_kfs = {o.keyframe_id for o in outs if o.is_keyframe and f_new <= o.frame_index < f_reset}
+    assert set(removed) == map1_kfs and len(removed) == 6
+    assert [o.map_id for o in outs] == sorted(o.map_id for o in outs)
+    kp = core.keyframe_poses()
+    assert {m for _, _, m in kp.values()} == {0, 1}
+    assert not set(removed) & set(kp)
+    assert sum(1 for _, _, m in kp.values() if m == 0) == 18
+
+
+def test_lost_frames_have_no_pose(steps):
+    _, outs = _run(steps)
+    for s, o in zip(steps, outs):
+        assert (o.T_world_cam is not None) == (s.state == TrackState.OK and s.T_cam_world is not None)
+        if o.T_world_cam is not None:
+            np.testing.assert_allclose(o.T_world_cam, invert_T(s.T_cam_world), atol=1e-9)
+            assert o.T_world_cam.dtype == np.float64
+
+
+def test_pose_updates_follow_binding(steps):
+    core, outs = _run(steps)
+    n_updates = sum(len(o.pose_updates) for o in outs)
+    assert n_updates > 50  # local BA keeps refining keyframes
+    born = set()
+    for s, o in zip(steps, outs):
+        listed = {round(t * 30): T for t, T in s.keyframes}
+        if o.keyframe_id is not None:
+            born.add(o.keyframe_id)
+        for k, T in o.pose_updates.items():
+            assert k in born and k != o.keyframe_id
+            np.testing.assert_array_equal(T, listed[k])
+    # the final keyframe poses are the last listed ones of each map
+    last_map0 = max(i for i, s in enumerate(steps) if any(t == 0.0 for t, _ in s.keyframes))
+    last0 = {round(t * 30): T for t, T in steps[last_map0].keyframes}
+    for k, (t, T, m) in core.keyframe_poses().items():
+        if m == 0:
+            np.testing.assert_allclose(T, last0[k])
+    # a coarser threshold reports fewer, never more
+    _, coarse = _run(steps, CoreParams(pose_update_translation=5e-3, pose_update_rotation_deg=0.5))
+    assert sum(len(o.pose_updates) for o in coarse) < n_updates
+
+
+def test_trajectory_composition(steps):
+    core, outs = _run(steps)
+    traj = core.trajectory()
+    tracked = [o for o in outs if o.tracked]
+    reset_map = next(o.frame_index for o in outs for e in o.events if e.kind == MapEventKind.MAP_RESET)
+    new_map = next(o.frame_index for o in outs for e in o.events if e.kind == MapEventKind.NEW_MAP)
+    # frames of the discarded map leave the trajectory; the others stay, in order, with their map id
+    kept = [o for o in tracked if not (new_map <= o.frame_index < reset_map and o.map_id == 1)]
+    assert len(traj) == len(kept)
+    assert [t for t, _, _ in traj] == [o.timestamp for o in kept]
+    assert [m for _, _, m in traj] == [o.map_id for o in kept]
+    # BA moved the keyframes, so final poses differ a little from the online ones
+    diffs = np.array([np.linalg.norm(T[:3, 3] - o.T_world_cam[:3, 3]) for (_, T, _), o in zip(traj, kept)])
+    assert diffs.max() < 0.05 and diffs.max() > 1e-4
+    assert diffs[0] == pytest.approx(0.0, abs=1e-9)  # frame 0 is the fixed origin keyframe
+
+
+def _with_correction(steps, at: int, shift: np.ndarray, first_kf_time: float):
+    """Copy of ``steps`` where, from step ``at`` on, keyframes after ``first_kf_time`` are moved by
+    ``shift`` in the world (as a loop correction would)."""
+    out = copy.deepcopy(steps)
+    C = make_T(np.eye(3), shift)
+    for s in out[at:]:
+        if s.state == TrackState.OK and s.frame_index < 130:
+            s.keyframes = [(t, C @ T if t > first_kf_time else T) for t, T in s.keyframes]
+            if s.T_cam_world is not None:
+                s.T_cam_world = invert_T(C @ invert_T(s.T_cam_world))
+    return out
+
+
+def test_loop_closure_detected_once(steps):
+    corrected = _with_correction(steps, 100, np.array([0.05, 0.0, -0.03]), first_kf_time=1.0)
+    core, outs = _run(corrected)
+    loops = [(o, e) for o in outs for e in o.events if e.kind == MapEventKind.LOOP_CLOSURE]
+    assert len(loops) == 1 and core.loop_closures == 1
+    o, e = loops[0]
+    assert o.frame_index == 100
+    moved = [k for k in o.pose_updates if k > 30]
+    assert len(moved) >= 5 and f"moved {len(o.pose_updates)} keyframes" in e.detail
+    # the unmodified run has no loop closure
+    assert _run(steps)[0].loop_closures == 0
+
+
+def test_culled_keyframe(steps):
+    culled = copy.deepcopy(steps)
+    victim_t = 26 / 30.0
+    for s in culled[60:130]:
+        s.keyframes = [(t, T) for t, T in s.keyframes if abs(t - victim_t) > 1e-6]
+    core, outs = _run(culled)
+    removed = [(o.frame_index, k) for o in outs for k in o.removed_keyframes]
+    assert (60, 26) in removed
+    assert 26 not in core.keyframe_poses()
+    # frames that referred to keyframe 26 are still in the trajectory
+    assert any(abs(t - 27 / 30.0) < 1e-9 for t, _, _ in core.trajectory())
+
+
+def test_timestamps_must_increase(steps):
+    core = OrbSlam3Core()
+    core.step(steps[0])
+    with pytest.raises(ValueError, match="not after"):
+        core.step(BindingStep(1, steps[0].timestamp, TrackState.OK, None, []))

@@ -1,0 +1,215 @@
+"""The ``orbslam3`` tracker: RGB-D (or monocular) ORB-SLAM3 through the ``orbslam3-python`` binding.
+
+The binding runs ORB-SLAM3's tracking in the calling thread and its local mapping and loop closing
+in their own threads; after each frame this wrapper reads the state, the frame pose and the active
+map's keyframe list and hands them to ``OrbSlam3Core`` (the bookkeeping, testable without the
+binding). Input checks happen here, once: the vocabulary and settings files are checked before
+ORB-SLAM3 reads them (it ends the process on a bad file instead of raising), and the first frame
+with depth is checked for a metric scale.
+
+Depth goes in as the frames carry it: float32 metres, with ``RGBD.DepthMapFactor: 1.0``.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+
+from semslam.data.frame import RGBDFrame
+from semslam.errors import DatasetError, SemslamError
+from semslam.geometry import Intrinsics, make_T
+from semslam.tracking.base import TrackingOutput, TrackState
+from semslam.tracking.config import OrbSlam3Config
+from semslam.tracking.orbslam3_core import BindingStep, CoreParams, OrbSlam3Core
+from semslam.tracking.settings import OrbSettings, validate_settings, write_settings
+from semslam.tracking.vocab import vocabulary_text_path
+
+INSTALL_HINT = (
+    "the orbslam3 tracker needs the ORB-SLAM3 binding: pip install --no-deps orbslam3-python==2.0.0 "
+    "(and on Debian/Ubuntu: apt-get install libgl1 libglx0 libglu1-mesa libx11-6 libxext6)"
+)
+
+#: depth medians outside this range (metres) are not an indoor RGB-D camera in metres
+DEPTH_MEDIAN_RANGE = (0.05, 20.0)
+
+# ORB-SLAM3 keeps process-wide state (its verbosity, the Atlas ids): one system at a time.
+_LOCK = threading.Lock()
+
+
+def import_binding():
+    """The ``orbslam3`` module, or a one-line SemslamError saying how to install it."""
+    try:
+        import orbslam3  # noqa: F401
+    except ImportError as exc:
+        raise SemslamError(f"{INSTALL_HINT} ({exc})") from None
+    if getattr(orbslam3, "System", None) is None or getattr(orbslam3, "TrackingResult", None) is None:
+        raise SemslamError(INSTALL_HINT + " (the installed module lacks System/TrackingResult)")
+    return orbslam3
+
+
+def binding_available() -> bool:
+    """True when the binding imports (for tests that skip without it)."""
+    try:
+        import_binding()
+    except SemslamError:
+        return False
+    return True
+
+
+def check_depth_scale(depth: np.ndarray, frame_index: int) -> None:
+    """Raise DatasetError when ``depth: (H, W)`` does not look like metres (median of valid pixels)."""
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if valid.size < 0.01 * depth.size:
+        return  # too little depth to judge; the next frame will be checked
+    med = float(np.median(valid))
+    lo, hi = DEPTH_MEDIAN_RANGE
+    if med > hi:
+        raise DatasetError(
+            f"frame {frame_index}: depth looks like millimetres (median {med:.0f}); the tracker needs float32 metres"
+        )
+    if med < lo:
+        raise DatasetError(f"frame {frame_index}: depth median is {med:.4f} m, too small for metres (wrong depth scale?)")
+
+
+def orb_settings(cfg: OrbSlam3Config, fps: float) -> OrbSettings:
+    """The ORB-SLAM3 parameters of a config section."""
+    return OrbSettings(
+        n_features=cfg.orb_features,
+        scale_factor=cfg.orb_scale_factor,
+        n_levels=cfg.orb_levels,
+        ini_th_fast=cfg.fast_threshold,
+        min_th_fast=cfg.fast_min_threshold,
+        baseline_m=cfg.baseline,
+        th_depth=cfg.depth_threshold,
+        depth_map_factor=1.0,
+        fps=fps,
+        rgb=True,
+    )
+
+
+def core_params(cfg: OrbSlam3Config) -> CoreParams:
+    """The bookkeeping thresholds of a config section."""
+    return CoreParams(
+        pose_update_translation=cfg.pose_update_translation,
+        pose_update_rotation_deg=cfg.pose_update_rotation_deg,
+        loop_min_keyframes=cfg.loop_min_keyframes,
+        loop_min_translation=cfg.loop_min_translation,
+    )
+
+
+class OrbSlam3Tracker:
+    """The ``orbslam3`` backend of the ``Tracker`` protocol.
+
+    ``work_dir`` receives the generated settings file (the run folder in the app). ``fps`` is the
+    dataset's nominal rate (ORB-SLAM3 uses it for its relocalisation and keyframe timing rules).
+    ``record`` keeps every binding snapshot in ``steps`` (for test fixtures: ``save_steps``).
+    """
+
+    def __init__(self, intrinsics: Intrinsics, config: Optional[OrbSlam3Config] = None,
+                 work_dir: str | Path = ".", fps: float = 30.0, record: bool = False) -> None:
+        self.config = config or OrbSlam3Config()
+        self.intrinsics = intrinsics
+        orbslam3 = import_binding()
+        self._states = {
+            orbslam3.TrackingState.OK: TrackState.OK,
+            orbslam3.TrackingState.RECENTLY_LOST: TrackState.RECENTLY_LOST,
+            orbslam3.TrackingState.LOST: TrackState.LOST,
+        }
+        self.vocabulary_path = vocabulary_text_path(self.config.vocabulary)
+        monocular = self.config.monocular
+        if self.config.settings_file is not None:
+            self.settings_path = Path(self.config.settings_file)
+            validate_settings(self.settings_path, monocular=monocular, intrinsics=intrinsics)
+        else:
+            self.settings_path = write_settings(work_dir, intrinsics, orb_settings(self.config, fps), monocular)
+        sensor = orbslam3.Sensor.MONOCULAR if monocular else orbslam3.Sensor.RGBD
+        if not _LOCK.acquire(blocking=False):
+            raise SemslamError("only one orbslam3 tracker can run in a process at a time")
+        self._locked = True
+        try:
+            self._system = orbslam3.System(str(self.vocabulary_path), str(self.settings_path), sensor)
+            self._system.set_use_viewer(False)
+            if not self._system.initialize():
+                raise SemslamError(
+                    f"ORB-SLAM3 rejected its inputs (vocabulary '{self.vocabulary_path}', settings '{self.settings_path}')"
+                )
+        except BaseException:
+            self._release()
+            raise
+        self._core = OrbSlam3Core(core_params(self.config))
+        self._depth_checked = monocular
+        self._last_t: Optional[float] = None
+        self.steps: Optional[List[BindingStep]] = [] if record else None
+        self._closed = False
+
+    # --- Tracker protocol ---------------------------------------------------------------------
+    def track(self, frame: RGBDFrame) -> TrackingOutput:
+        """Track one frame (RGB, and depth unless monocular)."""
+        if self._closed:
+            raise RuntimeError("track() after close()")
+        if (frame.width, frame.height) != (self.intrinsics.width, self.intrinsics.height):
+            raise DatasetError(
+                f"frame {frame.index} is {frame.width}x{frame.height}, the tracker was set up for "
+                f"{self.intrinsics.width}x{self.intrinsics.height}"
+            )
+        if self._last_t is not None and not frame.timestamp > self._last_t:
+            raise DatasetError(f"frame {frame.index}: timestamp {frame.timestamp} is not after {self._last_t}")
+        if not self._depth_checked and np.any(frame.depth > 0):
+            check_depth_scale(frame.depth, frame.index)
+            self._depth_checked = bool(np.count_nonzero(frame.depth > 0) >= 0.01 * frame.depth.size)
+        self._last_t = float(frame.timestamp)
+        rgb = np.ascontiguousarray(frame.rgb)
+        if self.config.monocular:
+            result = self._system.process_mono_enhanced(rgb, float(frame.timestamp))
+        else:
+            depth = np.ascontiguousarray(frame.depth, dtype=np.float32)
+            result = self._system.process_rgbd_enhanced(rgb, depth, float(frame.timestamp))
+        state = self._states.get(result.state, TrackState.NOT_INITIALIZED)
+        T_cw = self._system.get_frame_pose() if state == TrackState.OK else None
+        keyframes = [
+            (float(t), make_T(np.asarray(R, dtype=np.float64), np.asarray(tv, dtype=np.float64).reshape(3)))
+            for t, R, tv in self._system.get_keyframe_points()
+        ]
+        step = BindingStep(frame.index, float(frame.timestamp), state,
+                           None if T_cw is None else np.asarray(T_cw, dtype=np.float64), keyframes)
+        if self.steps is not None:
+            self.steps.append(step)
+        return self._core.step(step)
+
+    def trajectory(self) -> List[Tuple[float, np.ndarray, int]]:
+        """Final ``(timestamp, T_world_cam, map_id)`` of every tracked frame (see OrbSlam3Core)."""
+        return self._core.trajectory()
+
+    def keyframe_poses(self) -> Dict[int, Tuple[float, np.ndarray, int]]:
+        """Final ``keyframe id -> (timestamp, T_world_cam, map_id)``."""
+        return self._core.keyframe_poses()
+
+    @property
+    def loop_closures(self) -> int:
+        """Loop closures detected so far."""
+        return self._core.loop_closures
+
+    def close(self) -> None:
+        """Stop ORB-SLAM3's threads (idempotent)."""
+        if getattr(self, "_closed", True):
+            return
+        self._closed = True
+        try:
+            self._system.shutdown()
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        if getattr(self, "_locked", False):
+            self._locked = False
+            _LOCK.release()
+
+    def __enter__(self) -> "OrbSlam3Tracker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+

@@ -126,3 +126,62 @@ def test_bad_files(tmp_path):
     late = Trajectory(ref.timestamps + 50.0, ref.poses)
     with pytest.raises(DatasetError, match="no estimated pose matches"):
         ate(ref, late)
+
+
+def _run_folder(tmp_path, two_maps: bool):
+    ref = _walk(120, 7, step=0.02)
+    est = _noisy_estimate(ref, 8)
+    run = tmp_path / "run"
+    run.mkdir()
+    write_tum(run / "reference.txt", ref)
+    if two_maps:
+        # the second half is a new map in its own frame
+        G = make_T(Rotation.from_rotvec([0, 0, 0.7]).as_matrix(), [3.0, 0, 0])
+        half = len(est) // 2
+        poses = est.poses.copy()
+        poses[half:] = G @ poses[half:]
+        est = Trajectory(est.timestamps, poses)
+        lines = [f"{i} {t:.6f} {0 if i < half else 1} ok 0" for i, t in enumerate(est.timestamps)]
+        (run / "frames.txt").write_text("\n".join(lines) + "\n")
+    write_tum(run / "trajectory.txt", est)
+    return run, ref, est
+
+
+def test_semslam_eval_cli(tmp_path, capsys):
+    from semslam_app.eval_cli import main
+
+    run, ref, est = _run_folder(tmp_path, two_maps=False)
+    assert main([str(run), "--json", str(tmp_path / "out.json")]) == 0
+    out = capsys.readouterr().out
+    assert "ATE rmse" in out and "frames" in out
+    png = run / "trajectory.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import json
+
+    rows = json.loads((tmp_path / "out.json").read_text())
+    assert rows[0]["ate_rmse"] == pytest.approx(ate(ref, est).stats.rmse, abs=1e-9)
+
+
+def test_semslam_eval_aligns_each_map(tmp_path, capsys):
+    from semslam_app.eval_cli import evaluate_run
+
+    run, ref, est = _run_folder(tmp_path, two_maps=True)
+    rows, per_map = evaluate_run(run)
+    assert [r.name for r in rows] == ["map 0", "map 1", "all maps"]
+    assert all(r.ate.rmse < 0.02 for r in rows)  # each map aligned on its own
+    # one alignment for both maps would see the 3 m jump
+    assert ate(ref, est).stats.rmse > 0.3
+
+
+def test_semslam_eval_errors(tmp_path, capsys):
+    from semslam_app.eval_cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main([str(tmp_path / "nope")])
+    assert e.value.code == 2
+    assert "semslam-eval: error: run folder" in capsys.readouterr().err
+    (tmp_path / "r").mkdir()
+    write_tum(tmp_path / "r" / "trajectory.txt", _walk(10, 1))
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "r")])
+    assert "reference trajectory" in capsys.readouterr().err

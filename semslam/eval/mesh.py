@@ -13,7 +13,7 @@ count as incomplete.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Dict, Sequence, Union
+from typing import Dict, Optional, Sequence, Union
 
 import numpy as np
 import trimesh
@@ -26,6 +26,20 @@ from semslam.geometry.camera import backproject_depth
 
 class MeshMetricError(SemslamError):
     """A mesh metric got an empty mesh or arrays of the wrong shape."""
+
+
+#: default surface samples per square metre: ~1 cm apart, so sampling itself adds only ~0.5 cm
+#: to a mean nearest-neighbour distance (a fixed count over a whole room would add more)
+DEFAULT_SAMPLES_PER_M2 = 10_000.0
+#: cap on samples per mesh (memory and k-d tree time)
+MAX_SAMPLES = 4_000_000
+
+
+def sample_count(mesh: trimesh.Trimesh, num_samples: Optional[int], samples_per_m2: float) -> int:
+    """``num_samples`` when given, else ``area * samples_per_m2`` (at least 1000, at most ``MAX_SAMPLES``)."""
+    if num_samples is not None:
+        return int(num_samples)
+    return int(np.clip(np.ceil(float(mesh.area) * samples_per_m2), 1000, MAX_SAMPLES))
 
 
 @dataclass(frozen=True)
@@ -64,9 +78,13 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int = 0) -> np.ndarr
     return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
 
 
-def _points(x: Union[trimesh.Trimesh, np.ndarray], count: int, seed: int, name: str) -> np.ndarray:
+def _points(
+    x: Union[trimesh.Trimesh, np.ndarray], count: Optional[int], density: float, seed: int, name: str
+) -> np.ndarray:
     if isinstance(x, trimesh.Trimesh):
-        return sample_surface(x, count, seed)
+        if len(x.faces) == 0:
+            raise MeshMetricError(f"{name} is an empty mesh (no faces)")
+        return sample_surface(x, sample_count(x, count, density), seed)
     pts = np.asarray(x, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise MeshMetricError(f"{name} points must be (N, 3), got {pts.shape}")
@@ -78,17 +96,19 @@ def _points(x: Union[trimesh.Trimesh, np.ndarray], count: int, seed: int, name: 
 def mesh_scores(
     pred: Union[trimesh.Trimesh, np.ndarray],
     reference: Union[trimesh.Trimesh, np.ndarray],
-    num_samples: int = 200_000,
+    num_samples: Optional[int] = None,
     ratio_threshold: float = 0.05,
     seed: int = 0,
+    samples_per_m2: float = DEFAULT_SAMPLES_PER_M2,
 ) -> MeshScores:
     """Accuracy, completion (cm) and completion ratio of ``pred`` against ``reference``.
 
-    Each is a ``trimesh.Trimesh`` (sampled with ``num_samples`` points) or ``(N, 3)`` points already
-    sampled, e.g. ``observed_reference_points``. ``ratio_threshold`` is in metres.
+    Each is a ``trimesh.Trimesh`` (sampled with ``num_samples`` points, default ``samples_per_m2``
+    times its area) or ``(N, 3)`` points already sampled, e.g. ``observed_reference_points`` (sample
+    both sides at the same density). ``ratio_threshold`` is in metres.
     """
-    p = _points(pred, num_samples, seed, "predicted mesh")
-    r = _points(reference, num_samples, seed + 1, "reference")
+    p = _points(pred, num_samples, samples_per_m2, seed, "predicted mesh")
+    r = _points(reference, num_samples, samples_per_m2, seed + 1, "reference")
     d_acc, _ = cKDTree(r).query(p, k=1, workers=1)
     d_comp, _ = cKDTree(p).query(r, k=1, workers=1)
     return MeshScores(
@@ -104,15 +124,17 @@ def observed_reference_points(
     T_world_cams: np.ndarray,
     intrinsics: Intrinsics,
     max_dist: float = 0.02,
-    num_samples: int = 200_000,
+    num_samples: Optional[int] = None,
     pixel_stride: int = 2,
     seed: int = 0,
+    samples_per_m2: float = DEFAULT_SAMPLES_PER_M2,
 ) -> np.ndarray:
     """Reference surface samples ``(M, 3)`` float64 lying within ``max_dist`` metres of some frame's
     back-projected depth (the observed part of the reference).
 
     - ``depths``: (K, H, W) float32 metres (0 = invalid), or a sequence of K such maps;
     - ``T_world_cams``: (K, 4, 4) camera-to-world poses;
+    - ``num_samples``: samples drawn on the whole reference (default ``samples_per_m2`` times its area);
     - ``pixel_stride``: back-project every n-th pixel in each direction (1 = all); at 2 the back-projected
       points of a 640x480 Kinect frame are ~1 cm apart at 3 m, well inside ``max_dist``.
     """
@@ -142,6 +164,6 @@ def observed_reference_points(
     cell = min(0.005, max_dist / 4)
     _, keep = np.unique(np.floor(cloud / cell).astype(np.int64), axis=0, return_index=True)
     tree = cKDTree(cloud[keep])
-    ref = sample_surface(reference, num_samples, seed)
+    ref = sample_surface(reference, sample_count(reference, num_samples, samples_per_m2), seed)
     d, _ = tree.query(ref, k=1, distance_upper_bound=max_dist, workers=1)
     return ref[np.isfinite(d)]

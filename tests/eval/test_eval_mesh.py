@@ -84,3 +84,14 @@ def test_mesh_metric_errors():
         observed_reference_points(_plane(), np.ones((2, 60, 80)), np.eye(4)[None], intr)
     with pytest.raises(MeshMetricError, match="intrinsics say 80x60"):
         observed_reference_points(_plane(), np.ones((1, 30, 80)), np.eye(4)[None], intr)
+
+
+def test_default_sampling_follows_area():
+    from semslam.eval.mesh import DEFAULT_SAMPLES_PER_M2, sample_count
+
+    assert sample_count(_plane(-1, 1, -1, 1), None, DEFAULT_SAMPLES_PER_M2) == 40_000  # 4 m^2
+    assert sample_count(_plane(0, 0.01, 0, 0.01), None, DEFAULT_SAMPLES_PER_M2) == 1000  # floor
+    assert sample_count(_plane(), 123, DEFAULT_SAMPLES_PER_M2) == 123
+    # density-based defaults: a shifted 4 m^2 plane still scores ~1 cm
+    s = mesh_scores(_plane(z=0.01), _plane())
+    assert s.accuracy_cm == pytest.approx(1.0, abs=0.15)

@@ -1,0 +1,348 @@
+"""The rerun logger: one ``Viewer`` per process, on its own ``rr.RecordingStream``.
+
+Modes (``ViewerConfig.mode``):
+
+- ``save``: write ``recording.rrd`` (the path the caller gives); headless, the default.
+- ``spawn``: start the native rerun viewer (needs a display) and stream to it.
+- ``connect``: stream to a running viewer or server at ``ViewerConfig.url``.
+- ``serve``: host a gRPC server on ``bind:grpc_port`` (in this process) and, with ``web_viewer``,
+  the web viewer on ``bind:web_port``; both bind loopback unless told otherwise. rerun-sdk 0.41's
+  ``rr.serve_grpc`` / ``rr.serve_web_viewer`` take no address and listen on 0.0.0.0, so the gRPC
+  server is set up through ``rr.GrpcServerSink(bind_ip=...)`` and the web viewer is rerun's own CLI
+  binary (``rerun --serve-web --bind ...``, the one bundled in ``rerun_cli``; started directly, not
+  through a wrapper script, so that stopping it stops the server) run as a child that also dies
+  with this process.
+- ``none``: every call is a no-op (rerun is not touched).
+
+Every ``log_*`` call sets its own timelines (``frame`` or ``iteration``) after clearing the
+stream's time, so one kind of data never inherits the other's time.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import os
+import signal
+import subprocess
+import urllib.parse
+from pathlib import Path
+from typing import Dict, Iterable, Mapping, Optional, Sequence, Union
+
+import numpy as np
+import rerun as rr
+
+from semslam.errors import SemslamError
+from semslam.geometry import Intrinsics
+from semslam.keyframes.atlas import WorkerKey
+from semslam.keyframes.subspace import SubspaceKey, key_id, subspace_center
+from semslam.viz import paths
+from semslam.viz.blueprint import build_blueprint
+from semslam.viz.config import ViewerConfig
+
+_DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+#: colours of maps (active map first shade), cycled by map id
+_MAP_COLOURS = np.array([[230, 25, 75], [0, 130, 200], [60, 180, 75], [245, 130, 48], [145, 30, 180],
+                         [70, 240, 240], [240, 50, 230], [128, 128, 0]], dtype=np.uint8)
+
+
+class ViewerError(SemslamError):
+    """The viewer cannot start (bad path, missing executable, port in use)."""
+
+
+def _map_colour(map_id: int) -> np.ndarray:
+    return _MAP_COLOURS[int(map_id) % len(_MAP_COLOURS)]
+
+
+def rerun_cli_binary() -> Path:
+    """The ``rerun`` executable bundled with rerun-sdk (``RERUN_CLI_PATH`` overrides it)."""
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return Path(override)
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is None or not spec.submodule_search_locations:
+        raise ViewerError("viewer: the rerun_cli package (part of rerun-sdk) is not installed")
+    exe = Path(list(spec.submodule_search_locations)[0]) / "rerun"
+    if not exe.is_file():
+        raise ViewerError(f"viewer: rerun executable not found at {exe}")
+    return exe
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    # Linux: the web-viewer child gets SIGTERM when this process dies, even by SIGKILL.
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except OSError:
+        pass
+
+
+class Viewer:
+    """Logs SLAM state to rerun (see the module docstring for the modes and entity paths)."""
+
+    def __init__(self, config: Optional[ViewerConfig] = None, *, recording_path: Union[str, Path, None] = None,
+                 application_id: str = "semslam", recording_id: Optional[str] = None) -> None:
+        """Open the sink of ``config.mode``. ``recording_path`` is required by ``save`` (the .rrd)."""
+        self.config = config or ViewerConfig()
+        self.mode = self.config.mode
+        self.urls: Dict[str, str] = {}  # what a user opens: "grpc", "web"
+        self._web: Optional[subprocess.Popen] = None
+        self._workers: set = set()
+        self._closed = False
+        self.rec: Optional[rr.RecordingStream] = None
+        if self.mode == "none":
+            return
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
+        blueprint = build_blueprint()
+        cfg = self.config
+        if self.mode == "save":
+            if recording_path is None:
+                raise ValueError("viewer mode 'save' needs recording_path")
+            path = Path(recording_path)
+            if not path.parent.is_dir():
+                raise ViewerError(f"viewer: folder of the recording does not exist: {path.parent}")
+            self.rec.save(path, default_blueprint=blueprint)
+            self.urls["file"] = str(path)
+        elif self.mode == "connect":
+            url = cfg.url or _DEFAULT_CONNECT_URL
+            self.rec.connect_grpc(url, default_blueprint=blueprint)
+            self.urls["grpc"] = url
+        elif self.mode == "spawn":
+            self.rec.spawn(port=cfg.grpc_port, default_blueprint=blueprint)
+            self.urls["grpc"] = f"rerun+http://127.0.0.1:{cfg.grpc_port}/proxy"
+        elif self.mode == "serve":
+            self._serve(blueprint)
+        else:  # ViewerConfig validates the mode; a hand-built one may not
+            raise ValueError(f"unknown viewer mode {self.mode!r}")
+
+    # -- lifecycle ------------------------------------------------------------------------------------
+
+    def _serve(self, blueprint) -> None:
+        cfg = self.config
+        try:
+            sink = rr.GrpcServerSink(bind_ip=cfg.bind, port=cfg.grpc_port, server_memory_limit=cfg.memory_limit)
+            self.rec.set_sinks(sink, default_blueprint=blueprint)
+        except Exception as e:  # rerun raises a plain RuntimeError when the port is taken
+            raise ViewerError(f"viewer: cannot serve gRPC on {cfg.bind}:{cfg.grpc_port}: {e}") from None
+        host = "127.0.0.1" if cfg.bind in ("0.0.0.0", "127.0.0.1") else cfg.bind
+        if ":" in host:
+            host = f"[{host}]"
+        grpc_url = f"rerun+http://{host}:{cfg.grpc_port}/proxy"
+        self.urls["grpc"] = grpc_url
+        if cfg.web_viewer:
+            cmd = [str(rerun_cli_binary()), "--serve-web", "--bind", cfg.bind,
+                   "--web-viewer-port", str(cfg.web_port), grpc_url]
+            try:
+                self._web = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                             stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+            except OSError as e:
+                raise ViewerError(f"viewer: cannot start the rerun web viewer: {e}") from None
+            self.urls["web"] = f"http://{host}:{cfg.web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+
+    @property
+    def enabled(self) -> bool:
+        return self.rec is not None and not self._closed
+
+    def flush(self) -> None:
+        """Push everything logged so far to the sink."""
+        if self.enabled:
+            self.rec.flush(timeout_sec=5.0)
+
+    def close(self) -> None:
+        """Flush, close the sink (the .rrd is complete after this) and stop the web viewer. Idempotent."""
+        if self._closed:
+            return
+        if self.rec is not None:
+            try:
+                self.flush()
+            finally:
+                self.rec.disconnect()
+        self._closed = True
+        if self._web is not None:
+            self._web.terminate()
+            try:
+                self._web.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._web.kill()
+                self._web.wait()
+            self._web = None
+
+    def __enter__(self) -> "Viewer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- logging -------------------------------------------------------------------------------------
+
+    def _at_frame(self, frame_index: int, timestamp: Optional[float] = None) -> None:
+        self.rec.reset_time()
+        self.rec.set_time(paths.FRAME_TIMELINE, sequence=int(frame_index))
+        if timestamp is not None:
+            self.rec.set_time("time", duration=float(timestamp))
+
+    def _at_iteration(self, iteration: int) -> None:
+        self.rec.reset_time()
+        self.rec.set_time(paths.ITERATION_TIMELINE, sequence=int(iteration))
+
+    def _stride(self, image: np.ndarray) -> np.ndarray:
+        s = self.config.image_stride
+        return image[::s, ::s] if s > 1 else image
+
+    def log_classes(self, colours: np.ndarray, names: Optional[Sequence[str]] = None) -> None:
+        """Semantic classes as an annotation context (static): ``colours: (C, 3) uint8`` for ids
+        ``0..C-1`` (e.g. ``Palette.colours``), optional ``names`` (one per id)."""
+        if not self.enabled:
+            return
+        colours = np.asarray(colours, dtype=np.uint8)
+        if colours.ndim != 2 or colours.shape[1] != 3:
+            raise ValueError(f"class colours must be (C, 3), got {colours.shape}")
+        if names is not None and len(names) != len(colours):
+            raise ValueError(f"{len(colours)} class colours but {len(names)} names")
+        infos = [rr.AnnotationInfo(id=i, label=(names[i] if names is not None else str(i)),
+                                   color=tuple(int(c) for c in colours[i])) for i in range(len(colours))]
+        context = rr.AnnotationContext(infos)
+        for root in (paths.WORLD, paths.MAPPER):
+            self.rec.log(root, context, static=True)
+
+    def log_frame(self, frame_index: int, intrinsics: Intrinsics, T_world_cam: Optional[np.ndarray] = None, *,
+                  rgb: Optional[np.ndarray] = None, depth: Optional[np.ndarray] = None,
+                  semantic: Optional[np.ndarray] = None, timestamp: Optional[float] = None) -> None:
+        """One frame on the ``frame`` timeline: the camera pose (``(4, 4)`` T_world_cam, skipped when
+        None: tracking lost) with its Pinhole, and ``rgb: (H, W, 3) uint8``, ``depth: (H, W)``
+        metres, ``semantic: (H, W)`` class ids, each when given."""
+        if not self.enabled:
+            return
+        self._at_frame(frame_index, timestamp)
+        if T_world_cam is not None:
+            T = np.asarray(T_world_cam, dtype=np.float64)
+            self.rec.log(paths.CAMERA, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        s = self.config.image_stride
+        K = intrinsics.K.copy()
+        if s > 1:  # pixel u' of the strided image is pixel s * u' of the full one
+            K[:2] /= s
+        height, width = self._stride(np.zeros((intrinsics.height, intrinsics.width), np.uint8)).shape
+        self.rec.log(paths.CAMERA, rr.Pinhole(image_from_camera=K, resolution=[width, height],
+                                              camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
+        if rgb is not None:
+            self.rec.log(paths.CAMERA_RGB, rr.Image(self._stride(rgb)))
+        if depth is not None:
+            self.rec.log(paths.CAMERA_DEPTH, rr.DepthImage(self._stride(np.asarray(depth, np.float32)), meter=1.0))
+        if semantic is not None:
+            self.rec.log(paths.CAMERA_SEMANTIC, rr.SegmentationImage(self._stride(np.asarray(semantic, np.uint16))))
+
+    def log_trajectory(self, positions_by_map: Mapping[int, np.ndarray], frame_index: Optional[int] = None) -> None:
+        """The camera path of each map: ``{map id: (N, 3) positions}`` (one line strip per map)."""
+        if not self.enabled:
+            return
+        static = self._time_or_static(frame_index)
+        strips, colours, labels = [], [], []
+        for map_id in sorted(positions_by_map):
+            p = np.asarray(positions_by_map[map_id], dtype=np.float32).reshape(-1, 3)
+            if len(p) >= 2:
+                strips.append(p)
+                colours.append(_map_colour(map_id))
+                labels.append(f"map {map_id}")
+        self.rec.log(paths.TRAJECTORY, rr.LineStrips3D(strips, colors=colours or None, labels=labels or None,
+                                                       radii=0.01), static=static)
+
+    def log_keyframes(self, poses: Mapping[int, np.ndarray], map_ids: Optional[Mapping[int, int]] = None,
+                      frame_index: Optional[int] = None) -> None:
+        """Keyframe positions ``{keyframe id: (4, 4) T_world_cam}``, coloured by ``map_ids`` when given."""
+        if not self.enabled:
+            return
+        static = self._time_or_static(frame_index)
+        ids = sorted(poses)
+        pos = np.array([np.asarray(poses[i])[:3, 3] for i in ids], dtype=np.float32).reshape(-1, 3)
+        colours = [_map_colour(map_ids.get(i, 0)) for i in ids] if map_ids is not None else None
+        self.rec.log(paths.KEYFRAMES, rr.Points3D(pos, colors=colours, labels=[str(i) for i in ids],
+                                                  show_labels=False, radii=0.03), static=static)
+
+    def log_subspaces(self, workers: Iterable[WorkerKey], size: float, active_map: Optional[int] = None,
+                      frame_index: Optional[int] = None) -> None:
+        """The cubes of the given ``(map, subspace)`` workers (the active map's drawn solid-coloured)."""
+        if not self.enabled:
+            return
+        static = self._time_or_static(frame_index)
+        workers = sorted(workers)
+        centres = np.array([subspace_center(k, size) for _, k in workers], dtype=np.float32).reshape(-1, 3)
+        colours = [_map_colour(m) if active_map is None or m == active_map else np.array([128, 128, 128], np.uint8)
+                   for m, _ in workers]
+        self.rec.log(paths.SUBSPACES, rr.Boxes3D(centers=centres, half_sizes=[[size / 2] * 3] * len(workers),
+                                                 colors=colours or None,
+                                                 labels=[f"{m}/{key_id(k)}" for m, k in workers] or None,
+                                                 radii=0.01), static=static)
+
+    def log_mesh(self, map_id: int, key: SubspaceKey, vertices: np.ndarray, faces: np.ndarray, *,
+                 vertex_colors: Optional[np.ndarray] = None, vertex_normals: Optional[np.ndarray] = None,
+                 class_ids: Optional[np.ndarray] = None, translation: Optional[np.ndarray] = None,
+                 frame_index: Optional[int] = None) -> None:
+        """One worker's mesh at ``world/mesh/<map>/<subspace>``: ``vertices: (V, 3)``, ``faces: (F, 3)``
+        int, optional ``vertex_colors: (V, 3) uint8``, ``vertex_normals: (V, 3)``, ``class_ids: (V,)``.
+        ``translation: (3,)`` moves local-frame vertices to the map frame (the subspace centre)."""
+        if not self.enabled:
+            return
+        static = self._time_or_static(frame_index)
+        path = paths.mesh_path(map_id, key)
+        if translation is not None:
+            self.rec.log(path, rr.Transform3D(translation=np.asarray(translation, np.float64)), static=static)
+        self.rec.log(path, rr.Mesh3D(
+            vertex_positions=np.asarray(vertices, np.float32),
+            triangle_indices=np.asarray(faces, np.uint32),
+            vertex_colors=None if vertex_colors is None else np.asarray(vertex_colors, np.uint8),
+            vertex_normals=None if vertex_normals is None else np.asarray(vertex_normals, np.float32),
+            class_ids=None if class_ids is None else np.asarray(class_ids, np.uint16),
+        ), static=static)
+
+    def log_preview(self, map_id: int, key: SubspaceKey, iteration: int, *, rgb: Optional[np.ndarray] = None,
+                    depth: Optional[np.ndarray] = None, semantic: Optional[np.ndarray] = None) -> None:
+        """A worker's preview render on the ``iteration`` timeline: ``rgb: (H, W, 3) uint8``,
+        ``depth: (H, W)`` metres, ``semantic: (H, W)`` class ids (or ``(H, W, 3) uint8`` colours)."""
+        if not self.enabled:
+            return
+        if (map_id, tuple(key)) not in self._workers:
+            # a new worker gets its preview tab: re-send the layout
+            self._workers.add((map_id, tuple(key)))
+            self.rec.send_blueprint(build_blueprint(sorted(self._workers)), make_active=True, make_default=True)
+        self._at_iteration(iteration)
+        if rgb is not None:
+            self.rec.log(paths.preview_path(map_id, key, "rgb"), rr.Image(self._stride(rgb)))
+        if depth is not None:
+            self.rec.log(paths.preview_path(map_id, key, "depth"),
+                         rr.DepthImage(self._stride(np.asarray(depth, np.float32)), meter=1.0))
+        if semantic is not None:
+            sem = self._stride(np.asarray(semantic))
+            archetype = rr.Image(sem.astype(np.uint8)) if sem.ndim == 3 else rr.SegmentationImage(sem.astype(np.uint16))
+            self.rec.log(paths.preview_path(map_id, key, "semantic"), archetype)
+
+    def log_stats(self, map_id: int, key: SubspaceKey, iteration: int, values: Mapping[str, float]) -> None:
+        """Scalars of a worker (losses, PSNR, keyframe count) at ``mapper/<map>/<subspace>/loss/<name>``."""
+        if not self.enabled:
+            return
+        self._at_iteration(iteration)
+        for name, value in sorted(values.items()):
+            self.rec.log(paths.loss_path(map_id, key, name), rr.Scalars(float(value)))
+
+    def log_active_map(self, map_id: int, frame_index: int, detail: str = "") -> None:
+        """The active map id as a scalar plot, and a line in the run log."""
+        if not self.enabled:
+            return
+        self._at_frame(frame_index)
+        self.rec.log(paths.ACTIVE_MAP, rr.Scalars(float(map_id)))
+        self.rec.log(paths.LOG, rr.TextLog(f"active map {map_id}" + (f": {detail}" if detail else ""), level="INFO"))
+
+    def log_text(self, text: str, level: str = "INFO", frame_index: Optional[int] = None) -> None:
+        """A line in the run log (``level``: TRACE, DEBUG, INFO, WARN, ERROR)."""
+        if not self.enabled:
+            return
+        # not static even without a frame: a static log would keep only its last line
+        self._time_or_static(frame_index)
+        self.rec.log(paths.LOG, rr.TextLog(text, level=level))
+
+    def _time_or_static(self, frame_index: Optional[int]) -> bool:
+        """Set the ``frame`` time, or with no frame index say the data is static (True)."""
+        if frame_index is None:
+            self.rec.reset_time()
+            return True
+        self._at_frame(frame_index)
+        return False
+

@@ -1,0 +1,152 @@
+"""The rerun viewer core: a saved recording reads back with the expected entities; serve answers on loopback."""
+
+from __future__ import annotations
+
+import socket
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from semslam.config.typed import from_dict
+from semslam.errors import ConfigError
+from semslam.geometry import Intrinsics, make_T
+from semslam.semantics.palette import Palette
+from semslam.viz import paths
+from semslam.viz.config import ViewerConfig
+from semslam.viz.viewer import Viewer, ViewerError
+
+INTR = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+
+
+def _entities(path: Path) -> set:
+    return {str(p).lstrip("/") for p in rr.chunk.RrdReader(str(path)).store().schema().entity_paths()}
+
+
+def _log_everything(v: Viewer) -> None:
+    pal = Palette.create(4, ["unknown", "wall", "floor", "chair"])
+    v.log_classes(pal.colours, pal.names)
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        T = make_T(np.eye(3), [0.1 * i, 0, 0])
+        v.log_frame(i, INTR, T, rgb=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                    depth=rng.uniform(0.5, 3, (48, 64)).astype(np.float32),
+                    semantic=rng.integers(0, 4, (48, 64)).astype(np.int32), timestamp=i / 30)
+    v.log_frame(3, INTR, None)  # lost: no pose
+    v.log_trajectory({0: rng.random((3, 3)), 1: rng.random((4, 3))}, frame_index=3)
+    v.log_keyframes({0: np.eye(4), 2: np.eye(4)}, {0: 0, 2: 0}, frame_index=3)
+    v.log_subspaces([(0, (0, 0, 0)), (1, (-1, 0, 2))], 5.0, active_map=1, frame_index=3)
+    verts = rng.random((4, 3))
+    faces = np.array([[0, 1, 2], [1, 2, 3]])
+    v.log_mesh(0, (0, 0, 0), verts, faces, vertex_colors=np.full((4, 3), 200, np.uint8), translation=[2.5, 2.5, 2.5])
+    v.log_mesh(1, (-1, 0, 2), verts, faces, class_ids=np.array([1, 2, 3, 1]))
+    v.log_preview(1, (-1, 0, 2), 100, rgb=np.zeros((12, 16, 3), np.uint8), depth=np.ones((12, 16)),
+                  semantic=np.zeros((12, 16), np.int32))
+    v.log_stats(1, (-1, 0, 2), 100, {"total": 0.5, "depth": 0.1})
+    v.log_active_map(1, 3, "tracking lost")
+    v.log_text("done")
+
+
+def test_save_reads_back_with_expected_entities(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        _log_everything(v)
+    assert rrd.stat().st_size > 0
+    expected = {
+        paths.WORLD, paths.CAMERA, paths.CAMERA_RGB, paths.CAMERA_DEPTH, paths.CAMERA_SEMANTIC,
+        paths.TRAJECTORY, paths.KEYFRAMES, paths.SUBSPACES, "world/mesh/0/0_0_0", "world/mesh/1/-1_0_2",
+        "mapper/1/-1_0_2/preview/rgb", "mapper/1/-1_0_2/preview/depth", "mapper/1/-1_0_2/preview/semantic",
+        "mapper/1/-1_0_2/loss/total", "mapper/1/-1_0_2/loss/depth", paths.ACTIVE_MAP, paths.LOG,
+    }
+    got = _entities(rrd)
+    assert expected <= got, expected - got
+
+
+def test_two_viewers_record_separately(tmp_path):
+    a, b = tmp_path / "a.rrd", tmp_path / "b.rrd"
+    va = Viewer(ViewerConfig(mode="save"), recording_path=a)
+    vb = Viewer(ViewerConfig(mode="save"), recording_path=b)
+    va.log_text("only a")
+    vb.log_mesh(0, (1, 0, 0), np.zeros((3, 3)), np.array([[0, 1, 2]]))
+    va.close()
+    vb.close()
+    va.close()  # idempotent
+    assert paths.LOG in _entities(a) and "world/mesh/0/1_0_0" not in _entities(a)
+    assert "world/mesh/0/1_0_0" in _entities(b) and paths.LOG not in _entities(b)
+
+
+def test_none_mode_is_a_no_op(tmp_path):
+    v = Viewer(ViewerConfig(mode="none"))
+    assert not v.enabled and v.rec is None
+    _log_everything(v)
+    v.close()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_save_into_missing_folder_is_a_clear_error(tmp_path):
+    with pytest.raises(ViewerError, match="does not exist"):
+        Viewer(ViewerConfig(mode="save"), recording_path=tmp_path / "nope" / "recording.rrd")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _listening_addresses(port: int) -> set:
+    """Local IPv4 addresses (hex, as /proc/net/tcp writes them) listening on ``port``."""
+    out = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        addr, p = fields[1].split(":")
+        if fields[3] == "0A" and int(p, 16) == port:
+            out.add(addr)
+    return out
+
+
+def _wait_connect(port: int, deadline_s: float = 30.0) -> bool:
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                return True
+        except OSError:
+            time.sleep(0.2)
+    return False
+
+
+def test_serve_answers_on_loopback_only():
+    grpc_port, web_port = _free_port(), _free_port()
+    cfg = ViewerConfig(mode="serve", grpc_port=grpc_port, web_port=web_port)
+    v = Viewer(cfg)
+    try:
+        _log_everything(v)
+        v.flush()
+        assert _wait_connect(grpc_port)
+        assert _wait_connect(web_port)  # the web viewer child takes a moment to start
+        if Path("/proc/net/tcp").exists():
+            assert _listening_addresses(grpc_port) == {"0100007F"}
+            assert _listening_addresses(web_port) == {"0100007F"}
+        assert v.urls["grpc"] == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as r:
+            assert r.status == 200
+        web = v._web
+    finally:
+        v.close()
+    assert web.poll() is not None  # the web viewer child is gone, and nothing listens any more
+    end = time.monotonic() + 10
+    while time.monotonic() < end and (_listening_addresses(grpc_port) or _listening_addresses(web_port)):
+        time.sleep(0.2)
+    if Path("/proc/net/tcp").exists():
+        assert not _listening_addresses(grpc_port) and not _listening_addresses(web_port)
+
+
+def test_config_validation():
+    assert from_dict(ViewerConfig, {"mode": "serve", "bind": "0.0.0.0"}).bind == "0.0.0.0"
+    for bad in ({"bind": "localhost"}, {"grpc_port": 0}, {"image_stride": 0}, {"url": "http://x"}, {"mode": "tv"}):
+        with pytest.raises(ConfigError):
+            from_dict(ViewerConfig, bad)

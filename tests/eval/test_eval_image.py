@@ -116,3 +116,19 @@ def test_lpips_with_weights_on_disk(tmp_path):
     a, b = _img(0, (64, 64, 3)), _img(1, (64, 64, 3))
     assert lpips(a, a, search_dirs=[tmp_path]) == pytest.approx(0.0, abs=1e-6)
     assert lpips(a, b, search_dirs=[tmp_path]) > 0.0
+
+
+def test_ssim_and_psnr_on_real_frames(redkitchen_dir):
+    from semslam.data.io import read_rgb
+
+    a = read_rgb(redkitchen_dir / "frame-000000.color.jpg")
+    b = read_rgb(redkitchen_dir / "frame-000001.color.jpg")
+    assert a.shape == (480, 640, 3)
+    ref = structural_similarity(
+        a.astype(np.float64) / 255, b.astype(np.float64) / 255, gaussian_weights=True, sigma=1.5,
+        use_sample_covariance=False, data_range=1.0, channel_axis=-1,
+    )
+    assert ssim(a, b) == pytest.approx(ref, abs=1e-6)
+    assert 0.0 < ssim(a, b) < 1.0
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2) / 255.0**2
+    assert psnr(a, b) == pytest.approx(10 * np.log10(1 / mse))

@@ -1,13 +1,153 @@
-"""Mapping section of the config."""
+"""Mapping section of the config (the YAML ``mapping:`` section).
+
+Size-dependent settings (grid, MLP widths, rays and samples per step) default to ``None``: they
+then come from the profile (``cpu``: small enough for tests and the demo on a laptop CPU;
+``paper``: 16 levels x 2^19 entries x 2 features, the paper's network). ``profile: auto`` means
+``paper`` on CUDA and ``cpu`` otherwise. ``resolved(device)`` returns a copy with every ``None``
+filled in and ``profile`` set to the concrete profile.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import Dict, Literal, Optional
+
+#: Profile presets for the fields left at None.
+PROFILES: Dict[str, Dict[str, object]] = {
+    "cpu": {
+        "hash_levels": 16,
+        "hash_log2_table_size": 16,
+        "hash_features_per_level": 2,
+        "hash_base_resolution": 16,
+        "hash_finest_resolution": 512,
+        "sdf_hidden": 32,
+        "color_hidden": 32,
+        "semantic_hidden": 32,
+        "rays_per_step": 1024,
+        "n_uniform": 12,
+        "n_band": 16,
+    },
+    "paper": {
+        "hash_levels": 16,
+        "hash_log2_table_size": 19,
+        "hash_features_per_level": 2,
+        "hash_base_resolution": 16,
+        # 1024 cells over the longest side of the bounds: about 6 mm cells in a 6 m room, and
+        # 5.7 M table rows, i.e. about 23 MB in fp16 (the paper's 25 MB budget).
+        "hash_finest_resolution": 1024,
+        "sdf_hidden": 64,
+        "color_hidden": 64,
+        "semantic_hidden": 64,
+        "rays_per_step": 4096,
+        "n_uniform": 32,
+        "n_band": 32,
+    },
+}
 
 
 @dataclass
 class MappingConfig:
-    """Neural field mapper settings. ``profile`` picks the size preset (``auto``: paper on CUDA, cpu on CPU)."""
+    """Neural field mapper settings. ``profile`` picks the size preset (``auto``: paper on CUDA, cpu on CPU).
+
+    Losses (every weight here; 0 disables a term): L1 colour, L2 depth (valid depth only), L2
+    semantic colour (non-black pixels only), Co-SLAM/ESLAM-style SDF supervision on samples of rays
+    with valid depth (``w_sdf``: SDF = depth - t within ``truncation`` of the surface; ``w_free_space``:
+    SDF = ``truncation`` in front of it, both in units of the truncation), and a finite-difference
+    eikonal term (``w_eikonal``) on samples near the surface.
+
+    Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
+    newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight
+    ``(1 - f) / n + f * [k among the newest w] / min(w, n)``. ``recent_fraction = 0`` is uniform.
+    """
 
     profile: Literal["auto", "cpu", "paper"] = "auto"
+
+    # --- network (None: from the profile) -------------------------------------------------------
+    hash_levels: Optional[int] = None
+    hash_log2_table_size: Optional[int] = None
+    hash_features_per_level: Optional[int] = None
+    hash_base_resolution: Optional[int] = None
+    hash_finest_resolution: Optional[int] = None
+    geo_feature_dim: int = 15
+    sdf_hidden: Optional[int] = None
+    color_hidden: Optional[int] = None
+    semantic_hidden: Optional[int] = None
+
+    # --- sampling -------------------------------------------------------------------------------
+    rays_per_step: Optional[int] = None
+    n_uniform: Optional[int] = None
+    n_band: Optional[int] = None
+    #: half-width (m) of the band of samples around the measured depth
+    band: float = 0.06
+    #: rays start this far (m) in front of the camera
+    near: float = 0.05
+    #: keyframes whose pixels share one iteration's rays (the paper: 1)
+    keyframes_per_step: int = 1
+    recent_window: int = 5
+    recent_fraction: float = 0.5
+
+    # --- rendering ------------------------------------------------------------------------------
+    #: NeuS sharpness s: learnable (init ``sharpness``) or scheduled geometrically to ``sharpness_final``
+    sharpness_mode: Literal["learnable", "scheduled"] = "learnable"
+    sharpness: float = 100.0
+    sharpness_final: float = 1000.0
+    sharpness_iters: int = 5000
+    #: colour heads skip samples whose interval weights are all below this (0: never skip)
+    head_weight_threshold: float = 1e-4
+    render_coarse_samples: int = 96
+    render_fine_samples: int = 32
+    render_band: float = 0.05
+    render_chunk: int = 16384
+
+    # --- losses ---------------------------------------------------------------------------------
+    w_color: float = 1.0
+    w_depth: float = 1.0
+    w_semantic: float = 1.0
+    w_sdf: float = 10.0
+    w_free_space: float = 1.0
+    w_eikonal: float = 0.0
+    truncation: float = 0.06
+
+    # --- optimiser ------------------------------------------------------------------------------
+    lr: float = 1e-2
+    lr_warmup_iters: int = 200
+    #: after warm-up the rate decays exponentially: x ``lr_decay_factor`` every ``lr_decay_iters``
+    lr_decay_iters: int = 10000
+    lr_decay_factor: float = 0.1
+    lr_min: float = 1e-4
+
+    def __post_init__(self) -> None:
+        for name in ("rays_per_step", "n_uniform", "n_band", "hash_levels", "hash_log2_table_size",
+                     "hash_features_per_level", "hash_base_resolution", "hash_finest_resolution",
+                     "sdf_hidden", "color_hidden", "semantic_hidden"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ValueError(f"mapping.{name} must be >= 1, got {v}")
+        if self.keyframes_per_step < 1:
+            raise ValueError(f"mapping.keyframes_per_step must be >= 1, got {self.keyframes_per_step}")
+        if not 0.0 <= self.recent_fraction <= 1.0:
+            raise ValueError(f"mapping.recent_fraction must be in [0, 1], got {self.recent_fraction}")
+        if self.recent_window < 1:
+            raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
+        for name in ("band", "near", "truncation", "sharpness", "sharpness_final", "lr", "render_band"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.lr_decay_factor <= 1.0:
+            raise ValueError(f"mapping.lr_decay_factor must be in (0, 1], got {self.lr_decay_factor}")
+        if self.lr_warmup_iters < 0 or self.lr_decay_iters < 1 or self.sharpness_iters < 1:
+            raise ValueError("mapping.lr_warmup_iters must be >= 0 and lr_decay_iters, sharpness_iters >= 1")
+        if self.render_coarse_samples < 2 or self.render_fine_samples < 2 or self.render_chunk < 1:
+            raise ValueError("mapping.render_coarse_samples and render_fine_samples must be >= 2, render_chunk >= 1")
+
+    def resolved(self, device: str) -> "MappingConfig":
+        """Copy with ``profile`` concrete (``auto``: paper on a CUDA device, else cpu) and no None left."""
+        profile = self.profile
+        if profile == "auto":
+            profile = "paper" if str(device).startswith("cuda") else "cpu"
+        preset = PROFILES[profile]
+        changes = {k: v for k, v in preset.items() if getattr(self, k) is None}
+        return dataclasses.replace(self, profile=profile, **changes)

@@ -1,0 +1,441 @@
+"""Keyframe optimisation of the semantic SDF field (DESIGN.md points 3 to 6).
+
+``Mapper`` holds keyframes (RGB, depth, semantic colour, pose), and ``step(n)`` runs n iterations:
+pick keyframe(s) by a recency-weighted random choice, sample rays, render them with NeuS, minimise
+the configured losses with Adam. The caller owns the time budget. Everything inside works in a
+local frame ``t_S = t_G - centre`` (so a subspace network reuses this class unchanged); poses go in
+and results come out in world coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from semslam.errors import SemslamError
+from semslam.field.field import FieldSpec, SemanticSDFField
+from semslam.field.hashgrid import HashGridSpec
+from semslam.geometry import Intrinsics, check_rigid
+from semslam.mapping.config import MappingConfig
+from semslam.render.image import RenderSettings, render_image
+from semslam.render.neus import render_rays
+from semslam.render.rays import image_directions, rays_from_pose
+from semslam.render.sampling import depth_guided_samples, ray_box_exit
+
+
+class MapperError(SemslamError):
+    """Bad input to the mapper (image shapes, dtypes, poses, devices, unknown keyframes)."""
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto | cpu | cuda[:i]`` -> a torch device; ``cuda`` without a GPU is a ``MapperError``."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cpu":
+        return torch.device("cpu")
+    if str(device).startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise MapperError(f"device '{device}' requested but torch sees no CUDA GPU")
+        return torch.device(device)
+    raise MapperError(f"unknown device '{device}' (use auto, cpu or cuda)")
+
+
+def field_spec_from_config(cfg: MappingConfig) -> FieldSpec:
+    """The field sizes of a resolved mapping config."""
+    return FieldSpec(
+        grid=HashGridSpec(
+            levels=cfg.hash_levels,
+            log2_table_size=cfg.hash_log2_table_size,
+            features_per_level=cfg.hash_features_per_level,
+            base_resolution=cfg.hash_base_resolution,
+            finest_resolution=cfg.hash_finest_resolution,
+        ),
+        geo_feature_dim=cfg.geo_feature_dim,
+        sdf_hidden=cfg.sdf_hidden,
+        color_hidden=cfg.color_hidden,
+        semantic_hidden=cfg.semantic_hidden,
+        init_sdf=cfg.truncation,
+    )
+
+
+@dataclass
+class StepStats:
+    """What ``Mapper.step`` did: iterations run, the last iteration's losses, wall time."""
+
+    iterations: int
+    total_iterations: int
+    loss: float
+    terms: Dict[str, float]
+    seconds: float
+    rays: int
+    samples: int
+    lr: float
+    sharpness: float
+
+
+@dataclass
+class _Keyframe:
+    rgb: torch.Tensor  # (H*W, 3) uint8
+    depth: torch.Tensor  # (H*W,) float32
+    sem: Optional[torch.Tensor]  # (H*W, 3) uint8 or None
+    T_world_cam: np.ndarray  # (4, 4) float64
+    T_local_cam: torch.Tensor  # (4, 4) float32 on device
+
+
+def lr_at(cfg: MappingConfig, it: int) -> float:
+    """Learning rate at iteration ``it``: linear warm-up, then exponential decay (floored at lr_min)."""
+    if it < cfg.lr_warmup_iters:
+        return cfg.lr * (it + 1) / cfg.lr_warmup_iters
+    decay = cfg.lr_decay_factor ** ((it - cfg.lr_warmup_iters) / cfg.lr_decay_iters)
+    return max(cfg.lr * decay, cfg.lr_min)
+
+
+def keyframe_weights(n: int, recent_window: int, recent_fraction: float) -> np.ndarray:
+    """Selection probabilities ``(n,)`` of keyframes in insertion order (last = newest)."""
+    w = np.full(n, (1.0 - recent_fraction) / n)
+    k = min(recent_window, n)
+    w[n - k :] += recent_fraction / k
+    return w / w.sum()
+
+
+class Mapper:
+    """Neural implicit semantic map of one (map, subspace).
+
+    ``cfg`` is resolved against the device (profile ``auto`` -> paper on CUDA, cpu otherwise);
+    ``intrinsics`` are the keyframes' camera; ``bounds_min, bounds_max`` (3,) the world box the
+    field covers; ``centre`` (3,) the local-frame origin in world coordinates.
+    """
+
+    def __init__(
+        self,
+        cfg: MappingConfig,
+        intrinsics: Intrinsics,
+        bounds_min: Sequence[float],
+        bounds_max: Sequence[float],
+        centre: Sequence[float] = (0.0, 0.0, 0.0),
+        device: str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        self.device = resolve_device(device)
+        self.cfg = cfg.resolved(self.device.type)
+        self.intrinsics = intrinsics
+        self.centre = np.asarray(centre, dtype=np.float64).reshape(3)
+        self.bounds_min = np.asarray(bounds_min, dtype=np.float64).reshape(3)
+        self.bounds_max = np.asarray(bounds_max, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(self.bounds_min)) or not np.all(self.bounds_max > self.bounds_min):
+            raise MapperError(f"mapper bounds must be finite with max > min, got {self.bounds_min} .. {self.bounds_max}")
+        self.seed = seed
+        torch.manual_seed(seed)
+        self.spec = field_spec_from_config(self.cfg)
+        self.field = SemanticSDFField(self.spec, self.bounds_min - self.centre, self.bounds_max - self.centre).to(self.device)
+        self.log_sharpness = torch.nn.Parameter(torch.tensor(math.log(self.cfg.sharpness), device=self.device))
+        params = [{"params": list(self.field.parameters())}]
+        if self.cfg.sharpness_mode == "learnable":
+            params.append({"params": [self.log_sharpness]})
+        self.optimizer = self._make_adam(params)
+        self._rng = np.random.default_rng(seed)
+        self._gen = torch.Generator(device=self.device)
+        self._gen.manual_seed(seed)
+        self._keyframes: Dict[int, _Keyframe] = {}
+        self._dirs_cam = image_directions(intrinsics, self.device)  # (H*W, 3)
+        self._iterations = 0
+
+    def _make_adam(self, params) -> torch.optim.Optimizer:
+        # eps as small as Instant-NGP's: hash entries see rare, tiny gradients.
+        kwargs = dict(lr=self.cfg.lr, betas=(0.9, 0.99), eps=1e-15)
+        try:
+            return torch.optim.Adam(params, fused=True, **kwargs)
+        except (RuntimeError, TypeError):
+            return torch.optim.Adam(params, foreach=True, **kwargs)
+
+    # --- keyframes ------------------------------------------------------------------------------
+    @property
+    def keyframe_ids(self) -> List[int]:
+        """Ids in insertion order (oldest first)."""
+        return list(self._keyframes)
+
+    @property
+    def iterations(self) -> int:
+        return self._iterations
+
+    def set_iterations(self, n: int) -> None:
+        """Set the iteration counter (drives the lr and sharpness schedules), e.g. after loading."""
+        if n < 0:
+            raise ValueError(f"iterations must be >= 0, got {n}")
+        self._iterations = int(n)
+
+    @property
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.field.parameters()) + 1
+
+    def _local_pose(self, T_world_cam: np.ndarray) -> torch.Tensor:
+        T = T_world_cam.copy()
+        T[:3, 3] -= self.centre
+        return torch.as_tensor(T, dtype=torch.float32, device=self.device)
+
+    def add_keyframe(
+        self,
+        kf_id: int,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        T_world_cam: np.ndarray,
+        semantic_rgb: Optional[np.ndarray] = None,
+    ) -> None:
+        """Add keyframe ``kf_id``: ``rgb (H, W, 3) uint8``, ``depth (H, W) float32`` metres (0 invalid),
+        ``T_world_cam (4, 4)``, ``semantic_rgb (H, W, 3) uint8`` (black = unknown) or None."""
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if kf_id in self._keyframes:
+            raise MapperError(f"keyframe {kf_id} is already in the map")
+        rgb = np.asarray(rgb)
+        depth = np.asarray(depth)
+        if rgb.shape != (h, w, 3) or rgb.dtype != np.uint8:
+            raise MapperError(f"keyframe {kf_id}: rgb must be ({h}, {w}, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        if depth.shape != (h, w) or depth.dtype != np.float32:
+            raise MapperError(f"keyframe {kf_id}: depth must be ({h}, {w}) float32, got {depth.shape} {depth.dtype}")
+        if semantic_rgb is not None:
+            semantic_rgb = np.asarray(semantic_rgb)
+            if semantic_rgb.shape != (h, w, 3) or semantic_rgb.dtype != np.uint8:
+                raise MapperError(
+                    f"keyframe {kf_id}: semantic_rgb must be ({h}, {w}, 3) uint8, got {semantic_rgb.shape} {semantic_rgb.dtype}"
+                )
+        T = check_rigid(T_world_cam, f"keyframe {kf_id} pose")
+        d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+        dev = self.device
+        self._keyframes[kf_id] = _Keyframe(
+            rgb=torch.from_numpy(np.ascontiguousarray(rgb).reshape(-1, 3)).to(dev),
+            depth=torch.from_numpy(d.reshape(-1)).to(dev),
+            sem=None if semantic_rgb is None else torch.from_numpy(np.ascontiguousarray(semantic_rgb).reshape(-1, 3)).to(dev),
+            T_world_cam=T.copy(),
+            T_local_cam=self._local_pose(T),
+        )
+
+    def update_pose(self, kf_id: int, T_world_cam: np.ndarray) -> None:
+        """Replace the pose of keyframe ``kf_id`` (after bundle adjustment or a loop closure)."""
+        kf = self._get(kf_id)
+        T = check_rigid(T_world_cam, f"keyframe {kf_id} pose")
+        kf.T_world_cam = T.copy()
+        kf.T_local_cam = self._local_pose(T)
+
+    def remove_keyframe(self, kf_id: int) -> None:
+        """Drop keyframe ``kf_id`` from the training set."""
+        self._get(kf_id)
+        del self._keyframes[kf_id]
+
+    def keyframe_pose(self, kf_id: int) -> np.ndarray:
+        """``T_world_cam (4, 4)`` of keyframe ``kf_id``."""
+        return self._get(kf_id).T_world_cam.copy()
+
+    def _get(self, kf_id: int) -> _Keyframe:
+        try:
+            return self._keyframes[kf_id]
+        except KeyError:
+            raise MapperError(f"keyframe {kf_id} is not in the map") from None
+
+    # --- optimisation ---------------------------------------------------------------------------
+    def sharpness(self) -> torch.Tensor:
+        """The NeuS sharpness s (a 0-d tensor) at the current iteration."""
+        if self.cfg.sharpness_mode == "learnable":
+            return self.log_sharpness.exp()
+        f = min(self._iterations / self.cfg.sharpness_iters, 1.0)
+        s = self.cfg.sharpness * (self.cfg.sharpness_final / self.cfg.sharpness) ** f
+        return torch.tensor(s, device=self.device)
+
+    def _pick_keyframes(self) -> List[_Keyframe]:
+        ids = self.keyframe_ids
+        p = keyframe_weights(len(ids), self.cfg.recent_window, self.cfg.recent_fraction)
+        k = self.cfg.keyframes_per_step
+        picks = self._rng.choice(len(ids), size=k, p=p, replace=True)
+        return [self._keyframes[ids[i]] for i in picks]
+
+    def sample_batch(self) -> Dict[str, torch.Tensor]:
+        """One iteration's rays: ``origins, dirs (N, 3)`` local frame, ``rgb (N, 3)``, ``depth (N,)``,
+        ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples."""
+        cfg = self.cfg
+        kfs = self._pick_keyframes()
+        n_pix = self._dirs_cam.shape[0]
+        per = [cfg.rays_per_step // len(kfs) + (1 if i < cfg.rays_per_step % len(kfs) else 0) for i in range(len(kfs))]
+        o_l, d_l, rgb_l, dep_l, sem_l, msk_l = [], [], [], [], [], []
+        for kf, m in zip(kfs, per):
+            idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
+            o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), kf.T_local_cam)
+            o_l.append(o)
+            d_l.append(d)
+            rgb_l.append(kf.rgb.index_select(0, idx))
+            dep_l.append(kf.depth.index_select(0, idx))
+            if kf.sem is not None:
+                s = kf.sem.index_select(0, idx)
+                sem_l.append(s)
+                msk_l.append(s.amax(-1) > 0)
+            else:
+                sem_l.append(torch.zeros(m, 3, dtype=torch.uint8, device=self.device))
+                msk_l.append(torch.zeros(m, dtype=torch.bool, device=self.device))
+        origins, dirs = torch.cat(o_l), torch.cat(d_l)
+        depth = torch.cat(dep_l)
+        near, far = ray_box_exit(origins, dirs, self.field.bounds_min, self.field.bounds_max)
+        near = near.clamp_min(cfg.near)
+        far = torch.maximum(far, near + 1e-3)
+        t = depth_guided_samples(depth, near, far, cfg.n_uniform, cfg.n_band, cfg.band, True, self._gen)
+        return {
+            "origins": origins, "dirs": dirs, "t": t, "depth": depth,
+            "rgb": torch.cat(rgb_l).float() / 255.0,
+            "sem": torch.cat(sem_l).float() / 255.0,
+            "sem_mask": torch.cat(msk_l),
+        }
+
+    def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """Loss terms (0-d tensors, already weighted) and their sum under ``total``."""
+        return compute_losses(self.field, self.sharpness(), batch, self.cfg)
+
+    def step(self, n: int = 1) -> StepStats:
+        """Run ``n`` optimisation iterations; needs at least one keyframe."""
+        if n < 1:
+            raise ValueError(f"step(n) needs n >= 1, got {n}")
+        if not self._keyframes:
+            raise MapperError("the mapper has no keyframes to train on")
+        t0 = time.perf_counter()
+        self.field.train()
+        terms: Dict[str, torch.Tensor] = {}
+        lr = self.cfg.lr
+        samples = 0
+        for _ in range(n):
+            lr = lr_at(self.cfg, self._iterations)
+            for g in self.optimizer.param_groups:
+                g["lr"] = lr
+            batch = self.sample_batch()
+            terms = self.losses(batch)
+            self.optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            self.optimizer.step()
+            self._iterations += 1
+            samples += batch["t"].numel()
+        # One host sync per call, not per iteration.
+        vals = {k: float(v.detach()) for k, v in terms.items()}
+        return StepStats(
+            iterations=n, total_iterations=self._iterations, loss=vals.pop("total"), terms=vals,
+            seconds=time.perf_counter() - t0, rays=n * self.cfg.rays_per_step, samples=samples,
+            lr=lr, sharpness=float(self.sharpness().detach()),
+        )
+
+    # --- queries --------------------------------------------------------------------------------
+    def render_settings(self) -> RenderSettings:
+        c = self.cfg
+        return RenderSettings(
+            n_coarse=c.render_coarse_samples, n_fine=c.render_fine_samples, band=c.render_band,
+            near=c.near, chunk=c.render_chunk,
+        )
+
+    def render(
+        self,
+        T_world_cam: np.ndarray,
+        intrinsics: Optional[Intrinsics] = None,
+        *,
+        semantics: bool = True,
+        normals: bool = True,
+        uint8: bool = True,
+    ) -> Dict[str, np.ndarray]:
+        """Render a view from ``T_world_cam (4, 4)`` with ``intrinsics`` (default: the keyframes').
+
+        Returns numpy ``rgb (H, W, 3)`` (uint8, or float32 in [0, 1] with ``uint8=False``),
+        ``depth (H, W) float32`` metres (0 where no surface), ``acc (H, W) float32``, and when asked
+        ``semantic_rgb (H, W, 3)`` (like rgb) and ``normal (H, W, 3) float32`` world-frame unit vectors.
+        Uses no measured depth (coarse SDF march, then a band around the first crossing).
+        """
+        T = check_rigid(T_world_cam, "render pose")
+        intr = intrinsics or self.intrinsics
+        self.field.eval()
+        r = render_image(
+            self.field, self.sharpness().detach(), intr, self._local_pose(T), self.render_settings(),
+            semantics=semantics, normals=normals,
+        )
+
+        def img(x: torch.Tensor) -> np.ndarray:
+            a = x.clamp(0, 1).cpu().numpy()
+            return (a * 255.0 + 0.5).astype(np.uint8) if uint8 else a.astype(np.float32)
+
+        out = {"rgb": img(r["rgb"]), "depth": r["depth"].cpu().numpy().astype(np.float32), "acc": r["acc"].cpu().numpy()}
+        if semantics:
+            out["semantic_rgb"] = img(r["sem"])
+        if normals:
+            out["normal"] = r["normal"].cpu().numpy().astype(np.float32)
+        return out
+
+    def _query(self, points_world, fn, chunk: int = 65536):
+        is_np = isinstance(points_world, np.ndarray)
+        p = torch.as_tensor(np.asarray(points_world) if is_np else points_world)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise MapperError(f"query points must have shape (N, 3), got {tuple(p.shape)}")
+        if not p.is_floating_point():
+            raise MapperError(f"query points must be floating point, got {p.dtype}")
+        src_device = p.device
+        centre = torch.as_tensor(self.centre, dtype=torch.float64, device=src_device)
+        p_local = (p.to(torch.float64) - centre).to(torch.float32).to(self.device)
+        self.field.eval()
+        outs = []
+        with torch.no_grad():
+            for a in range(0, p_local.shape[0], chunk):
+                outs.append(fn(p_local[a : a + chunk]))
+        out = torch.cat(outs) if outs else torch.zeros((0,), device=self.device)
+        return out.cpu().numpy() if is_np else out.to(src_device)
+
+    def sdf(self, points_world):
+        """SDF ``(N,)`` metres at world ``points_world: (N, 3)`` (numpy in -> numpy out, torch -> torch)."""
+        return self._query(points_world, self.field.sdf)
+
+    def color(self, points_world):
+        """RGB ``(N, 3)`` in [0, 1] at world ``points_world: (N, 3)``."""
+        return self._query(points_world, lambda p: self.field.color(self.field.sdf_and_feature(p)[1]))
+
+    def semantic_color(self, points_world):
+        """Semantic colour ``(N, 3)`` in [0, 1] at world ``points_world: (N, 3)``."""
+        return self._query(points_world, lambda p: self.field.semantic(self.field.sdf_and_feature(p)[1]))
+
+
+def compute_losses(
+    field: SemanticSDFField, s: torch.Tensor, batch: Dict[str, torch.Tensor], cfg: MappingConfig
+) -> Dict[str, torch.Tensor]:
+    """Weighted loss terms of one batch (see ``MappingConfig``) and their sum ``total``."""
+    has_sem = bool(cfg.w_semantic > 0) and batch["sem_mask"].numel() > 0
+    r = render_rays(
+        field, batch["origins"], batch["dirs"], batch["t"], s,
+        semantics=has_sem, weight_threshold=cfg.head_weight_threshold,
+    )
+    zero = r["depth"].sum() * 0.0
+    terms: Dict[str, torch.Tensor] = {}
+    if cfg.w_color > 0:
+        terms["color"] = cfg.w_color * (r["rgb"] - batch["rgb"]).abs().mean()
+    depth = batch["depth"]
+    valid = depth > 0
+    n_valid = valid.sum().clamp_min(1)
+    if cfg.w_depth > 0:
+        terms["depth"] = cfg.w_depth * (((r["depth"] - depth) ** 2) * valid).sum() / n_valid
+    if has_sem:
+        m = batch["sem_mask"]
+        terms["semantic"] = cfg.w_semantic * (((r["sem"] - batch["sem"]) ** 2).sum(-1) * m).sum() / m.sum().clamp_min(1)
+    if cfg.w_sdf > 0 or cfg.w_free_space > 0:
+        tr = cfg.truncation
+        t = batch["t"]
+        diff = depth[:, None] - t  # z-distance to the measured surface along the ray
+        v = valid[:, None]
+        near_s = v & (diff.abs() <= tr)
+        free = v & (diff > tr)
+        sdf = r["sdf"]
+        if cfg.w_sdf > 0:
+            terms["sdf"] = cfg.w_sdf * ((((sdf - diff) / tr) ** 2) * near_s).sum() / near_s.sum().clamp_min(1)
+        if cfg.w_free_space > 0:
+            terms["free_space"] = cfg.w_free_space * ((((sdf - tr) / tr) ** 2) * free).sum() / free.sum().clamp_min(1)
+    if cfg.w_eikonal > 0:
+        # Points within the truncation band of a few hundred measured surfaces: enough for a regulariser.
+        with torch.no_grad():
+            sel = valid.nonzero()[:512, 0]
+            jitter = (torch.rand(sel.shape[0], device=depth.device) * 2.0 - 1.0) * cfg.truncation
+            pts = batch["origins"][sel] + (depth[sel] + jitter)[:, None] * batch["dirs"][sel]
+        if pts.shape[0] > 0:
+            g = field.sdf_gradient(pts, max(field.finest_cell_m, 1e-3))
+            terms["eikonal"] = cfg.w_eikonal * ((g.norm(dim=-1) - 1.0) ** 2).mean()
+    terms["total"] = sum(terms.values(), zero)
+    return terms

@@ -1,0 +1,181 @@
+"""Mapper: keyframe bookkeeping, input checks, schedules, a tiny scene converging, queries, local frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from semslam.errors import SemslamError
+from semslam.geometry import Intrinsics, make_T
+from semslam.mapping.config import MappingConfig
+from semslam.mapping.mapper import Mapper, MapperError, keyframe_weights, lr_at
+
+INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
+
+
+def look_at(eye, target):
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0.0, -1.0, 0.0])
+    x = x / np.linalg.norm(x)
+    return make_T(np.stack([x, np.cross(z, x), z], 1), eye)
+
+
+def cast(T, half=1.0, c=np.zeros(3), r=0.35):
+    """Analytic RGB-D-semantics of a ball inside a box room [-half, half]^3."""
+    v, u = np.mgrid[0 : INTR.height, 0 : INTR.width].astype(np.float64)
+    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    dw = d @ T[:3, :3].T
+    o = T[:3, 3]
+    with np.errstate(divide="ignore"):
+        tb = np.min(np.where(dw > 0, (half - o) / dw, (-half - o) / dw), axis=1)
+    oc = o - c
+    b = dw @ oc
+    a = (dw * dw).sum(1)
+    disc = b * b - a * (oc @ oc - r * r)
+    ts = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    ts = np.where(ts > 0, ts, np.inf)
+    t = np.minimum(tb, ts)
+    p = o + t[:, None] * dw
+    ball = ts < tb
+    rgb = np.where(ball[:, None], [220, 60, 60], (128 + 100 * np.sin(3 * p)).clip(0, 255)).astype(np.uint8)
+    sem = np.where(ball[:, None], [255, 0, 0], [0, 0, 255]).astype(np.uint8)
+    sem[::7] = 0  # some unknown (black) pixels
+    h, w = INTR.height, INTR.width
+    return rgb.reshape(h, w, 3), t.reshape(h, w).astype(np.float32), sem.reshape(h, w, 3)
+
+
+def poses(n=6):
+    return [look_at(np.array([0.7 * np.cos(a), 0.1, 0.7 * np.sin(a)]), np.zeros(3)) for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]
+
+
+def small_cfg(**kw) -> MappingConfig:
+    base = dict(profile="cpu", rays_per_step=256, hash_levels=8, hash_log2_table_size=12, hash_finest_resolution=96,
+                n_uniform=8, n_band=12, lr_warmup_iters=10, recent_fraction=0.0, render_coarse_samples=48, render_fine_samples=16)
+    base.update(kw)
+    return MappingConfig(**base)
+
+
+def make_mapper(n_kf=6, centre=(0.0, 0.0, 0.0), **kw) -> Mapper:
+    m = Mapper(small_cfg(**kw), INTR, [-1.05] * 3, [1.05] * 3, centre=centre, seed=0)
+    for i, T in enumerate(poses(n_kf)):
+        rgb, d, s = cast(T)
+        m.add_keyframe(i, rgb, d, T, s)
+    return m
+
+
+def test_keyframe_bookkeeping():
+    m = make_mapper(3)
+    assert m.keyframe_ids == [0, 1, 2]
+    T = poses(3)[0].copy()
+    T[0, 3] += 0.1
+    m.update_pose(1, T)
+    np.testing.assert_allclose(m.keyframe_pose(1), T)
+    m.remove_keyframe(0)
+    assert m.keyframe_ids == [1, 2]
+    with pytest.raises(MapperError, match="keyframe 0 is not in the map"):
+        m.update_pose(0, T)
+    with pytest.raises(MapperError, match="already"):
+        m.add_keyframe(1, *cast(T)[:2], T)
+
+
+def test_bad_inputs_raise_clear_errors():
+    m = Mapper(small_cfg(), INTR, [-1] * 3, [1] * 3)
+    rgb, d, s = cast(poses(1)[0])
+    T = poses(1)[0]
+    with pytest.raises(MapperError, match=r"rgb must be \(48, 64, 3\) uint8"):
+        m.add_keyframe(0, rgb.astype(np.float32), d, T)
+    with pytest.raises(MapperError, match="depth must be"):
+        m.add_keyframe(0, rgb, d[:10], T)
+    with pytest.raises(MapperError, match="semantic_rgb must be"):
+        m.add_keyframe(0, rgb, d, T, s[..., :2])
+    with pytest.raises(SemslamError, match="not a rigid"):
+        m.add_keyframe(0, rgb, d, np.eye(4) * 2)
+    with pytest.raises(MapperError, match="no keyframes"):
+        m.step(1)
+    with pytest.raises(MapperError, match=r"\(N, 3\)"):
+        m.sdf(np.zeros((4, 2)))
+    with pytest.raises(MapperError, match="floating point"):
+        m.sdf(np.zeros((4, 3), dtype=np.int64))
+    with pytest.raises(MapperError, match="unknown device"):
+        Mapper(small_cfg(), INTR, [-1] * 3, [1] * 3, device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(MapperError, match="no CUDA"):
+            Mapper(small_cfg(), INTR, [-1] * 3, [1] * 3, device="cuda")
+    with pytest.raises(MapperError, match="bounds"):
+        Mapper(small_cfg(), INTR, [0, 0, 0], [1, 1, 0])
+
+
+def test_profiles_resolve():
+    cpu = MappingConfig().resolved("cpu")
+    assert cpu.profile == "cpu" and cpu.hash_log2_table_size == 16
+    paper = MappingConfig().resolved("cuda")
+    assert paper.profile == "paper" and (paper.hash_levels, paper.hash_log2_table_size, paper.hash_features_per_level) == (16, 19, 2)
+    # explicit values win over the profile
+    assert MappingConfig(profile="paper", rays_per_step=7).resolved("cpu").rays_per_step == 7
+
+
+def test_schedules():
+    cfg = MappingConfig(lr=1e-2, lr_warmup_iters=100, lr_decay_iters=1000, lr_decay_factor=0.1, lr_min=1e-5)
+    assert lr_at(cfg, 0) == pytest.approx(1e-4)
+    assert lr_at(cfg, 99) == pytest.approx(1e-2)
+    assert lr_at(cfg, 1100) == pytest.approx(1e-3)
+    assert lr_at(cfg, 10**6) == pytest.approx(1e-5)
+    w = keyframe_weights(10, recent_window=2, recent_fraction=0.5)
+    assert w.sum() == pytest.approx(1.0)
+    assert w[-1] == pytest.approx(0.05 + 0.25) and w[0] == pytest.approx(0.05)
+    np.testing.assert_allclose(keyframe_weights(4, 5, 0.0), 0.25)
+
+
+def test_recent_keyframes_are_picked_more_often():
+    m = make_mapper(6, recent_window=2, recent_fraction=0.8)
+    counts = {}
+    ids = m.keyframe_ids
+    for _ in range(600):
+        kf = m._pick_keyframes()[0]
+        k = [i for i in ids if m._keyframes[i] is kf][0]
+        counts[k] = counts.get(k, 0) + 1
+    assert counts[5] + counts[4] > 0.75 * 600
+    assert counts.get(0, 0) > 0
+
+
+def test_tiny_scene_converges_and_renders():
+    torch.set_num_threads(1)
+    m = make_mapper(6)
+    first = m.step(1)
+    m.step(199)
+    last = m.step(20)
+    assert m.iterations == 220
+    assert last.loss < first.loss / 5, (first, last)
+    assert set(last.terms) == {"color", "depth", "semantic", "sdf", "free_space"}
+    # a held-out view between two keyframes, a little higher
+    a = np.pi / 6
+    T = look_at(np.array([0.6 * np.cos(a), 0.0, 0.6 * np.sin(a)]), np.zeros(3))
+    rgb, depth, sem = cast(T)
+    out = m.render(T)
+    assert out["rgb"].dtype == np.uint8 and out["rgb"].shape == (48, 64, 3)
+    assert out["depth"].dtype == np.float32 and out["normal"].shape == (48, 64, 3)
+    assert out["semantic_rgb"].shape == (48, 64, 3) and out["acc"].shape == (48, 64)
+    hit = out["depth"] > 0
+    assert hit.mean() > 0.9
+    assert np.median(np.abs(out["depth"][hit] - depth[hit])) < 0.05
+    # the ball is rendered red in the semantic colour, the walls blue
+    ball = (sem[..., 0] == 255) & hit
+    assert ball.sum() > 20
+    assert (out["semantic_rgb"][ball][:, 0] > 128).mean() > 0.8
+    # queries: free space in front of the ball is positive, its surface near zero
+    sdf = m.sdf(np.array([[0.0, 0.0, 0.6], [0.0, 0.0, 0.35]]))
+    assert sdf[0] > 0.03 and abs(sdf[1]) < 0.05
+    col = m.color(torch.zeros(2, 3, dtype=torch.float64))
+    assert isinstance(col, torch.Tensor) and col.shape == (2, 3)
+
+
+def test_local_frame_gives_the_same_map():
+    """A mapper centred elsewhere sees the same world: identical training, identical world queries."""
+    a = make_mapper(3)
+    b = make_mapper(3, centre=(0.4, -0.3, 0.2))
+    a.step(5)
+    b.step(5)
+    pts = np.random.default_rng(0).uniform(-0.9, 0.9, (50, 3))
+    np.testing.assert_allclose(a.sdf(pts), b.sdf(pts), atol=2e-4)

@@ -1,0 +1,86 @@
+"""An analytic sphere SDF, rendered from a pose without measured depth, gives the right depth and normals."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from semslam.geometry import Intrinsics, make_T
+from semslam.render import RenderSettings, render_image, render_rays
+
+
+class SphereField:
+    """Stands in for SemanticSDFField: sphere of radius r at c; colour = normal-ish, semantic red."""
+
+    def __init__(self, c=(0.2, -0.1, 3.0), r=0.8):
+        self.c = torch.tensor(c)
+        self.r = r
+        self.bounds_min = torch.tensor([-3.0, -3.0, -1.0])
+        self.bounds_max = torch.tensor([3.0, 3.0, 6.0])
+        self.finest_cell_m = 0.005
+
+    def sdf(self, p):
+        return (p - self.c).norm(dim=-1) - self.r
+
+    def sdf_and_feature(self, p):
+        return self.sdf(p), p
+
+    def color(self, geo):
+        return ((geo - self.c) / self.r * 0.5 + 0.5).clamp(0, 1)
+
+    def semantic(self, geo):
+        return torch.tensor([1.0, 0.0, 0.0]).expand(geo.shape[0], 3)
+
+    def sdf_gradient(self, p, eps):
+        n = p - self.c
+        return n / n.norm(dim=-1, keepdim=True)
+
+
+def analytic_depth(intr, T, c, r):
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width].astype(np.float64)
+    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    dw = d @ T[:3, :3].T
+    oc = T[:3, 3] - c
+    a = (dw * dw).sum(1)
+    b = dw @ oc
+    disc = b * b - a * (oc @ oc - r * r)
+    t = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, 0.0)
+    return t.reshape(intr.height, intr.width), dw.reshape(intr.height, intr.width, 3)
+
+
+def test_sphere_depth_and_normals():
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    angle = 0.2
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    T = make_T(R, [0.3, 0.0, 0.1])
+    field = SphereField()
+    c = field.c.numpy().astype(np.float64)
+    settings = RenderSettings(n_coarse=64, n_fine=48, band=0.05, near=0.05, chunk=1000)
+    out = render_image(field, 400.0, intr, torch.from_numpy(T).float(), settings)
+    assert out["rgb"].shape == (48, 64, 3) and out["depth"].shape == (48, 64) and out["normal"].shape == (48, 64, 3)
+    depth_ref, dw = analytic_depth(intr, T, c, 0.8)
+    hit = depth_ref > 0
+    assert 0.2 < hit.mean() < 0.9
+    got = out["depth"].numpy()
+    # silhouette agrees away from the rim, depth within 3 mm inside it
+    inner = hit & (np.abs(got - depth_ref) < 1.0)
+    assert (got[~hit] == 0).mean() > 0.97
+    assert inner.sum() > 0.95 * hit.sum()
+    assert np.median(np.abs(got[inner] - depth_ref[inner])) < 0.003
+    p = T[:3, 3] + depth_ref[..., None] * dw
+    n_ref = (p - c) / 0.8
+    cos = (out["normal"].numpy()[inner] * n_ref[inner]).sum(-1)
+    assert np.median(cos) > 0.999
+    sem = out["sem"].numpy()[inner]
+    assert np.allclose(sem.mean(0), [1.0, 0.0, 0.0], atol=0.05)
+
+
+def test_render_rays_on_known_samples():
+    field = SphereField(c=(0.0, 0.0, 2.0), r=0.5)
+    o = torch.zeros(1, 3)
+    d = torch.tensor([[0.0, 0.0, 1.0]])
+    t = torch.linspace(1.0, 2.0, 201)[None]
+    r = render_rays(field, o, d, t, 2000.0)
+    assert abs(float(r["depth"][0]) - 1.5) < 2e-3
+    assert abs(float(r["acc"][0]) - 1.0) < 1e-3
+    assert r["weights"].shape == (1, 200) and r["sem"].shape == (1, 3)

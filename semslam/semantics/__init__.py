@@ -1,9 +1,9 @@
 """Semantic label encoding (palette colours) and label sources."""
 
+from semslam.semantics.config import InconsistencyConfig, SemanticsConfig
 from semslam.semantics.labels import (
     DatasetLabels,
     FolderLabels,
-    InconsistencyConfig,
     InconsistentLabels,
     LabelSource,
     make_inconsistent,
@@ -21,6 +21,7 @@ __all__ = [
     "Palette",
     "PaletteError",
     "PanopticPalette",
+    "SemanticsConfig",
     "make_inconsistent",
     "make_label_source",
 ]

@@ -13,7 +13,6 @@ Every source answers ``labels(frame) -> (H, W) int32 or None`` (None: no labels 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Optional, Protocol, Sequence, runtime_checkable
 
@@ -21,7 +20,8 @@ import cv2
 import numpy as np
 
 from semslam.data.frame import RGBDFrame
-from semslam.errors import DatasetError, SemslamError
+from semslam.errors import ConfigError, DatasetError
+from semslam.semantics.config import InconsistencyConfig
 
 
 @runtime_checkable
@@ -36,35 +36,6 @@ class DatasetLabels:
 
     def labels(self, frame: RGBDFrame) -> Optional[np.ndarray]:
         return None if frame.semantic is None else np.asarray(frame.semantic, dtype=np.int32)
-
-
-@dataclass(frozen=True)
-class InconsistencyConfig:
-    """Strengths of the label corruption.
-
-    - ``swap_prob``: per frame, each class present is relabelled as another class with this probability.
-    - ``jitter_px``: class boundaries move by up to this many pixels (a smooth random warp of the label
-      map, so regions grow and shrink near boundaries only); 0 disables it.
-    - ``jitter_scale_px``: spatial scale of that warp (larger = smoother boundary shifts).
-    - ``drop_prob``: each connected segment of a class is set to 0 (unknown) with this probability.
-    - ``seed``: with the frame index, fixes every random choice.
-    """
-
-    swap_prob: float = 0.2
-    jitter_px: int = 4
-    jitter_scale_px: int = 48
-    drop_prob: float = 0.1
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("swap_prob", "drop_prob"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise SemslamError(f"inconsistent labels: {name} must be in [0, 1], got {v}")
-        if self.jitter_px < 0:
-            raise SemslamError(f"inconsistent labels: jitter_px must be >= 0, got {self.jitter_px}")
-        if self.jitter_scale_px < 1:
-            raise SemslamError(f"inconsistent labels: jitter_scale_px must be >= 1, got {self.jitter_scale_px}")
 
 
 def swap_classes(
@@ -259,6 +230,6 @@ def make_label_source(
     if spec.startswith("folder:"):
         path = spec[len("folder:"):]
         if not path:
-            raise SemslamError("label source 'folder:' needs a path, e.g. folder:/data/labels")
+            raise ConfigError("label source 'folder:' needs a path, e.g. folder:/data/labels")
         return FolderLabels(Path(path).expanduser(), stems=stems, raw_indices=raw_indices)
-    raise SemslamError(f"unknown label source '{spec}' (expected dataset, inconsistent or folder:PATH)")
+    raise ConfigError(f"unknown label source '{spec}' (expected dataset, inconsistent or folder:PATH)")

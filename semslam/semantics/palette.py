@@ -33,7 +33,8 @@ _FIXED_COLOURS = np.array(
 )
 
 _GOLDEN = 0.618033988749895
-#: default distance under which a rendered colour counts as a palette colour (about 40/255 per channel)
+#: default distance under which a rendered colour counts as a palette colour (about 37/255 per
+#: channel when all three are off); the same default as ``SemanticsConfig.max_distance``
 DEFAULT_MAX_DISTANCE = 0.25
 #: instance ids stay below this in the (class, instance) key
 _KEY = np.int64(1) << 32

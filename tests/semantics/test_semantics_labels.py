@@ -142,3 +142,20 @@ def test_folder_source_errors(tmp_path):
         FolderLabels(tmp_path)
     with pytest.raises(SemslamError, match="unknown label source"):
         make_label_source("mask2former")
+
+
+def test_semantics_config_from_dict():
+    from semslam.config.typed import from_dict
+    from semslam.errors import ConfigError
+    from semslam.semantics.config import SemanticsConfig
+
+    cfg = from_dict(SemanticsConfig, {"labels": "inconsistent", "inconsistency": {"swap_prob": 0.4, "seed": 3}})
+    assert cfg.inconsistency == InconsistencyConfig(swap_prob=0.4, seed=3)
+    src = make_label_source(cfg.labels, inconsistency=cfg.inconsistency)
+    assert isinstance(src, InconsistentLabels) and src.cfg.swap_prob == 0.4
+    with pytest.raises(ConfigError, match="semantics.labels"):
+        from_dict(SemanticsConfig, {"labels": "folder:"})
+    with pytest.raises(ConfigError, match="drop_prob"):
+        from_dict(SemanticsConfig, {"inconsistency": {"drop_prob": -0.1}})
+    with pytest.raises(ConfigError):
+        from_dict(SemanticsConfig, {"labelz": "dataset"})

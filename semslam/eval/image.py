@@ -201,7 +201,13 @@ class _LpipsAlex:
         feats = {k[len("features."):]: v for k, v in sd.items() if k.startswith("features.")}
         self.features.load_state_dict(feats)
         lin = torch.load(lin_path, map_location="cpu", weights_only=True)
-        self.lin = [lin[f"lin{i}.model.1.weight"].float() for i in range(5)]
+        # saved with dropout before each 1x1 conv (model.1), or without it (model.0)
+        self.lin = []
+        for i in range(5):
+            key = next((k for k in (f"lin{i}.model.1.weight", f"lin{i}.model.0.weight") if k in lin), None)
+            if key is None:
+                raise SemslamError(f"LPIPS weights '{lin_path}' have no lin{i} layer")
+            self.lin.append(lin[key].float())
         self.relu_after = {1, 4, 7, 9, 11}
         self.features.eval()
 

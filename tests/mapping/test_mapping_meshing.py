@@ -141,3 +141,22 @@ def test_cull_with_depth_drops_what_is_hidden_behind_the_measured_surface():
         cull_outside_frusta(scene, np.eye(4)[None], intr, depths=np.ones((1, 40, 100)))
     with pytest.raises(MeshingError, match="2 intrinsics for 1 keyframes"):
         cull_outside_frusta(scene, np.eye(4)[None], [intr, intr])
+
+
+def test_observed_bounds_of_a_floor_view():
+    from semslam.mapping.meshing import observed_bounds
+
+    intr = Intrinsics(fx=50, fy=50, cx=39.5, cy=29.5, width=80, height=60)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], dtype=np.float64)  # looking down
+    T[:3, 3] = [1.0, 2.0, 1.5]
+    depth = np.full((1, 60, 80), 1.5, np.float32)
+    depth[0, 0, 0] = 50.0  # a far outlier beyond max_depth is ignored
+    lo, hi = observed_bounds(depth, T[None], intr, margin=0.1, pixel_stride=1)
+    half_x, half_y = 39.5 / 50 * 1.5, 29.5 / 50 * 1.5
+    assert np.allclose(lo, [1 - half_x - 0.1, 2 - half_y - 0.1, -0.1])
+    assert np.allclose(hi, [1 + half_x + 0.1, 2 + half_y + 0.1, 0.1])
+    with pytest.raises(MeshingError, match="no valid depth"):
+        observed_bounds(np.zeros((1, 60, 80)), T[None], intr)
+    with pytest.raises(MeshingError, match="2 depth maps but 1 poses"):
+        observed_bounds(np.ones((2, 60, 80)), T[None], intr)

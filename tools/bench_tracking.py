@@ -1,0 +1,194 @@
+#!/usr/bin/env python
+"""Tracking speed and accuracy: the bare ORB-SLAM3 tracker, then the full app, on the same frames.
+
+  python tools/bench_tracking.py [--dataset ../shared/data/7scenes-redkitchen --format 7scenes]
+                                 [--vocabulary PATH] [--json PATH] [--no-app] [--repeat N]
+
+Bare: every frame is loaded into memory first, then ``OrbSlam3Tracker.track`` runs on each (the
+binding call plus semslam's bookkeeping; the binding call alone is reported as
+``binding_ms_per_frame``); ATE of the final trajectory against the reference (SE3, or Sim3 with
+``--monocular``). App: ``semslam-app --realtime --tracker orbslam3`` on the same frames, mapping on
+with its default budget; its run folder's metrics.json gives the tracker's time per frame and the
+frames it dropped. JSON keys: ``bare_ms_per_frame``, ``app_ms_per_frame``, ``ratio`` (bare / app),
+``app_dropped_frames``, plus the ATEs and frame counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = REPO.parent / "shared" / "data" / "7scenes-redkitchen"
+
+
+def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocular: bool, max_frames: Optional[int],
+             depth_sparsity: float = 0.0) -> Dict[str, Any]:
+    """Run the tracker in this process on preloaded frames; timings and ATE."""
+    from semslam.data.registry import open_dataset
+    from semslam.eval.trajectory import Trajectory, ate, from_tracker
+    from semslam.tracking.base import MapEventKind
+    from semslam.tracking.config import OrbSlam3Config
+    from semslam.tracking.orbslam3 import OrbSlam3Tracker
+
+    opts = {"max_frames": max_frames} if max_frames else {}
+    if depth_sparsity:
+        opts["depth_sparsity"] = depth_sparsity
+    seq = open_dataset(dataset, format=fmt, **opts)
+    frames = list(seq)
+    with tempfile.TemporaryDirectory() as work:
+        trk = OrbSlam3Tracker(seq.intrinsics, OrbSlam3Config(vocabulary=vocabulary, monocular=monocular),
+                              work_dir=work, fps=seq.fps)
+        binding_s = 0.0
+        total_s = 0.0
+        tracked = 0
+        loops, maps, keyframes = [], set(), 0
+        # time the binding call alone by wrapping it
+        system = trk._system
+        name = "process_mono_enhanced" if monocular else "process_rgbd_enhanced"
+        inner = getattr(system, name)
+
+        class _Timed:
+            def __getattr__(self, a):
+                return getattr(system, a)
+
+        timed = _Timed()
+
+        def call(*a):
+            nonlocal binding_s
+            t = time.perf_counter()
+            r = inner(*a)
+            binding_s += time.perf_counter() - t
+            return r
+
+        setattr(timed, name, call)
+        trk._system = timed
+        for f in frames:
+            t = time.perf_counter()
+            out = trk.track(f)
+            total_s += time.perf_counter() - t
+            tracked += out.tracked
+            keyframes += out.is_keyframe
+            maps.add(out.map_id)
+            loops += [e.detail for e in out.events if e.kind == MapEventKind.LOOP_CLOSURE]
+        trk._system = system
+        traj = trk.trajectory()
+        trk.close()
+    res: Dict[str, Any] = {
+        "frames": len(frames), "tracked": tracked, "keyframes": keyframes, "maps": len(maps),
+        "loop_closures": len(loops), "loop_details": loops,
+        "bare_ms_per_frame": 1000 * total_s / len(frames), "binding_ms_per_frame": 1000 * binding_s / len(frames),
+    }
+    ref = seq.reference_poses()
+    if ref is not None and traj:
+        ref_traj = Trajectory(np.array([f.timestamp for f in frames]), ref)
+        main_map = max(maps, key=lambda m: sum(1 for _, _, mm in traj if mm == m))
+        r = ate(ref_traj, from_tracker(traj, main_map), align="sim3" if monocular else "se3")
+        res.update(ate_rmse_m=r.stats.rmse, ate_max_m=r.stats.max, ate_poses=r.stats.n, ate_map=main_map)
+    return res
+
+
+def _find(d: Any, keys) -> Optional[Any]:
+    """The first value under any of ``keys`` in a nested dict."""
+    if isinstance(d, dict):
+        for k in keys:
+            if k in d:
+                return d[k]
+        for v in d.values():
+            hit = _find(v, keys)
+            if hit is not None:
+                return hit
+    return None
+
+
+def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_frames: Optional[int], out: Path) -> Dict[str, Any]:
+    """Run ``semslam-app --realtime --tracker orbslam3`` and read its metrics.json."""
+    cmd = [sys.executable, "-m", "semslam_app", "--dataset", dataset, "--tracker", "orbslam3", "--realtime",
+           "--viewer", "none", "--output", str(out)]
+    if fmt:
+        cmd += ["--format", fmt]
+    if max_frames:
+        cmd += ["--max-frames", str(max_frames)]
+    if vocabulary:
+        cmd += ["--set", f"tracking.orbslam3.vocabulary={vocabulary}"]
+    t = time.time()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    res: Dict[str, Any] = {"app_command": " ".join(cmd), "app_returncode": proc.returncode, "app_wall_s": time.time() - t}
+    if proc.returncode != 0:
+        res["app_error"] = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        return res
+    metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
+    res["app_ms_per_frame"] = _find(metrics, ["track_ms_per_frame", "tracker_ms_per_frame", "ms_per_frame"])
+    res["app_dropped_frames"] = _find(metrics, ["dropped_frames", "dropped"])
+    res["app_loop_closures"] = _find(metrics, ["loop_closures"])
+    if (out / "reference.txt").is_file() and (out / "trajectory.txt").is_file():
+        from semslam_app.eval_cli import evaluate_run
+
+        rows, _ = evaluate_run(out)
+        res["app_ate_rmse_m"] = rows[0].ate.rmse
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", default=str(DEFAULT_DATA))
+    ap.add_argument("--format", default=None, help="loader of a dataset folder (default: 7scenes for the default data)")
+    ap.add_argument("--vocabulary", default=None, help="vocabulary (default: the shipped one)")
+    ap.add_argument("--monocular", action="store_true")
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--depth-sparsity", type=float, default=0.0)
+    ap.add_argument("--repeat", type=int, default=1, help="bare runs (ORB-SLAM3 is multi-threaded: results vary)")
+    ap.add_argument("--no-app", action="store_true", help="bare tracker only")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    fmt = args.format or ("7scenes" if Path(args.dataset) == DEFAULT_DATA else None)
+    if Path(args.dataset) == DEFAULT_DATA and not DEFAULT_DATA.is_dir():
+        print(f"bench_tracking: error: {DEFAULT_DATA} is absent", file=sys.stderr)
+        return 2
+    from semslam.errors import SemslamError
+
+    try:
+        runs = [bare_run(args.dataset, fmt, args.vocabulary, args.monocular, args.max_frames, args.depth_sparsity)
+                for _ in range(args.repeat)]
+        res: Dict[str, Any] = {"dataset": args.dataset, "runs": runs}
+        res["bare_ms_per_frame"] = float(np.median([r["bare_ms_per_frame"] for r in runs]))
+        res["binding_ms_per_frame"] = float(np.median([r["binding_ms_per_frame"] for r in runs]))
+        if all("ate_rmse_m" in r for r in runs):
+            res["ate_rmse_m"] = float(np.median([r["ate_rmse_m"] for r in runs]))
+        res["app_ms_per_frame"] = None
+        res["ratio"] = None
+        res["app_dropped_frames"] = None
+        if not args.no_app:
+            with tempfile.TemporaryDirectory() as tmp:
+                res.update(app_run(args.dataset, fmt, args.vocabulary, args.max_frames, Path(tmp) / "run"))
+            if res.get("app_ms_per_frame"):
+                res["ratio"] = res["bare_ms_per_frame"] / float(res["app_ms_per_frame"])
+    except SemslamError as e:
+        print(f"bench_tracking: error: {e}", file=sys.stderr)
+        return 2
+    for r in runs:
+        print(f"bare: {r['frames']} frames, {r['tracked']} tracked, {r['keyframes']} keyframes, {r['maps']} map(s), "
+              f"{r['loop_closures']} loop closure(s), {r['bare_ms_per_frame']:.1f} ms/frame "
+              f"(binding {r['binding_ms_per_frame']:.1f}), ATE {r.get('ate_rmse_m', float('nan')) * 100:.2f} cm")
+    if not args.no_app:
+        if res.get("app_ms_per_frame") is not None:
+            print(f"app: {res['app_ms_per_frame']:.1f} ms/frame, ratio bare/app {res['ratio']:.3f}, "
+                  f"dropped {res['app_dropped_frames']}")
+        else:
+            print(f"app: no tracker timing ({res.get('app_error', 'metrics.json lacks track_ms_per_frame')})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -10,6 +10,7 @@ from semslam.data.config import DatasetConfig
 from semslam.ipc.config import TransportConfig
 from semslam.keyframes.config import KeyframesConfig
 from semslam.mapping.config import MappingConfig
+from semslam.semantics.config import SemanticsConfig
 from semslam.tracking.config import TrackingConfig
 from semslam.viz.config import ViewerConfig
 
@@ -24,6 +25,7 @@ class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     keyframes: KeyframesConfig = field(default_factory=KeyframesConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    semantics: SemanticsConfig = field(default_factory=SemanticsConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     transport: TransportConfig = field(default_factory=TransportConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)

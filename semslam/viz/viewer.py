@@ -3,7 +3,10 @@
 Modes (``ViewerConfig.mode``):
 
 - ``save``: write ``recording.rrd`` (the path the caller gives); headless, the default.
-- ``spawn``: start the native rerun viewer (needs a display) and stream to it.
+- ``spawn``: start the native rerun viewer (needs a display) on ``bind:grpc_port`` and stream to it;
+  like ``rr.spawn`` it reuses a viewer already listening there and leaves the window open after
+  the run (its own session, so a Ctrl-C in the terminal does not close it). ``rr.spawn`` itself is
+  not used because its viewer listens on 0.0.0.0.
 - ``connect``: stream to a running viewer or server at ``ViewerConfig.url``.
 - ``serve``: host a gRPC server on ``bind:grpc_port`` (in this process) and, with ``web_viewer``,
   the web viewer on ``bind:web_port``; both bind loopback unless told otherwise. rerun-sdk 0.41's
@@ -13,6 +16,9 @@ Modes (``ViewerConfig.mode``):
   through a wrapper script, so that stopping it stops the server) run as a child that also dies
   with this process.
 - ``none``: every call is a no-op (rerun is not touched).
+
+A viewer that dies or never answers does not stop the caller: logging never raises for it, and
+``close`` reports a failed final flush as a warning instead of raising.
 
 Every ``log_*`` call sets its own timelines (``frame`` or ``iteration``) after clearing the
 stream's time, so one kind of data never inherits the other's time.
@@ -24,8 +30,11 @@ import ctypes
 import importlib.util
 import os
 import signal
+import socket
 import subprocess
+import sys
 import urllib.parse
+import warnings
 from pathlib import Path
 from typing import Dict, Iterable, Mapping, Optional, Sequence, Union
 
@@ -68,12 +77,44 @@ def rerun_cli_binary() -> Path:
     return exe
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    # Linux: the web-viewer child gets SIGTERM when this process dies, even by SIGKILL.
+def _port_open(host: str, port: int) -> bool:
+    """True when something accepts TCP connections on ``host:port`` (``0.0.0.0`` = loopback)."""
+    host = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+        with socket.create_connection((host, port), timeout=0.5):
+            return True
     except OSError:
-        pass
+        return False
+
+
+def _load_prctl():
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # not Linux
+        return None
+
+
+# resolved once here: the child between fork and exec must not dlopen (other threads may hold its lock)
+_PRCTL = _load_prctl()
+_PR_SET_PDEATHSIG = 1
+
+
+def _port_free(host: str, port: int) -> bool:
+    """True when a TCP server could bind ``host:port`` now."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    # Linux: the web-viewer child gets SIGTERM when the thread that started it dies (even by SIGKILL)
+    if _PRCTL is not None:
+        _PRCTL(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 class Viewer:
@@ -107,8 +148,7 @@ class Viewer:
             self.rec.connect_grpc(url, default_blueprint=blueprint)
             self.urls["grpc"] = url
         elif self.mode == "spawn":
-            self.rec.spawn(port=cfg.grpc_port, default_blueprint=blueprint)
-            self.urls["grpc"] = f"rerun+http://127.0.0.1:{cfg.grpc_port}/proxy"
+            self._spawn(blueprint)
         elif self.mode == "serve":
             self._serve(blueprint)
         else:  # ViewerConfig validates the mode; a hand-built one may not
@@ -116,17 +156,42 @@ class Viewer:
 
     # -- lifecycle ------------------------------------------------------------------------------------
 
+    def _grpc_url(self) -> str:
+        cfg = self.config
+        host = "127.0.0.1" if cfg.bind in ("0.0.0.0", "::") else cfg.bind
+        if ":" in host:
+            host = f"[{host}]"
+        return f"rerun+http://{host}:{cfg.grpc_port}/proxy"
+
+    def _spawn(self, blueprint) -> None:
+        cfg = self.config
+        url = self._grpc_url()
+        if not _port_open(cfg.bind, cfg.grpc_port):
+            if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+                raise ViewerError("viewer: mode 'spawn' needs a display (DISPLAY or WAYLAND_DISPLAY is unset); "
+                                  "use 'save', 'serve' or 'connect'")
+            cmd = [str(rerun_cli_binary()), "--bind", cfg.bind, "--port", str(cfg.grpc_port), "--expect-data-soon"]
+            try:
+                subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                 start_new_session=True)
+            except OSError as e:
+                raise ViewerError(f"viewer: cannot start the rerun viewer: {e}") from None
+        # the gRPC client retries until the viewer listens, buffering meanwhile
+        self.rec.connect_grpc(url, default_blueprint=blueprint)
+        self.urls["grpc"] = url
+
     def _serve(self, blueprint) -> None:
         cfg = self.config
+        # rerun only logs an error when the port is taken; check first so the user gets one line
+        for what, port in (("gRPC", cfg.grpc_port), ("web viewer", cfg.web_port if cfg.web_viewer else None)):
+            if port is not None and not _port_free(cfg.bind, port):
+                raise ViewerError(f"viewer: cannot serve {what} on {cfg.bind}:{port}: the port is in use")
         try:
             sink = rr.GrpcServerSink(bind_ip=cfg.bind, port=cfg.grpc_port, server_memory_limit=cfg.memory_limit)
             self.rec.set_sinks(sink, default_blueprint=blueprint)
         except Exception as e:  # rerun raises a plain RuntimeError when the port is taken
             raise ViewerError(f"viewer: cannot serve gRPC on {cfg.bind}:{cfg.grpc_port}: {e}") from None
-        host = "127.0.0.1" if cfg.bind in ("0.0.0.0", "127.0.0.1") else cfg.bind
-        if ":" in host:
-            host = f"[{host}]"
-        grpc_url = f"rerun+http://{host}:{cfg.grpc_port}/proxy"
+        grpc_url = self._grpc_url()
         self.urls["grpc"] = grpc_url
         if cfg.web_viewer:
             cmd = [str(rerun_cli_binary()), "--serve-web", "--bind", cfg.bind,
@@ -136,16 +201,24 @@ class Viewer:
                                              stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)
             except OSError as e:
                 raise ViewerError(f"viewer: cannot start the rerun web viewer: {e}") from None
-            self.urls["web"] = f"http://{host}:{cfg.web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+            web_host = grpc_url.split("//", 1)[1].rsplit(":", 1)[0]
+            self.urls["web"] = f"http://{web_host}:{cfg.web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
 
     @property
     def enabled(self) -> bool:
         return self.rec is not None and not self._closed
 
-    def flush(self) -> None:
-        """Push everything logged so far to the sink."""
-        if self.enabled:
-            self.rec.flush(timeout_sec=5.0)
+    def flush(self, timeout_s: float = 5.0) -> bool:
+        """Push everything logged so far to the sink; False (and a warning) when the sink does not
+        take it in ``timeout_s`` (a dead or unreachable viewer)."""
+        if not self.enabled:
+            return True
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except RuntimeError as e:  # rerun's gRPC client gives up on an unreachable viewer
+            warnings.warn(f"viewer: flush failed: {e}", RuntimeWarning, stacklevel=2)
+            return False
+        return True
 
     def close(self) -> None:
         """Flush, close the sink (the .rrd is complete after this) and stop the web viewer. Idempotent."""
@@ -153,7 +226,7 @@ class Viewer:
             return
         if self.rec is not None:
             try:
-                self.flush()
+                self.flush(timeout_s=1.0)
             finally:
                 self.rec.disconnect()
         self._closed = True

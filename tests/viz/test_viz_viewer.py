@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import time
 import urllib.request
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +20,7 @@ from semslam.geometry import Intrinsics, make_T
 from semslam.semantics.palette import Palette
 from semslam.viz import paths
 from semslam.viz.config import ViewerConfig
-from semslam.viz.viewer import Viewer, ViewerError
+from semslam.viz.viewer import Viewer, ViewerError, rerun_cli_binary
 
 INTR = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
 
@@ -143,6 +146,54 @@ def test_serve_answers_on_loopback_only():
         time.sleep(0.2)
     if Path("/proc/net/tcp").exists():
         assert not _listening_addresses(grpc_port) and not _listening_addresses(web_port)
+
+
+def test_serve_refuses_a_taken_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        with pytest.raises(ViewerError, match="in use"):
+            Viewer(ViewerConfig(mode="serve", grpc_port=s.getsockname()[1], web_viewer=False))
+
+
+def test_connect_streams_to_a_grpc_server(tmp_path):
+    """``connect`` mode against rerun's own gRPC server saving what it receives."""
+    port = _free_port()
+    rrd = tmp_path / "received.rrd"
+    server = subprocess.Popen([str(rerun_cli_binary()), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
+                               "--save", str(rrd)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        assert _wait_connect(port)
+        v = Viewer(ViewerConfig(mode="connect", url=f"rerun+http://127.0.0.1:{port}/proxy"))
+        v.log_text("over grpc")
+        v.log_mesh(0, (2, 0, -1), np.zeros((3, 3)), np.array([[0, 1, 2]]))
+        v.close()
+        got: set = set()
+        end = time.monotonic() + 20
+        while time.monotonic() < end and not {paths.LOG, "world/mesh/0/2_0_-1"} <= got:
+            time.sleep(0.3)
+            if rrd.exists():
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the file has no footer while the server runs
+                    try:
+                        store = rr.chunk.RrdReader(str(rrd)).stream().collect()
+                    except Exception:
+                        continue
+                got = {str(p).lstrip("/") for p in store.schema().entity_paths()}
+        assert {paths.LOG, "world/mesh/0/2_0_-1"} <= got
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def test_spawn_without_display_is_a_clear_error(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if not sys.platform.startswith("linux"):
+        pytest.skip("display detection is Linux-only")
+    with pytest.raises(ViewerError, match="needs a display"):
+        Viewer(ViewerConfig(mode="spawn", grpc_port=_free_port()))
 
 
 def test_config_validation():

@@ -11,7 +11,9 @@ so a pose update re-assigns it without the depth image.
 
 Workers of parked (non-active) maps are not started by routing: updates for their keyframes are
 still reported (in ``updated`` / ``added`` / ``removed``) so the caller can queue them or let a
-resumed worker re-read its keyframe set from ``keyframes_of``.
+resumed worker re-read its keyframe set from ``keyframes_of``; a parked map's subspace that gets
+its first keyframe that way is listed in ``new_parked_workers`` (it starts with the map, through
+``AtlasChange.start_workers``, if that map becomes active again).
 """
 
 from __future__ import annotations
@@ -59,6 +61,8 @@ class Routing:
     - ``updated``: keyframes still assigned whose pose changed (send the new pose).
     - ``removed``: keyframes no longer assigned (pose moved away, culled or reset).
     - ``start_workers``: workers of the active map that exist from now on (first keyframe).
+    - ``new_parked_workers``: subspaces of a non-active map that got their first keyframe (a pose
+      correction moved one there); no worker is started for them until that map is active again.
     - ``unknown``: ids in a pose update or removal that the manager does not hold.
     """
 
@@ -66,6 +70,7 @@ class Routing:
     updated: Dict[WorkerKey, List[int]] = field(default_factory=dict)
     removed: Dict[WorkerKey, List[int]] = field(default_factory=dict)
     start_workers: List[WorkerKey] = field(default_factory=list)
+    new_parked_workers: List[WorkerKey] = field(default_factory=list)
     unknown: List[int] = field(default_factory=list)
 
     def merge(self, other: "Routing") -> "Routing":
@@ -74,12 +79,14 @@ class Routing:
             for wk, ids in theirs.items():
                 mine.setdefault(wk, []).extend(ids)
         self.start_workers.extend(w for w in other.start_workers if w not in self.start_workers)
+        self.new_parked_workers.extend(w for w in other.new_parked_workers if w not in self.new_parked_workers)
         self.unknown.extend(other.unknown)
         return self
 
     @property
     def empty(self) -> bool:
-        return not (self.added or self.updated or self.removed or self.start_workers or self.unknown)
+        return not (self.added or self.updated or self.removed or self.start_workers or self.new_parked_workers
+                    or self.unknown)
 
     def workers(self) -> List[WorkerKey]:
         """Every worker this routing has something for."""
@@ -253,5 +260,6 @@ class KeyframeManagerCore:
         new_worker = key not in info.subspaces
         info.subspaces.setdefault(key, set()).add(kf_id)
         _add(routing.added, (info.map_id, key), kf_id)
-        if new_worker and info.map_id == self.active_map:
-            routing.start_workers.append((info.map_id, key))
+        if new_worker:
+            (routing.start_workers if info.map_id == self.active_map else routing.new_parked_workers).append(
+                (info.map_id, key))

@@ -87,6 +87,7 @@ def test_new_map_parks_active_map():
     # a correction of a parked map's keyframe is routed to it but starts no worker
     r = m.update_poses({0: _at(7.5)})
     assert r.added == {(0, (2, 0, 0)): [0]} and r.start_workers == []
+    assert r.new_parked_workers == [(0, (2, 0, 0))]
     # loop closure: nothing changes in the Atlas
     ch = m.on_map_event(MapEvent(MapEventKind.LOOP_CLOSURE, 1, 9))
     assert not ch.changed and m.active_map == 1

@@ -64,7 +64,7 @@ def point_keys(points: np.ndarray, size: float) -> np.ndarray:
 def subspace_keys(points: np.ndarray, size: float, margin: float = 0.0) -> Set[SubspaceKey]:
     """Keys of every cube (grown by ``margin``) that holds at least one of ``points: (N, 3)``."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    p = p[np.all(np.isfinite(p), axis=1)]
+    p = p[np.isfinite(p[:, 0] + p[:, 1] + p[:, 2])]  # NaN/inf propagate; faster than all(axis=1) on (N, 3)
     if len(p) == 0:
         return set()
     if margin <= 0.0:
@@ -74,26 +74,35 @@ def subspace_keys(points: np.ndarray, size: float, margin: float = 0.0) -> Set[S
         # keys of the 8 corners of the margin box around each point.
         lo = point_keys(p - margin, size)
         hi = point_keys(p + margin, size)
-        corners = [np.stack([(lo, hi)[a][:, 0], (lo, hi)[b][:, 1], (lo, hi)[c][:, 2]], axis=1)
-                   for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+        d = hi != lo
+        near_face = d[:, 0] | d[:, 1] | d[:, 2]  # only these points reach a neighbour
+        lo_b, hi_b = lo[near_face], hi[near_face]
+        corners = [lo] + [np.stack([(lo_b, hi_b)[a][:, 0], (lo_b, hi_b)[b][:, 1], (lo_b, hi_b)[c][:, 2]], axis=1)
+                          for a in (0, 1) for b in (0, 1) for c in (0, 1) if a or b or c]
         keys = np.concatenate(corners, axis=0)
     return {tuple(int(v) for v in row) for row in _unique_rows(keys)}
 
 
-_PACK_BITS = 21  # keys within +-2^20 cubes per axis (5 m cubes: +-5000 km) pack into one int64
-_PACK_OFF = 1 << (_PACK_BITS - 1)
+_DENSE_MAX = 1 << 20  # largest key bounding box (in cubes) marked in a dense occupancy array
 
 
 def _unique_rows(keys: np.ndarray) -> np.ndarray:
-    """Unique rows of ``keys: (N, 3) int64``; packs each row into one int64 (a 1-D unique is much
-    faster than ``np.unique(axis=0)``) when the indices fit."""
-    if len(keys) and np.abs(keys).max() < _PACK_OFF:
-        k = keys + _PACK_OFF
-        packed = np.unique((k[:, 0] << (2 * _PACK_BITS)) | (k[:, 1] << _PACK_BITS) | k[:, 2])
-        mask = (1 << _PACK_BITS) - 1
-        out = np.stack([packed >> (2 * _PACK_BITS), (packed >> _PACK_BITS) & mask, packed & mask], axis=1)
-        return out - _PACK_OFF
-    return np.unique(keys, axis=0)
+    """Unique rows of ``keys: (N, 3) int64``, sorted. A frustum's keys span a few cubes, so they
+    are marked in a dense occupancy array over their bounding box (O(N), no sort); far-flung keys
+    fall back to ``np.unique``."""
+    if len(keys) == 0:
+        return keys.reshape(0, 3)
+    kt = np.ascontiguousarray(keys.T)  # column-wise reductions are much faster on (3, N)
+    lo = kt.min(axis=1)
+    extent = kt.max(axis=1) - lo + 1
+    if int(np.prod(extent)) > _DENSE_MAX:
+        return np.unique(keys, axis=0)
+    kt -= lo[:, None]
+    occupied = np.zeros(int(np.prod(extent)), dtype=bool)
+    occupied[(kt[0] * extent[1] + kt[1]) * extent[2] + kt[2]] = True
+    flat = np.flatnonzero(occupied)
+    out = np.stack([flat // (extent[1] * extent[2]), (flat // extent[2]) % extent[1], flat % extent[2]], axis=1)
+    return out + lo
 
 
 def sorted_keys(keys: Iterable[SubspaceKey]) -> list:

@@ -30,7 +30,8 @@ class KeyframesConfig:
         if not self.subspace_size > 0:
             raise ConfigError(f"keyframes.subspace_size must be > 0, got {self.subspace_size}")
         if not 0 < self.near < self.far:
-            raise ConfigError(f"keyframes.near and keyframes.far must satisfy 0 < near < far, got {self.near}, {self.far}")
+            raise ConfigError(f"keyframes.near and keyframes.far must satisfy 0 < near < far, "
+                              f"got {self.near}, {self.far}")
         if self.stride < 1:
             raise ConfigError(f"keyframes.stride must be >= 1, got {self.stride}")
         if not 0 <= self.margin < self.subspace_size / 2:

@@ -96,7 +96,8 @@ class GtTracker:
             raise ValueError(f"frames must come in increasing index order: {frame.index} after {self._last_index}")
         self._last_index = frame.index
         if frame.T_world_cam is None:
-            raise DatasetError(f"frame {frame.index} has no reference pose; the gt tracker needs one")
+            raise DatasetError(f"frame {frame.index} has no reference pose; the gt tracker needs one "
+                               "(use the orbslam3 tracker)")
         T_world_cam = check_rigid(frame.T_world_cam, f"reference pose of frame {frame.index}")
 
         if self._is_lost(frame.index):

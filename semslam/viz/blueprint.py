@@ -23,7 +23,8 @@ def build_blueprint(workers: Sequence[WorkerKey] = ()) -> rrb.Blueprint:
     if workers:
         tabs = [
             rrb.Horizontal(
-                *(rrb.Spatial2DView(origin=paths.preview_path(m, k, ch), name=ch) for ch in ("rgb", "depth", "semantic")),
+                *(rrb.Spatial2DView(origin=paths.preview_path(m, k, ch), name=ch)
+                  for ch in ("rgb", "depth", "semantic")),
                 name=f"map {m} / {key_id(k)}",
             )
             for m, k in sorted(workers)

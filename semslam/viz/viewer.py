@@ -167,7 +167,8 @@ class Viewer:
         cfg = self.config
         url = self._grpc_url()
         if not _port_open(cfg.bind, cfg.grpc_port):
-            if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            has_display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            if sys.platform.startswith("linux") and not has_display:
                 raise ViewerError("viewer: mode 'spawn' needs a display (DISPLAY or WAYLAND_DISPLAY is unset); "
                                   "use 'save', 'serve' or 'connect'")
             cmd = [str(rerun_cli_binary()), "--bind", cfg.bind, "--port", str(cfg.grpc_port), "--expect-data-soon"]

@@ -68,6 +68,34 @@ def test_save_reads_back_with_expected_entities(tmp_path):
     assert expected <= got, expected - got
 
 
+def _columns(path: Path, entity: str) -> dict:
+    """Column name -> values (all rows, all chunks) of one entity of a saved recording."""
+    out: dict = {}
+    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
+        if str(chunk.entity_path).lstrip("/") == entity:
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                out.setdefault(name, []).extend(batch.column(name).to_pylist())
+    return out
+
+
+def test_image_stride_timelines_and_pinhole(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save", image_stride=2), recording_path=rrd) as v:
+        v.log_frame(7, INTR, np.eye(4), rgb=np.zeros((48, 64, 3), np.uint8))
+        v.log_stats(0, (0, 0, 0), 42, {"total": 0.25})
+    cam = _columns(rrd, paths.CAMERA)
+    assert cam["Pinhole:resolution"][0] == [[32.0, 24.0]]
+    K = np.array(cam["Pinhole:image_from_camera"][0][0]).reshape(3, 3).T  # stored column-major
+    np.testing.assert_allclose(K, [[INTR.fx / 2, 0, INTR.cx / 2], [0, INTR.fy / 2, INTR.cy / 2], [0, 0, 1]])
+    assert cam["frame"][0] == 7
+    rgb = _columns(rrd, paths.CAMERA_RGB)
+    assert rgb["Image:format"][0][0]["width"] == 32 and rgb["Image:format"][0][0]["height"] == 24
+    loss = _columns(rrd, "mapper/0/0_0_0/loss/total")
+    assert loss["iteration"] == [42] and "frame" not in loss  # stats do not inherit the frame time
+    assert loss["Scalars:scalars"] == [[0.25]]
+
+
 def test_two_viewers_record_separately(tmp_path):
     a, b = tmp_path / "a.rrd", tmp_path / "b.rrd"
     va = Viewer(ViewerConfig(mode="save"), recording_path=a)

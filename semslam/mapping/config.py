@@ -95,10 +95,11 @@ class MappingConfig:
     sharpness_iters: int = 5000
     #: colour heads skip samples whose interval weights are all below this (0: never skip)
     head_weight_threshold: float = 1e-4
-    render_coarse_samples: int = 96
-    render_fine_samples: int = 32
+    render_coarse_samples: int = 64
+    render_fine_samples: int = 24
     render_band: float = 0.05
-    render_chunk: int = 16384
+    #: rays per rendering chunk (memory: about n_fine * levels * 100 bytes per ray)
+    render_chunk: int = 2048
 
     # --- losses ---------------------------------------------------------------------------------
     w_color: float = 1.0

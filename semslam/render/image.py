@@ -19,11 +19,11 @@ class RenderSettings:
     """Sampling for novel views: ``n_coarse`` SDF-only march samples, ``n_fine`` samples in a band
     of half-width ``band`` (m) around the first crossing, rays from ``near`` (m), ``chunk`` rays at once."""
 
-    n_coarse: int = 96
-    n_fine: int = 32
+    n_coarse: int = 64
+    n_fine: int = 24
     band: float = 0.05
     near: float = 0.05
-    chunk: int = 16384
+    chunk: int = 2048
     #: no sign change but a coarse SDF below this (m) still counts as a surface (0: off)
     surface_eps: float = 0.01
     #: acc below this means "no surface": depth 0 (invalid) and normal 0 there

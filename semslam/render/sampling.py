@@ -91,6 +91,7 @@ def surface_guided_samples(
     n_fine: int,
     band: float,
     surface_eps: float = 0.0,
+    max_points: int = 65536,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Samples ``(N, n_fine)`` for rendering without measured depth, and ``hit: (N,)``.
 
@@ -98,11 +99,12 @@ def surface_guided_samples(
     ``n_fine`` samples then cover ``[t_hit - band, t_hit + band]``. A ray without a sign change
     whose smallest coarse SDF is below ``surface_eps`` (a surface the march grazed, or whose far
     side is not yet carved negative) is centred on that minimum instead. Other rays get ``n_fine``
-    uniform samples over ``[near, far]``. Call under ``torch.no_grad``.
+    uniform samples over ``[near, far]``. Call under ``torch.no_grad``; the SDF is evaluated
+    ``max_points`` at a time (the encoding's temporaries are ~100 bytes per point and level).
     """
     tc = stratified(near, far, n_coarse, perturb=False)
-    pts = origins[:, None, :] + tc[..., None] * dirs[:, None, :]
-    sdf = sdf_fn(pts.reshape(-1, 3)).reshape(tc.shape)
+    pts = (origins[:, None, :] + tc[..., None] * dirs[:, None, :]).reshape(-1, 3)
+    sdf = torch.cat([sdf_fn(pts[a : a + max_points]) for a in range(0, pts.shape[0], max_points)]).reshape(tc.shape)
     t_hit, hit = first_zero_crossing(tc, sdf)
     if surface_eps > 0:
         smin, imin = sdf.min(-1, keepdim=True)

@@ -1,0 +1,297 @@
+#!/usr/bin/env python
+"""Offline mapping with reference poses, then held-out evaluation.
+
+    python tools/map_offline.py --dataset synthetic/room0 --keyframe-every 10 --minutes 20 --output DIR
+        [--format 7scenes] [--labels {dataset,inconsistent,folder:PATH}] [--profile {auto,cpu,paper}]
+        [--device auto] [--eval-every 5] [--mesh-voxel 0.02] [--mapping KEY=VALUE ...]
+
+Every ``--keyframe-every``-th frame is a keyframe (with its reference pose); the mapper trains for
+``--minutes`` of wall time (evaluation is after and not counted). Held-out frames are all the other
+frames, every ``--eval-every``-th of them (1 = all): rendered from their reference pose without their
+depth, compared with their colour, depth and labels. Writes into DIR: ``mesh.ply``,
+``mesh_semantic.ply``, ``grid_XXXXXX.png`` (real vs rendered colour, depth, semantics),
+``checkpoint.pt`` and ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import cv2
+import numpy as np
+import yaml
+
+from semslam.config.typed import from_dict, to_dict
+from semslam.data.registry import open_dataset
+from semslam.errors import DatasetError, SemslamError
+from semslam.eval.image import depth_error_cm, lpips, psnr, ssim
+from semslam.eval.mesh import mesh_scores, observed_reference_points
+from semslam.eval.semantic import SemanticAccumulator
+from semslam.mapping.checkpoint import save_checkpoint
+from semslam.mapping.config import MappingConfig
+from semslam.mapping.cpu_tuning import configure_cpu
+from semslam.mapping.mapper import Mapper
+from semslam.mapping.meshing import color_vertices, cull_outside_frusta, extract_mesh, observed_bounds, semantic_mesh
+from semslam.semantics.config import InconsistencyConfig
+from semslam.semantics.labels import make_label_source
+from semslam.semantics.palette import Palette
+
+PROG = "map_offline"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("--dataset", required=True, help="name/scene (synthetic/room0, replica/room0) or a dataset folder")
+    p.add_argument("--format", default=None, help="loader of a dataset folder (7scenes, replica, tum, scannet, azure, synthetic)")
+    p.add_argument("--data-root", default=None, help="root of named datasets (default $SEMSLAM_DATA, then ./data)")
+    p.add_argument("--dataset-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="loader option (YAML value), e.g. register_color=true; repeatable")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the sequence")
+    p.add_argument("--keyframe-every", type=int, default=10, help="every N-th frame is a keyframe (default 10)")
+    p.add_argument("--minutes", type=float, default=20.0, help="training wall time in minutes (default 20)")
+    p.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
+    p.add_argument("--output", required=True, help="output folder")
+    p.add_argument("--labels", default="dataset", help="dataset, inconsistent or folder:PATH (default dataset)")
+    p.add_argument("--profile", default="auto", choices=["auto", "cpu", "paper"], help="network size (default auto: paper on CUDA)")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--mapping", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a mapping config key (YAML value), e.g. rays_per_step=2048; repeatable")
+    p.add_argument("--eval-every", type=int, default=5, help="evaluate every N-th held-out frame (default 5; 1 = all)")
+    p.add_argument("--grids", type=int, default=3, help="PNG grids for this many evaluated frames (default 3)")
+    p.add_argument("--mesh-voxel", type=float, default=0.02, help="marching-cubes voxel in metres (default 0.02)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _kv(items: List[str], what: str) -> Dict[str, object]:
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise SemslamError(f"{what} '{it}' must be KEY=VALUE")
+        k, v = it.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def mapping_config(args) -> MappingConfig:
+    over = _kv(args.mapping, "--mapping")
+    # Offline, every keyframe is known from the start: recency means nothing, so pick uniformly
+    # (an explicit --mapping recent_fraction=... still wins).
+    base = {"profile": args.profile, "recent_fraction": 0.0}
+    base.update(over)
+    return from_dict(MappingConfig, base, prefix="mapping")
+
+
+def depth_colour(depth: np.ndarray, vmax: float) -> np.ndarray:
+    """Turbo-coloured ``(H, W, 3)`` uint8 RGB of ``depth`` metres; invalid (0) is black."""
+    d = np.clip(depth / max(vmax, 1e-6), 0, 1)
+    c = cv2.applyColorMap((d * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+    c = c.copy()
+    c[depth <= 0] = 0
+    return c
+
+
+def write_grid(path: Path, rows: List[List[np.ndarray]]) -> None:
+    """PNG of image rows (each image (H, W, 3) uint8 RGB): left real, right rendered."""
+    img = np.concatenate([np.concatenate(r, axis=1) for r in rows], axis=0)
+    if not cv2.imwrite(str(path), img[..., ::-1]):
+        raise SemslamError(f"cannot write '{path}'")
+
+
+def _finite_or_none(x: Optional[float]) -> Optional[float]:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def run(args) -> Dict:
+    out_dir = Path(args.output)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if args.keyframe_every < 1 or args.eval_every < 1:
+        raise SemslamError("--keyframe-every and --eval-every must be >= 1")
+    configure_cpu(args.threads)
+    opts = _kv(args.dataset_option, "--dataset-option")
+    if args.max_frames is not None:
+        opts["max_frames"] = args.max_frames
+    ds = open_dataset(args.dataset, root=args.data_root, format=args.format, **opts)
+    if not ds.has_poses:
+        raise DatasetError(f"dataset '{args.dataset}' has no reference poses: offline mapping needs them")
+    n = len(ds)
+    kf_idx = list(range(0, n, args.keyframe_every))
+    held = [i for i in range(n) if i % args.keyframe_every != 0][:: args.eval_every]
+    intr = ds.intrinsics
+    log = lambda msg: print(f"[{PROG}] {msg}", file=sys.stderr, flush=True)  # noqa: E731
+    log(f"{ds!r}: {len(kf_idx)} keyframes, {len(held)} held-out frames to evaluate")
+
+    # --- labels and palette -----------------------------------------------------------------
+    class_names = getattr(ds, "class_names", None)
+    kf_frames = [ds[i] for i in kf_idx]
+    has_gt_labels = any(f.semantic is not None for f in kf_frames)
+    if class_names is not None:
+        num_classes = len(class_names)
+    else:
+        num_classes = 1 + max([int(f.semantic.max()) for f in kf_frames if f.semantic is not None] or [0])
+    source = make_label_source(
+        args.labels, inconsistency=InconsistencyConfig(seed=args.seed), num_classes=num_classes,
+        raw_indices=getattr(ds, "raw_indices", None),
+    )
+    palette = Palette.create(max(num_classes, 2), names=None)
+
+    # --- mapper -----------------------------------------------------------------------------
+    cfg = mapping_config(args)
+    poses = np.stack([f.T_world_cam for f in kf_frames])
+    depths = [f.depth for f in kf_frames]
+    margin = max(0.15, 2 * cfg.truncation)
+    bmin, bmax = observed_bounds(depths, poses, intr, margin=margin)
+    centre = 0.5 * (bmin + bmax)
+    mapper = Mapper(cfg, intr, bmin, bmax, centre=centre, device=args.device, seed=args.seed)
+    has_sem = False
+    for i, f in zip(kf_idx, kf_frames):
+        lab = source.labels(f)
+        sem_rgb = palette.encode(np.clip(lab, 0, palette.num_classes - 1)) if lab is not None else None
+        has_sem = has_sem or sem_rgb is not None
+        mapper.add_keyframe(i, f.rgb, f.depth, f.T_world_cam, sem_rgb)
+    log(f"bounds {np.round(bmin, 2).tolist()} .. {np.round(bmax, 2).tolist()}, profile {mapper.cfg.profile}, "
+        f"{mapper.num_parameters} parameters, device {mapper.device}")
+
+    # --- training (the timed part) ----------------------------------------------------------
+    budget = args.minutes * 60.0
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(budget), unit="s", desc="training", file=sys.stderr, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    chunk = 10
+    last = None
+    while True:
+        elapsed = time.perf_counter() - t0
+        if elapsed >= budget or (args.max_iterations is not None and mapper.iterations >= args.max_iterations):
+            break
+        k = chunk if args.max_iterations is None else min(chunk, args.max_iterations - mapper.iterations)
+        last = mapper.step(k)
+        if bar is not None:
+            bar.n = min(round(time.perf_counter() - t0), bar.total)
+            bar.set_postfix(it=mapper.iterations, loss=f"{last.loss:.4f}", s=f"{last.sharpness:.0f}", refresh=False)
+            bar.refresh()
+    train_seconds = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    log(f"trained {mapper.iterations} iterations in {train_seconds:.0f} s"
+        + (f" (last loss {last.loss:.4f}: {', '.join(f'{k} {v:.4f}' for k, v in last.terms.items())})" if last else ""))
+
+    # --- checkpoint -------------------------------------------------------------------------
+    info = save_checkpoint(mapper, out_dir / "checkpoint.pt")
+
+    # --- held-out evaluation ----------------------------------------------------------------
+    depth_sum = depth_px = 0.0
+    psnrs, ssims, lpipss = [], [], []
+    sem_acc, sem_in_acc = SemanticAccumulator(), SemanticAccumulator()
+    sem_frames = 0
+    ev = held if bar is None else __import__("tqdm").tqdm(held, desc="evaluating", unit="frame", file=sys.stderr)
+    for j, i in enumerate(ev):
+        f = ds[i]
+        r = mapper.render(f.T_world_cam, semantics=has_sem, normals=False)
+        de = depth_error_cm(r["depth"], f.depth)
+        if de.pixels:
+            depth_sum += de.mean_cm * de.pixels
+            depth_px += de.pixels
+        psnrs.append(psnr(r["rgb"], f.rgb))
+        ssims.append(ssim(r["rgb"], f.rgb))
+        lp = lpips(r["rgb"], f.rgb)
+        if lp is not None:
+            lpipss.append(lp)
+        pred_lab = None
+        if has_sem and f.semantic is not None:
+            pred_lab = palette.decode(r["semantic_rgb"])
+            sem_acc.add(pred_lab, f.semantic)
+            inp = source.labels(f)
+            if inp is not None:
+                sem_in_acc.add(inp, f.semantic)
+            sem_frames += 1
+        if j < args.grids:
+            vmax = float(max(f.depth.max(), 1e-3))
+            rows = [[f.rgb, r["rgb"]], [depth_colour(f.depth, vmax), depth_colour(r["depth"], vmax)]]
+            if pred_lab is not None:
+                rows.append([palette.encode(np.clip(f.semantic, 0, palette.num_classes - 1)), palette.encode(pred_lab)])
+            write_grid(out_dir / f"grid_{i:06d}.png", rows)
+
+    # --- meshes -----------------------------------------------------------------------------
+    log("extracting meshes...")
+    mesh = extract_mesh(mapper.sdf, bmin, bmax, args.mesh_voxel)
+    mesh = cull_outside_frusta(mesh, poses, intr, depths=np.stack(depths))
+    mesh_rgb = color_vertices(mesh, mapper.color)
+    mesh_rgb.export(out_dir / "mesh.ply")
+    if has_sem:
+        semantic_mesh(mesh, mapper.semantic_color, palette).export(out_dir / "mesh_semantic.ply")
+    else:
+        mesh_rgb.export(out_dir / "mesh_semantic.ply")
+    mesh_metrics = None
+    ref_path = getattr(ds, "mesh_path", None)
+    if ref_path is not None and Path(ref_path).is_file() and len(mesh.faces):
+        import trimesh
+
+        log("mesh metrics against the observed part of the reference mesh...")
+        ref = trimesh.load(ref_path, process=False)
+        every = max(1, n // 100)  # the observed part from (up to) 100 frames spread over the sequence
+        obs_idx = list(range(0, n, every))
+        obs_frames = [ds[i] for i in obs_idx]
+        ref_pts = observed_reference_points(
+            ref, [fr.depth for fr in obs_frames], np.stack([fr.T_world_cam for fr in obs_frames]), intr
+        )
+        mesh_metrics = mesh_scores(mesh, ref_pts).to_dict()
+
+    def sem_dict(acc: SemanticAccumulator):
+        if acc.frames == 0:
+            return None
+        return {k: _finite_or_none(v) for k, v in acc.result().to_dict().items()}
+
+    metrics = {
+        "heldout": {
+            "frames": len(held),
+            "depth_l1_cm": _finite_or_none(depth_sum / depth_px) if depth_px else None,
+            "psnr_db": _finite_or_none(float(np.mean(psnrs))) if psnrs else None,
+            "ssim": _finite_or_none(float(np.mean(ssims))) if ssims else None,
+            "lpips": float(np.mean(lpipss)) if lpipss else None,
+            "semantic": sem_dict(sem_acc) if has_gt_labels else None,
+            "semantic_input_labels": sem_dict(sem_in_acc) if has_gt_labels else None,
+        },
+        "map": {"parameters": info.parameters, "mb_on_disk": round(info.mb_on_disk, 3)},
+        "train": {
+            "iterations": mapper.iterations, "seconds": round(train_seconds, 1), "keyframes": len(kf_idx),
+            "profile": mapper.cfg.profile, "device": str(mapper.device),
+        },
+        "run": {
+            "dataset": str(args.dataset), "keyframe_every": args.keyframe_every, "eval_every": args.eval_every,
+            "labels": args.labels, "threads": args.threads, "mesh_voxel_m": args.mesh_voxel,
+            "heldout_indices": held, "mapping": to_dict(mapper.cfg),
+        },
+    }
+    if mesh_metrics is not None:
+        metrics["mesh"] = mesh_metrics
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return metrics
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        metrics = run(args)
+    except SemslamError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    h = metrics["heldout"]
+    print(json.dumps({k: h[k] for k in ("frames", "depth_l1_cm", "psnr_db", "ssim")} | {
+        "miou": (h["semantic"] or {}).get("miou"), "input_miou": (h["semantic_input_labels"] or {}).get("miou"),
+        "mesh": metrics.get("mesh"), "map": metrics["map"], "train": metrics["train"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -290,7 +290,8 @@ class HeartbeatMsg(Message):
 @register
 @dataclass
 class StopMsg(Message):
-    """orchestrator -> children (control channel): stop now. ``role`` empty = everyone."""
+    """orchestrator -> children (control channel): stop now. ``role``: empty = everyone, a role
+    (``tracker``), or a role prefix (``mapper`` = every worker, ``mapper/0`` = map 0's workers)."""
 
     KIND: ClassVar[str] = "stop"
     VERSION: ClassVar[int] = 1

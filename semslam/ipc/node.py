@@ -9,6 +9,14 @@ control SUB (stop requests from the orchestrator) and the heartbeat PUSH, calls 
 Blocking is never unbounded: ``recv``/``poll``/``wait`` poll with a timeout and watch the control
 socket, and ``send`` on a lossless (PUSH) socket waits for room with a timeout, re-checking stop.
 Subclasses keep their pure cores free of sockets: ``step`` reads messages, calls the core, sends.
+
+The control channel is PUB/SUB, so a stop published before a child's subscription has reached
+the publisher is lost: the orchestrator repeats its stop until the child reports ``done`` or
+exits (``semslam.ipc.control.ControlHub.stop`` is cheap to call on every poll).
+
+LINGER does not make a closing PUSH lossless (libzmq drops what a full peer queue could not take
+yet): lossless senders stay open until the receiver confirmed or the orchestrator stops them
+(``run(hold_s=...)``).
 """
 
 from __future__ import annotations
@@ -30,6 +38,12 @@ from semslam.ipc.errors import SendTimeoutError, TransportError
 from semslam.ipc.messages import DoneMsg, HeartbeatMsg, Message, StopMsg
 
 log = logging.getLogger(__name__)
+
+
+def stop_applies(target: str, role: str) -> bool:
+    """Whether a stop for ``target`` concerns ``role``: empty = everyone, ``mapper`` = every
+    ``mapper/...`` role, ``mapper/0`` = every worker of map 0, else the exact role."""
+    return not target or role == target or role.startswith(target.rstrip("/") + "/")
 
 
 class Node:
@@ -101,7 +115,7 @@ class Node:
         except TransportError as e:
             log.warning("%s: ignoring bad control message: %s", self.role, e)
             return
-        if isinstance(msg, StopMsg) and (not msg.role or msg.role == self.role):
+        if isinstance(msg, StopMsg) and stop_applies(msg.role, self.role):
             self.request_stop(msg.reason or "stop message")
 
     # ---- lifecycle ----------------------------------------------------------------------
@@ -124,10 +138,17 @@ class Node:
             self.ctx.term()
             self.ctx = None
 
-    def run(self) -> None:
-        """setup, step until done or stopped, teardown; heartbeats and a final ``done`` message."""
+    def run(self, hold_s: float = 0.0) -> None:
+        """setup, step until done or stopped, teardown; heartbeats and a ``done`` message.
+
+        ``hold_s``: when the work is done, report ``done`` at once but keep the sockets open
+        (heartbeating) until a stop arrives or ``hold_s`` passes. A node whose last lossless
+        messages may still be in flight must hold: libzmq can drop queued messages when a
+        socket closes while its peer's receive queue is full, whatever LINGER says
+        (zeromq/libzmq#4660, #1922).
+        """
         self.open()
-        ok, error = True, ""
+        ok, error, done_sent = True, "", False
         try:
             self.setup()
             self.heartbeat(force=True)
@@ -136,6 +157,10 @@ class Node:
                 if not self.step():
                     self.finished = True
                     break
+            if self.finished and hold_s > 0:
+                self._send_done(True, "")
+                done_sent = True
+                self.wait(hold_s)
         except BaseException as e:
             ok, error = False, f"{type(e).__name__}: {e}"
             raise
@@ -144,7 +169,8 @@ class Node:
                 self.teardown()
             finally:
                 try:
-                    self._send_done(ok, error)
+                    if not done_sent:
+                        self._send_done(ok, error)
                 finally:
                     self.close()
 

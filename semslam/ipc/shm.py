@@ -298,6 +298,17 @@ class FrameRing:
             self.ack(ref)
         return out
 
+    def latest(self) -> Optional[SlotRef]:
+        """The newest complete frame (for readers that only want the latest, e.g. a viewer), or None."""
+        count = self.written
+        if count == 0:
+            return None
+        slot = (count - 1) % self.slots
+        gen = self._seg.read_u64(self._layout.ctrl(slot) + _GEN)
+        if gen & 1:  # being overwritten right now: the writer has lapped the ring
+            return None
+        return SlotRef(self.name, slot, gen)
+
     def ack(self, ref: SlotRef) -> None:
         """Tell the writer the frame ``ref`` is no longer needed (its slot may be overwritten)."""
         ctrl = self._check_ref(ref)

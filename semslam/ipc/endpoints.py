@@ -18,6 +18,9 @@ and run folders are often deeper). ``tcp://`` uses ``host`` (loopback unless
 
 from __future__ import annotations
 
+import fcntl
+import json
+import os
 import shutil
 import socket
 import tempfile
@@ -81,6 +84,7 @@ class Endpoints:
     ipc_dir: str = ""
     owns_ipc_dir: bool = False
     port_base: int = 0
+    registry: str = ""
     workers: Dict[str, str] = field(default_factory=dict)
 
     @classmethod
@@ -106,6 +110,8 @@ class Endpoints:
             for ch in CHANNELS:
                 addresses[ch] = check_ipc_address(f"ipc://{ipc_dir}/{ch}")
         else:
+            # tcp keeps a tiny folder too: the worker-port registry shared by the run's processes
+            ipc_dir, owns = tempfile.mkdtemp(prefix=f"ss-{run_id[:8]}-", dir="/tmp"), True
             h = _zmq_host(config.host)
             for i, ch in enumerate(CHANNELS):
                 port = config.port_base + i if config.port_base else free_tcp_port(config.host)
@@ -119,15 +125,16 @@ class Endpoints:
             ipc_dir=ipc_dir,
             owns_ipc_dir=owns,
             port_base=config.port_base,
+            registry=str(Path(ipc_dir) / "workers.json") if config.scheme == "tcp" else "",
             **addresses,
         )
 
     def worker(self, map_id: int, subspace: str) -> str:
         """The address mapper worker (``map_id``, ``subspace``) binds for its keyframe feed.
 
-        ipc: a path derived from the key. tcp: chosen on first call (free port, or the next port
-        after the channels when ``port_base`` is set) and remembered in ``workers``: call it in the
-        orchestrator and hand the address (or this ``Endpoints``) to the worker and the manager.
+        ipc: a path derived from the key. tcp: a port chosen on the first call in any process of
+        the run (free, or the next after the channels when ``port_base`` is set) and recorded in
+        the run's registry file (under a file lock), so every process gets the same address.
         """
         key = f"{int(map_id)}/{subspace}"
         addr = self.workers.get(key)
@@ -136,12 +143,36 @@ class Endpoints:
         if self.scheme == "ipc":
             safe = "".join(c if c.isalnum() or c in "_-" else "_" for c in subspace)
             addr = check_ipc_address(f"ipc://{self.ipc_dir}/w{int(map_id)}-{safe}")
-        elif self.port_base:
-            addr = f"tcp://{_zmq_host(self.host)}:{self.port_base + _WORKER_PORT_BASE_OFFSET + len(self.workers)}"
         else:
-            addr = f"tcp://{_zmq_host(self.host)}:{free_tcp_port(self.host)}"
+            addr = self._registered_worker_address(key)
         self.workers[key] = addr
         return addr
+
+    def _registered_worker_address(self, key: str) -> str:
+        if not self.registry:
+            raise TransportError("tcp endpoints without a worker registry (made by Endpoints.create)")
+        fd = os.open(self.registry, os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            with os.fdopen(os.dup(fd), "r+") as f:
+                text = f.read()
+                table = json.loads(text) if text.strip() else {}
+                if key not in table:
+                    if self.port_base:
+                        port = self.port_base + _WORKER_PORT_BASE_OFFSET + len(table)
+                    else:
+                        taken = {int(a.rsplit(":", 1)[1]) for a in table.values()}
+                        port = free_tcp_port(self.host)
+                        while port in taken:  # a port handed out but not bound yet
+                            port = free_tcp_port(self.host)
+                    table[key] = f"tcp://{_zmq_host(self.host)}:{port}"
+                    f.seek(0)
+                    f.truncate()
+                    json.dump(table, f)
+                    f.flush()
+                return table[key]
+        finally:
+            os.close(fd)  # releases the lock
 
     def channel(self, name: str) -> str:
         """Address of channel ``name`` (one of ``CHANNELS``)."""

@@ -59,8 +59,21 @@ def test_tcp_free_ports_on_loopback():
     addrs = [ep.channel(c) for c in CHANNELS] + [ep.worker(0, "0_0_0")]
     assert all(a.startswith("tcp://127.0.0.1:") for a in addrs)
     assert len({a.rsplit(":", 1)[1] for a in addrs}) == len(addrs)
-    assert not ep.inline_arrays and ep.ipc_dir == ""
+    assert not ep.inline_arrays
     _bind_all(ep, addrs[-1:])
+    ep.cleanup()
+
+
+def test_tcp_worker_addresses_agree_across_copies_of_the_endpoints():
+    """Each process has its own copy (passed as a dict): the registry makes them agree."""
+    ep = Endpoints.create(TransportConfig(scheme="tcp"), run_id="r4")
+    try:
+        other = Endpoints.from_dict(ep.to_dict())
+        a = other.worker(0, "1_0_0")  # first asked in "another process"
+        assert ep.worker(0, "1_0_0") == a
+        assert Endpoints.from_dict(ep.to_dict()).worker(0, "2_0_0") == other.worker(0, "2_0_0") != a
+    finally:
+        ep.cleanup()
 
 
 def test_tcp_port_base():
@@ -69,6 +82,8 @@ def test_tcp_port_base():
     assert ep.heartbeat == f"tcp://127.0.0.1:{47100 + len(CHANNELS) - 1}"
     assert ep.worker(0, "a") == f"tcp://127.0.0.1:{47100 + len(CHANNELS)}"
     assert ep.worker(0, "b") == f"tcp://127.0.0.1:{47100 + len(CHANNELS) + 1}"
+    assert Endpoints.from_dict(ep.to_dict()).worker(0, "b") == ep.worker(0, "b")
+    ep.cleanup()
 
 
 def test_binding_another_host_needs_an_explicit_setting():

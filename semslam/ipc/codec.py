@@ -1,8 +1,9 @@
 """msgpack codec for ``semslam.ipc.messages``: ``encode(msg) -> bytes``, ``decode(bytes) -> msg``.
 
 Wire format: a msgpack map ``{"kind": str, "v": int, "seq": int, "stamp_ns": int, "payload": map}``.
-Inside payloads, numpy arrays (and ``InlineArray``) are msgpack extension type 1 holding
-``[dtype str, shape, bytes]`` and decode to ``np.ndarray``; the reference dataclasses
+Inside payloads, numpy arrays (and ``InlineArray``) are msgpack extension type 1 holding a u32
+header length, a msgpack header ``[dtype str, shape]`` and the raw C-order bytes (one copy each
+way), and decode to ``np.ndarray``; the reference dataclasses
 (``ArrayRef``, ``SlotRef``, ``KeyframeRef``) are extension type 2 holding ``[type name, fields]``;
 enums travel as their values. Nothing is ever pickled.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import struct
 from typing import Any, Dict, Type
 
 import msgpack
@@ -35,8 +37,25 @@ _BASE_FIELDS = ("seq", "stamp_ns")
 def _pack_array(a: np.ndarray) -> msgpack.ExtType:
     a = np.ascontiguousarray(a)
     check_dtype(a.dtype)
-    body = msgpack.packb([a.dtype.str, list(a.shape), a.data], use_bin_type=True)
+    header = msgpack.packb([a.dtype.str, list(a.shape)])
+    body = b"".join((struct.pack("<I", len(header)), header, a.reshape(-1).view(np.uint8).data))
     return msgpack.ExtType(EXT_NDARRAY, body)
+
+
+def _unpack_array(data: bytes) -> np.ndarray:
+    if len(data) < 4:
+        raise ProtocolError("inline array extension is truncated")
+    (hlen,) = struct.unpack_from("<I", data, 0)
+    try:
+        dtype, shape = msgpack.unpackb(data[4:4 + hlen], raw=False)
+    except Exception:
+        raise ProtocolError("inline array extension has a corrupt header") from None
+    dt = check_dtype(dtype)
+    shape = tuple(int(s) for s in shape)
+    count = int(np.prod(shape, dtype=np.int64))
+    if len(data) - 4 - hlen != count * dt.itemsize:
+        raise ProtocolError(f"inline array {dt.str}{list(shape)} needs {count * dt.itemsize} bytes, got {len(data) - 4 - hlen}")
+    return np.frombuffer(data, dtype=dt, count=count, offset=4 + hlen).reshape(shape).copy()
 
 
 def _default(obj: Any) -> Any:
@@ -61,8 +80,7 @@ def _unpack(data: bytes) -> Any:
 
 def _ext_hook(code: int, data: bytes) -> Any:
     if code == EXT_NDARRAY:
-        dtype, shape, raw = msgpack.unpackb(data, raw=False)
-        return InlineArray(dtype, tuple(shape), raw).to_array()
+        return _unpack_array(data)
     if code == EXT_STRUCT:
         name, fields = _unpack(data)
         cls = STRUCT_TYPES.get(name)

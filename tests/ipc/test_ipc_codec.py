@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import struct
 
 import msgpack
 import numpy as np
@@ -140,15 +141,39 @@ def test_malformed_input():
         decode(_raw("track", 1, {"frame_index": 1, "timestamp": 0.0, "state": "dancing", "map_id": 0}))
 
 
+def _ext_array(dtype, shape, raw):
+    header = msgpack.packb([dtype, shape])
+    return struct.pack("<I", len(header)) + header + raw
+
+
 def test_no_pickle_no_object_arrays():
     with pytest.raises(TypeError):
         encode(M.DoneMsg("x", {"obj": object()}))
     with pytest.raises(ProtocolError, match="not allowed"):
         encode(M.PreviewMsg(0, "s", {"o": np.array([object()], dtype=object)}))
-    bad = msgpack.packb(["|O", [1], b"\x00" * 8], use_bin_type=True)
+    bad = _ext_array("|O", [1], b"\x00" * 8)
     payload = {"map_id": 0, "subspace": "s", "images": {"o": msgpack.ExtType(1, bad)}}
     with pytest.raises(ProtocolError, match="not allowed"):
         decode(_raw("preview", 1, payload))
-    short = msgpack.packb(["<f4", [4, 4], b"\x00" * 8], use_bin_type=True)
+    short = _ext_array("<f4", [4, 4], b"\x00" * 8)
     with pytest.raises(ProtocolError, match="needs 64 bytes"):
         decode(_raw("preview", 1, {"map_id": 0, "subspace": "s", "images": {"o": msgpack.ExtType(1, short)}}))
+
+
+def test_tracking_output_becomes_messages_in_apply_order():
+    from semslam.ipc.convert import tracking_messages
+    from semslam.tracking.base import MapEvent, TrackingOutput
+
+    out = TrackingOutput(
+        40, 1.3, TrackState.OK, 1, _pose(0.2), keyframe_id=40,
+        pose_updates={10: _pose(0.1)}, removed_keyframes=[20],
+        events=[MapEvent(MapEventKind.NEW_MAP, 1, 40, "lost")],
+    )
+    msgs = [decode(encode(m)) for m in tracking_messages(out)]
+    assert [m.KIND for m in msgs] == ["map_event", "keyframe_removed", "pose_updates", "track"]
+    assert msgs[0].event is MapEventKind.NEW_MAP and msgs[0].map_id == 1
+    assert msgs[1].keyframe_ids == [20]
+    assert np.allclose(msgs[2].poses[10], _pose(0.1))
+    assert msgs[3].keyframe_id == 40 and np.allclose(msgs[3].T_world_cam, _pose(0.2))
+    lost = tracking_messages(TrackingOutput(41, 1.4, TrackState.LOST, 1))
+    assert [m.KIND for m in lost] == ["track"] and lost[0].T_world_cam is None

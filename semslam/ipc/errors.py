@@ -17,6 +17,10 @@ class StaleSlotError(TransportError):
     """A shared-memory slot was overwritten (or is being written) since its reference was made."""
 
 
+class ShmFullError(TransportError):
+    """Shared memory (/dev/shm) has no room for a new segment."""
+
+
 class SegmentMissingError(TransportError):
     """A shared-memory segment named by a reference does not exist (any more)."""
 

@@ -24,7 +24,7 @@ import msgpack
 import numpy as np
 
 from semslam.ipc.arrays import ArrayRef, copy_from_segment
-from semslam.ipc.errors import KeyframeMissingError, SegmentMissingError, TransportError
+from semslam.ipc.errors import KeyframeMissingError, SegmentMissingError, ShmFullError, TransportError
 from semslam.ipc.segment import Segment, unlink_segment
 
 _MAGIC = b"SSKF0001"
@@ -140,6 +140,7 @@ class KeyframeStore:
         self.owner = owner
         self._entries: "OrderedDict[int, _Entry]" = OrderedDict()
         self.shm_bytes = 0
+        self.shm_full_spills = 0  # keyframes sent to disk because /dev/shm itself was full
 
     @classmethod
     def create(cls, prefix: str, spill_dir: Union[str, Path], ram_budget_bytes: int) -> "KeyframeStore":
@@ -195,7 +196,14 @@ class KeyframeStore:
         header = msgpack.packb({"kf_id": kf_id, "arrays": layout})
         if _HEADER_START + len(header) > _DATA_START:
             raise ValueError("keyframe header too large")
-        seg = Segment.create(name, size)
+        try:
+            seg = Segment.create(name, size)
+        except ShmFullError:
+            # /dev/shm is smaller than the budget says (e.g. docker's 64 MB default): keep going on disk
+            self.shm_full_spills += 1
+            self._write_spill(kf_id, arrays)
+            self._entries[kf_id] = _Entry(ref, size, in_shm=False)
+            return ref
         try:
             seg.buf[:8] = _MAGIC
             struct.pack_into("<I", seg.buf, _HLEN_OFF, len(header))

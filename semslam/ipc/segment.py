@@ -8,6 +8,7 @@ crash safety comes from run-specific name prefixes swept by the orchestrator (``
 
 from __future__ import annotations
 
+import errno
 import mmap
 import os
 import re
@@ -17,7 +18,7 @@ from typing import List, Optional
 
 import _posixshmem  # CPython's shm_open/shm_unlink (the module multiprocessing uses)
 
-from semslam.ipc.errors import SegmentMissingError, TransportError
+from semslam.ipc.errors import SegmentMissingError, ShmFullError, TransportError
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,200}$")
 #: Where Linux exposes POSIX shared memory as files (used only by ``sweep_segments``/``list_segments``).
@@ -56,11 +57,13 @@ class Segment:
             raise TransportError(f"shared-memory segment '{name}' already exists (another run, or a leak: sweep it)") from None
         try:
             os.ftruncate(fd, size)
+            _reserve(fd, size)
             buf = mmap.mmap(fd, size)
         except OSError as e:
             os.close(fd)
             _posixshmem.shm_unlink("/" + name)
-            raise TransportError(
+            cls_err = ShmFullError if e.errno in (errno.ENOSPC, errno.ENOMEM) else TransportError
+            raise cls_err(
                 f"cannot allocate {size / 2**20:.1f} MiB of shared memory for '{name}': {e.strerror} "
                 "(is /dev/shm large enough? docker: --shm-size)"
             ) from None
@@ -111,6 +114,19 @@ class Segment:
         self.close()
         if self.owner:
             self.unlink()
+
+
+def _reserve(fd: int, size: int) -> None:
+    """Allocate the pages now: tmpfs grows lazily, and a write past a full /dev/shm would kill the
+    process with SIGBUS instead of raising. Where fallocate is unsupported, do without."""
+    if not hasattr(os, "posix_fallocate"):
+        return
+    try:
+        os.posix_fallocate(fd, 0, size)
+    except OSError as e:
+        if e.errno in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+            return
+        raise
 
 
 def unlink_segment(name: str) -> bool:

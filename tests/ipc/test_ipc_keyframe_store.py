@@ -130,3 +130,17 @@ def test_inline_keyframe_images():
     msg = decode(encode(KeyframeMsg(1, 0, 0.0, np.eye(4), {"rgb": rgb, "depth": depth, "semantic": semantic})))
     arrays = keyframe_arrays(msg.images)
     assert np.array_equal(arrays["rgb"], rgb) and np.array_equal(arrays["semantic"], semantic)
+
+
+def test_a_full_dev_shm_spills_instead_of_failing(prefix, tmp_path, monkeypatch):
+    from semslam.ipc import keyframe_store as ks
+    from semslam.ipc.errors import ShmFullError
+
+    def full(name, size):
+        raise ShmFullError(f"no room for {name}")
+
+    with KeyframeStore.create(prefix, tmp_path, ram_budget_bytes=4 * KF_BYTES) as store:
+        monkeypatch.setattr(ks.Segment, "create", full)
+        ref = store.put(0, *_images(0))
+        assert store.location(0) == "disk" and store.shm_full_spills == 1
+        assert np.array_equal(store.get(ref)["rgb"], _images(0)[0])

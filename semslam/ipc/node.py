@@ -65,6 +65,10 @@ class Node:
         self._seq = 0
         self._next_heartbeat = 0.0
         self.finished = False  # True when step() said the work is done (not stopped from outside)
+        #: stop when the parent process (the orchestrator) is gone, so a killed orchestrator leaves
+        #: no orphans; set False for a node run in the main process (tests, benchmarks)
+        self.watch_parent = True
+        self._parent_pid = os.getppid()
 
     # ---- to override --------------------------------------------------------------------
     def setup(self) -> None:
@@ -103,7 +107,12 @@ class Node:
         signal.signal(signal.SIGTERM, lambda signum, frame: self.request_stop("SIGTERM"))
 
     def check_stop(self) -> bool:
-        """Read pending control messages without waiting; True if the node should stop."""
+        """Read pending control messages without waiting; True if the node should stop.
+
+        Also stops the node when its parent died (it was re-parented: ``os.getppid`` changed).
+        """
+        if self.watch_parent and os.getppid() != self._parent_pid:
+            self.request_stop(f"parent process {self._parent_pid} is gone")
         if self._control is not None:
             while self._control.poll(0):
                 self._on_control(self._control.recv())

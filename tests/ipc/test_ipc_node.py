@@ -184,3 +184,15 @@ def test_teardown_runs_and_done_reports_the_failure(endpoints):
         assert node.torn_down and node.ctx is None
         done = _wait_for(hub, DoneMsg)
         assert not done.ok and "boom" in done.error
+
+
+def test_a_node_stops_when_its_parent_is_gone(endpoints, monkeypatch):
+    cfg = TransportConfig(scheme=endpoints.scheme)
+    node = child.CountingNode("orphan", endpoints, cfg)
+    parent = os.getppid()
+    assert not node.check_stop()
+    monkeypatch.setattr(os, "getppid", lambda: 1)  # what a re-parented child sees
+    assert node.check_stop() and node.stop_reason == f"parent process {parent} is gone"
+    other = child.CountingNode("embedded", endpoints, cfg)
+    other.watch_parent = False
+    assert not other.check_stop()

@@ -3,6 +3,9 @@
 
   python tools/bench_ipc.py [--json PATH] [--frames N] [--warmup W] [--height H --width W]
 
+Runs four frame-path measurements (ring and inline, unpaced and paced at 30 Hz) and the tracker
+comparison; about 20 s on 2 cores.
+
 1. Frame path. This process is the source: it writes 640x480 RGB-D frames (rgb uint8 + depth
    float32) into a ``FrameRing`` (lossless ``wait`` policy) and sends a ``frame`` message per frame
    over a PUSH socket (ipc://); a spawned child ``Node`` receives each message, copies the frame out
@@ -257,8 +260,12 @@ class _Session:
         return done.summary
 
 
-def bench_frame_path(frames: List[RGBDFrame], warmup: int, inline: bool) -> Dict[str, Any]:
-    """Frames/s and latency of source -> reader for ``frames`` (after ``warmup`` extra ones)."""
+def bench_frame_path(frames: List[RGBDFrame], warmup: int, inline: bool, rate_hz: Optional[float] = None) -> Dict[str, Any]:
+    """Frames/s and latency of source -> reader for ``frames`` (after ``warmup`` extra ones).
+
+    Unpaced (``rate_hz`` None) the source writes as fast as the reader releases slots, so latency
+    includes waiting behind the frames queued ahead; paced, it is the latency of a lone frame.
+    """
     cfg_dict = {"ring_slots": 8, "work_hwm": 8}  # queue no deeper than the ring
     cfg = TransportConfig(**cfg_dict)
     n = len(frames)
@@ -266,7 +273,11 @@ def bench_frame_path(frames: List[RGBDFrame], warmup: int, inline: bool) -> Dict
     h, w = frames[0].height, frames[0].width
     ring = None if inline else FrameRing.create(s.ep.ring_name(), cfg.ring_slots, h, w, policy="wait", wait_timeout_s=60)
     try:
+        t_next = time.monotonic()
         for f in frames[:warmup] + frames:
+            if rate_hz:
+                t_next += 1.0 / rate_hz
+                time.sleep(max(0.0, t_next - time.monotonic()))
             stamp = time.time_ns()
             msg = frame_to_message(f, ring)
             msg.stamp_ns = stamp
@@ -362,6 +373,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     }
     results["ring"] = bench_frame_path(frames, args.warmup, inline=False)
     results["inline"] = bench_frame_path(frames, args.warmup, inline=True)
+    paced = frames[: min(len(frames), 90)]
+    results["ring_30hz"] = bench_frame_path(paced, min(args.warmup, 10), inline=False, rate_hz=30.0)
+    results["inline_30hz"] = bench_frame_path(paced, min(args.warmup, 10), inline=True, rate_hz=30.0)
     with tempfile.TemporaryDirectory(prefix="bench-ipc-") as spill:
         results["tracker"] = bench_tracker(frames, args.warmup, spill)
 
@@ -371,6 +385,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f"{'path':<34}{'frames/s':>10}{'median ms':>11}{'p95 ms':>9}")
     print(f"{'ring + zmq ipc (same host)':<34}{r['fps']:>10.1f}{r['median_ms']:>11.2f}{r['p95_ms']:>9.2f}")
     print(f"{'inline arrays + zmq ipc (remote)':<34}{i['fps']:>10.1f}{i['median_ms']:>11.2f}{i['p95_ms']:>9.2f}")
+    for key, label in (("ring_30hz", "ring, source paced at 30 Hz"), ("inline_30hz", "inline, source paced at 30 Hz")):
+        p = results[key]
+        print(f"{label:<34}{p['fps']:>10.1f}{p['median_ms']:>11.2f}{p['p95_ms']:>9.2f}")
     print(f"tracker overhead ({t['tracker']}, {t['keyframes']} keyframes):")
     print(f"  direct, in one process     {t['direct_ms_per_frame']:8.3f} ms/frame  ({t['direct_fps']:.1f} frames/s)")
     print(f"  runtime tracker node busy  {t['runtime_busy_ms_per_frame']:8.3f} ms/frame  "

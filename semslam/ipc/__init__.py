@@ -3,5 +3,7 @@
 - ``messages``: one dataclass per message kind; ``codec``: ``encode``/``decode``.
 - ``arrays``: ``ArrayRef`` / ``InlineArray`` and ``to_array``; ``segment``: POSIX shm segments, sweeping.
 - ``shm``: ``FrameRing`` (frames, with generations); ``keyframe_store``: ``KeyframeStore``.
-- ``endpoints``: ``Endpoints``; ``node``: ``Node``, ``run_node``; ``config``: ``TransportConfig``.
+- ``convert``: frames and tracking outputs to and from messages.
+- ``endpoints``: ``Endpoints``; ``node``: ``Node``, ``run_node``; ``control``: ``ControlHub``
+  (the orchestrator's end); ``config``: ``TransportConfig``; ``errors``: the transport's errors.
 """

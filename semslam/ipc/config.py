@@ -26,6 +26,14 @@ class TransportConfig:
       oldest unread frame (realtime), ``wait`` makes the source wait for the reader's ack
       (lossless), ``auto`` = overwrite with ``runtime.realtime``, else wait.
     - ``keyframe_ram_mb``: shared memory for keyframe images; past it the oldest spill to .npy files.
+    - ``shm_prefix``: first part of every segment name (``<prefix>-<run id>-...``; swept at exit).
+    - ``heartbeat_period_s`` / ``heartbeat_timeout_s``: how often children beat, and the silence
+      after which the orchestrator counts one as dead.
+    - ``poll_timeout_ms``: the longest any wait blocks before re-checking for a stop request.
+    - ``send_timeout_s``: how long a lossless send waits for room before ``SendTimeoutError``.
+    - ``linger_ms``: LINGER of every socket (bounded, so closing never hangs on a dead peer).
+    - ``work_hwm`` / ``viewer_hwm``: queue bounds of lossless PUSH/PULL and droppable PUB/SUB.
+    - ``ring_wait_timeout_s``: the longest a ``wait`` ring writer waits for a slot.
     """
 
     scheme: Literal["ipc", "tcp"] = "ipc"

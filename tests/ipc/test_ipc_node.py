@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import pytest
-import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ipc_child_procs as child  # noqa: E402

@@ -81,7 +81,8 @@ def reference_field(field: SemanticSDFField) -> SemanticSDFField:
     """A copy of ``field`` (same weights and sizes) whose encoding is the plain one."""
     ref = SemanticSDFField(field.spec, field.bounds_min.cpu(), field.bounds_max.cpu()).to(field.bounds_min.device)
     ref.load_state_dict(field.state_dict())
-    ref.encoding = PlainHashEncoding(field.spec.grid, field.encoding.table)
+    # the plain encoding keeps the textbook (entries, F) table
+    ref.encoding = PlainHashEncoding(field.spec.grid, field.encoding.table.t())
     return ref
 
 

@@ -1,6 +1,6 @@
 """Multiresolution hash encoding (Instant-NGP) in pure PyTorch.
 
-All levels share one concatenated table ``(total_entries, F)``. Coarse levels whose dense grid of
+All levels share one concatenated, feature-planar table ``(F, total_entries)``. Coarse levels whose dense grid of
 ``(res + 1)^3`` vertices fits in ``2^log2_table_size`` entries are indexed densely; the others use
 the Instant-NGP spatial hash ``(x * 1) xor (y * 2654435761) xor (z * 805459861) mod T``.
 
@@ -129,34 +129,37 @@ def corner_indices_and_weights(
 
 
 class _HashLookup(torch.autograd.Function):
-    """``out[l, n] = sum_c w[l, c, n] * table[idx[l, c, n]]`` with a scatter-add backward."""
+    """``out[f, l, n] = sum_c w[l, c, n] * table[f, idx[l, c, n]]`` with a scatter-add backward.
+
+    The table is stored feature-planar ``(F, total_entries)``: each feature is gathered and
+    accumulated as a contiguous ``(L, N)`` plane, which is about twice as fast on CPU as
+    interleaved ``(..., F)`` rows with a broadcast weight.
+    """
 
     @staticmethod
     def forward(ctx, table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         n_levels, _, n = idx.shape
-        f = table.shape[1]
         flat = idx.reshape(-1)
-        if f == 2 and table.dtype == torch.float32 and table.is_contiguous():
-            # One 8-byte gather per corner fetches both features (about 1.5x faster than (N, 2) rows).
-            feats = table.view(torch.float64).view(-1).index_select(0, flat).view(torch.float32)
-        else:
-            feats = table.index_select(0, flat)
-        feats = feats.view(n_levels, 8, n, f)
-        out = feats[:, 0] * w[:, 0, :, None]
-        for c in range(1, 8):
-            out.addcmul_(feats[:, c], w[:, c, :, None])
+        out = torch.empty(table.shape[0], n_levels, n, dtype=table.dtype, device=table.device)
+        for f in range(table.shape[0]):
+            feats = table[f].index_select(0, flat).view(n_levels, 8, n)
+            o = out[f]
+            torch.mul(feats[:, 0], w[:, 0], out=o)
+            for c in range(1, 8):
+                o.addcmul_(feats[:, c], w[:, c])
         ctx.save_for_backward(flat, w)
         ctx.table_shape = table.shape
-        return out  # (L, N, F)
+        return out  # (F, L, N)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
         flat, w = ctx.saved_tensors
         grad_table = None
         if ctx.needs_input_grad[0]:
-            g = (grad_out[:, None] * w[..., None]).reshape(-1, grad_out.shape[-1])
             grad_table = torch.zeros(ctx.table_shape, dtype=grad_out.dtype, device=grad_out.device)
-            grad_table.index_add_(0, flat, g)
+            for f in range(ctx.table_shape[0]):
+                g = (grad_out[f][:, None, :] * w).reshape(-1)  # (L * 8 * N,)
+                grad_table[f].index_add_(0, flat, g)
         return grad_table, None, None
 
 
@@ -171,7 +174,8 @@ class HashGridEncoding(nn.Module):
         super().__init__()
         self.spec = spec
         layout = spec.level_layout()
-        self.table = nn.Parameter(torch.empty(spec.total_entries, spec.features_per_level).uniform_(-1e-4, 1e-4))
+        # Feature-planar (F, total_entries): see _HashLookup.
+        self.table = nn.Parameter(torch.empty(spec.features_per_level, spec.total_entries).uniform_(-1e-4, 1e-4))
         offsets, o = [], 0
         for _, _, entries in layout:
             offsets.append(o)
@@ -207,5 +211,5 @@ class HashGridEncoding(nn.Module):
             raise ValueError(f"points are on {x.device} but the hash table is on {self.table.device}")
         with torch.no_grad():
             idx, w = self.indices_and_weights(x.detach().to(self.table.dtype))
-        out = _HashLookup.apply(self.table, idx, w)  # (L, N, F)
-        return out.permute(1, 0, 2).reshape(x.shape[0], -1)
+        out = _HashLookup.apply(self.table, idx, w)  # (F, L, N)
+        return out.permute(2, 1, 0).reshape(x.shape[0], -1)

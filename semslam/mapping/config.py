@@ -98,6 +98,8 @@ class MappingConfig:
     render_coarse_samples: int = 64
     render_fine_samples: int = 24
     render_band: float = 0.05
+    #: full SDF march only every n-th pixel; the others search near their neighbours' surfaces (1: off)
+    render_guide_stride: int = 4
     #: rays per rendering chunk (memory: about n_fine * levels * 100 bytes per ray)
     render_chunk: int = 2048
 

@@ -326,7 +326,7 @@ class Mapper:
         c = self.cfg
         return RenderSettings(
             n_coarse=c.render_coarse_samples, n_fine=c.render_fine_samples, band=c.render_band,
-            near=c.near, chunk=c.render_chunk,
+            near=c.near, chunk=c.render_chunk, guide_stride=c.render_guide_stride,
         )
 
     def render(

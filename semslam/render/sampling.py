@@ -81,6 +81,52 @@ def first_zero_crossing(t: torch.Tensor, sdf: torch.Tensor) -> Tuple[torch.Tenso
     return t0 + (t1 - t0) * frac, hit
 
 
+def march(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    t0: torch.Tensor,
+    t1: torch.Tensor,
+    n: int,
+    surface_eps: float = 0.0,
+    max_points: int = 65536,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """First surface along each ray in ``[t0, t1]`` from ``n`` evenly spaced SDF evaluations.
+
+    Returns ``t_hit: (N,)`` (linear interpolation of the first + to - crossing) and ``hit: (N,)``.
+    A ray without a sign change whose smallest SDF is below ``surface_eps`` (a surface the march
+    grazed, or whose far side is not yet carved negative) is placed at that minimum. The SDF is
+    evaluated ``max_points`` at a time (the encoding's temporaries are ~100 bytes per point and
+    level). Call under ``torch.no_grad``.
+    """
+    rays = max(1, max_points // n)
+    t_out, h_out = [], []
+    for a in range(0, origins.shape[0], rays):
+        o, d = origins[a : a + rays], dirs[a : a + rays]
+        tc = stratified(t0[a : a + rays], t1[a : a + rays], n, perturb=False)
+        pts = (o[:, None, :] + tc[..., None] * d[:, None, :]).reshape(-1, 3)
+        sdf = sdf_fn(pts).reshape(tc.shape)
+        t_hit, hit = first_zero_crossing(tc, sdf)
+        if surface_eps > 0:
+            smin, imin = sdf.min(-1, keepdim=True)
+            near_miss = ~hit & (smin[:, 0] < surface_eps)
+            t_hit = torch.where(near_miss, tc.gather(1, imin)[:, 0], t_hit)
+            hit = hit | near_miss
+        t_out.append(t_hit)
+        h_out.append(hit)
+    if not t_out:
+        return origins.new_zeros(0), torch.zeros(0, dtype=torch.bool, device=origins.device)
+    return torch.cat(t_out), torch.cat(h_out)
+
+
+def band_samples(t_hit: torch.Tensor, hit: torch.Tensor, near: torch.Tensor, far: torch.Tensor, n: int, band: float) -> torch.Tensor:
+    """``n`` evenly spaced samples ``(N, n)`` in ``[t_hit - band, t_hit + band]``, or over
+    ``[near, far]`` where ``hit`` is False."""
+    lo = torch.where(hit, (t_hit - band).clamp_min(0.0), near)
+    hi = torch.where(hit, t_hit + band, far)
+    return stratified(lo, torch.maximum(hi, lo + 1e-3), n, perturb=False)
+
+
 def surface_guided_samples(
     sdf_fn: Callable[[torch.Tensor], torch.Tensor],
     origins: torch.Tensor,
@@ -95,22 +141,9 @@ def surface_guided_samples(
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Samples ``(N, n_fine)`` for rendering without measured depth, and ``hit: (N,)``.
 
-    A coarse uniform march of ``n_coarse`` SDF-only evaluations finds the first surface crossing;
-    ``n_fine`` samples then cover ``[t_hit - band, t_hit + band]``. A ray without a sign change
-    whose smallest coarse SDF is below ``surface_eps`` (a surface the march grazed, or whose far
-    side is not yet carved negative) is centred on that minimum instead. Other rays get ``n_fine``
-    uniform samples over ``[near, far]``. Call under ``torch.no_grad``; the SDF is evaluated
-    ``max_points`` at a time (the encoding's temporaries are ~100 bytes per point and level).
+    A coarse ``march`` of ``n_coarse`` SDF-only evaluations over ``[near, far]`` finds the first
+    surface; ``n_fine`` samples then cover ``[t_hit - band, t_hit + band]`` (``[near, far]`` for
+    rays that hit nothing). Call under ``torch.no_grad``.
     """
-    tc = stratified(near, far, n_coarse, perturb=False)
-    pts = (origins[:, None, :] + tc[..., None] * dirs[:, None, :]).reshape(-1, 3)
-    sdf = torch.cat([sdf_fn(pts[a : a + max_points]) for a in range(0, pts.shape[0], max_points)]).reshape(tc.shape)
-    t_hit, hit = first_zero_crossing(tc, sdf)
-    if surface_eps > 0:
-        smin, imin = sdf.min(-1, keepdim=True)
-        near_miss = ~hit & (smin[:, 0] < surface_eps)
-        t_hit = torch.where(near_miss, tc.gather(1, imin)[:, 0], t_hit)
-        hit = hit | near_miss
-    lo = torch.where(hit, (t_hit - band).clamp_min(0.0), near)
-    hi = torch.where(hit, t_hit + band, far)
-    return stratified(lo, torch.maximum(hi, lo + 1e-3), n_fine, perturb=False), hit
+    t_hit, hit = march(sdf_fn, origins, dirs, near, far, n_coarse, surface_eps, max_points)
+    return band_samples(t_hit, hit, near, far, n_fine, band), hit

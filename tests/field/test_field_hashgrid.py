@@ -70,7 +70,7 @@ def test_encoding_matches_float64_recomputation(features):
     x[2] = [1.0, 0.0, 0.5]
     x[3] = [0.999999, 0.25, 1.0]
     got = enc(torch.from_numpy(x)).detach().numpy()
-    ref = reference_encoding(spec, enc.table.detach().numpy().astype(np.float64), x)
+    ref = reference_encoding(spec, enc.table.detach().numpy().T.astype(np.float64), x)
     assert got.shape == (64, 6 * features)
     np.testing.assert_allclose(got, ref, atol=2e-5, rtol=1e-4)
 
@@ -109,7 +109,7 @@ def test_table_gradient_matches_autograd_of_plain_gather():
     # Plain autograd of the same lookup.
     table = enc.table.detach().clone().requires_grad_(True)
     idx, w = enc.indices_and_weights(x)
-    feats = table[idx]  # (L, 8, N, F)
+    feats = table.t()[idx]  # (L, 8, N, F)
     out = (feats * w[..., None]).sum(1).permute(1, 0, 2).reshape(300, -1)
     (out * g_out).sum().backward()
     torch.testing.assert_close(custom, table.grad, atol=1e-5, rtol=1e-4)

@@ -75,6 +75,18 @@ def test_sphere_depth_and_normals():
     assert np.allclose(sem.mean(0), [1.0, 0.0, 0.0], atol=0.05)
 
 
+def test_guided_march_matches_full_march():
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    field = SphereField(c=(0.1, 0.0, 2.5), r=0.9)
+    T = torch.eye(4)
+    full = render_image(field, 400.0, intr, T, RenderSettings(guide_stride=1), normals=False)
+    guided = render_image(field, 400.0, intr, T, RenderSettings(guide_stride=4), normals=False)
+    same = (full["depth"] > 0) == (guided["depth"] > 0)
+    assert float(same.float().mean()) > 0.99
+    both = (full["depth"] > 0) & (guided["depth"] > 0)
+    assert float((full["depth"][both] - guided["depth"][both]).abs().max()) < 2e-3
+
+
 def test_render_rays_on_known_samples():
     field = SphereField(c=(0.0, 0.0, 2.0), r=0.5)
     o = torch.zeros(1, 3)

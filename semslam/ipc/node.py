@@ -22,6 +22,7 @@ yet): lossless senders stay open until the receiver confirmed or the orchestrato
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 import signal
 import sys
@@ -68,7 +69,10 @@ class Node:
         #: stop when the parent process (the orchestrator) is gone, so a killed orchestrator leaves
         #: no orphans; set False for a node run in the main process (tests, benchmarks)
         self.watch_parent = True
-        self._parent_pid = os.getppid()
+        # a spawned child knows its parent's pid from multiprocessing even if the parent already
+        # died while the child was still importing (then getppid() is already someone else)
+        parent = multiprocessing.parent_process()
+        self._parent_pid = parent.pid if parent is not None else os.getppid()
 
     # ---- to override --------------------------------------------------------------------
     def setup(self) -> None:

@@ -148,3 +148,27 @@ def stale_reader_check(ring: FrameRing, deadline_s: float):
         good += consistent
         wrong += not consistent
     return good, stale, wrong
+
+
+def spawn_node_and_hang(endpoints: dict, config: dict, pid_path: str) -> None:
+    """Act as an orchestrator: spawn a counting node, record its pid, then hang (to be killed)."""
+    import multiprocessing as mp
+
+    p = mp.get_context("spawn").Process(target=counting_node_main, args=(endpoints, config))
+    p.start()
+    with open(pid_path + ".tmp", "w") as f:
+        f.write(str(p.pid))
+    os.replace(pid_path + ".tmp", pid_path)
+    time.sleep(120)
+
+
+def process_gone(pid: int) -> bool:
+    """True when ``pid`` no longer runs (absent, or a zombie nobody reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("State:"):
+                    return "Z" in line.split()[1]
+    except FileNotFoundError:
+        return True
+    return False

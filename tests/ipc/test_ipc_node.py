@@ -195,3 +195,30 @@ def test_a_node_stops_when_its_parent_is_gone(endpoints, monkeypatch):
     other = child.CountingNode("embedded", endpoints, cfg)
     other.watch_parent = False
     assert not other.check_stop()
+
+
+def test_killing_the_orchestrator_leaves_no_orphan_node(endpoints, tmp_path):
+    pid_path = tmp_path / "node.pid"
+    cfg = TransportConfig(scheme=endpoints.scheme, heartbeat_period_s=0.2)
+    with ControlHub(endpoints, cfg) as hub:
+        p = mp.get_context("spawn").Process(
+            target=child.spawn_node_and_hang,
+            args=(endpoints.to_dict(), {"scheme": endpoints.scheme, "heartbeat_period_s": 0.2}, str(pid_path)),
+        )
+        p.start()
+        try:
+            beat = _wait_for(hub, HeartbeatMsg, timeout_s=120)  # the node runs its loop
+            node_pid = int(pid_path.read_text())
+            assert beat.pid == node_pid and not child.process_gone(node_pid)
+            os.kill(p.pid, signal.SIGKILL)
+            p.join(10)
+            end = time.monotonic() + 60
+            while not child.process_gone(node_pid) and time.monotonic() < end:
+                time.sleep(0.05)
+            assert child.process_gone(node_pid), "the node outlived its orchestrator"
+            done = _wait_for(hub, DoneMsg, timeout_s=10)  # it stopped cleanly, not killed
+            assert done.ok and done.role == "counter"
+        finally:
+            if p.is_alive():
+                p.kill()
+                p.join()

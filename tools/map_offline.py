@@ -116,6 +116,7 @@ def run(args) -> Dict:
     if args.keyframe_every < 1 or args.eval_every < 1:
         raise SemslamError("--keyframe-every and --eval-every must be >= 1")
     configure_cpu(args.threads)
+    cfg = mapping_config(args)  # config errors before any data is read
     opts = _kv(args.dataset_option, "--dataset-option")
     if args.max_frames is not None:
         opts["max_frames"] = args.max_frames
@@ -144,7 +145,6 @@ def run(args) -> Dict:
     palette = Palette.create(max(num_classes, 2), names=None)
 
     # --- mapper -----------------------------------------------------------------------------
-    cfg = mapping_config(args)
     poses = np.stack([f.T_world_cam for f in kf_frames])
     depths = [f.depth for f in kf_frames]
     margin = max(0.15, 2 * cfg.truncation)

@@ -96,8 +96,8 @@ class MappingConfig:
     #: colour heads skip samples whose interval weights are all below this (0: never skip)
     head_weight_threshold: float = 1e-4
     render_coarse_samples: int = 64
-    render_fine_samples: int = 24
-    render_band: float = 0.05
+    render_fine_samples: int = 16
+    render_band: float = 0.04
     #: full SDF march only every n-th pixel; the others search near their neighbours' surfaces (1: off)
     render_guide_stride: int = 4
     #: rays per rendering chunk (memory: about n_fine * levels * 100 bytes per ray)

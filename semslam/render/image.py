@@ -28,12 +28,12 @@ class RenderSettings:
     """
 
     n_coarse: int = 64
-    n_fine: int = 24
-    band: float = 0.05
+    n_fine: int = 16
+    band: float = 0.04
     near: float = 0.05
     chunk: int = 2048
     guide_stride: int = 4
-    n_guided: int = 16
+    n_guided: int = 12
     guide_margin: float = 0.05
     guide_max_span: float = 0.3
     #: no sign change but an SDF sample below this (m) still counts as a surface (0: off)

@@ -1,0 +1,53 @@
+"""tools/map_offline.py end to end on the small synthetic scene (slow: generates the scene)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def load_tool():
+    spec = importlib.util.spec_from_file_location("map_offline", REPO / "tools" / "map_offline.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+def test_map_offline_writes_every_output(tmp_path):
+    tool = load_tool()
+    out = tmp_path / "run"
+    rc = tool.main([
+        "--dataset", "synthetic/small", "--minutes", "0.2", "--max-iterations", "20", "--output", str(out),
+        "--eval-every", "25", "--grids", "1", "--mesh-voxel", "0.1", "--no-progress", "--labels", "inconsistent",
+    ])
+    assert rc == 0
+    for name in ("mesh.ply", "mesh_semantic.ply", "checkpoint.pt", "metrics.json"):
+        assert (out / name).is_file(), name
+    assert list(out.glob("grid_*.png"))
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m) >= {"heldout", "map", "train", "mesh"}
+    h = m["heldout"]
+    # 60 frames, keyframes every 10th: 54 held out, every 25th of them evaluated
+    assert h["frames"] == len(range(0, 54, 25))
+    assert set(h) >= {"frames", "depth_l1_cm", "psnr_db", "ssim", "lpips", "semantic", "semantic_input_labels"}
+    assert set(h["semantic"]) == {"total_accuracy", "class_accuracy", "miou", "fwiou"}
+    assert set(m["mesh"]) == {"accuracy_cm", "completion_cm", "completion_ratio"}
+    assert m["train"]["iterations"] == 20 and m["train"]["profile"] == "cpu"
+    assert m["map"]["parameters"] > 0 and m["map"]["mb_on_disk"] > 0
+
+
+def test_map_offline_bad_input_is_one_line(tmp_path, capsys):
+    tool = load_tool()
+    rc = tool.main(["--dataset", "nosuch/scene", "--output", str(tmp_path / "x"), "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("map_offline: error: ") and len(err) == 1
+    rc = tool.main(["--dataset", "synthetic/small", "--output", str(tmp_path / "y"), "--mapping", "nokey=1", "--no-progress"])
+    assert rc == 2
+    assert "unknown config key 'mapping.nokey'" in capsys.readouterr().err

@@ -1,8 +1,11 @@
 """``semslam-app``: the command line of the application.
 
 Parses options, resolves the config (the one validation point), makes the run folder, and hands
-over to the pipeline. Every user error ends as one line ``semslam-app: error: ...`` on stderr with
-exit status 2; nothing is printed as a traceback.
+over to the orchestrator (``semslam_app.orchestrator``), which runs the processes; then finishes the
+run folder (merged meshes, metrics.json) and prints a summary. Every user error, and a run that
+fails (a critical process died), ends as one line ``semslam-app: error: ...`` on stderr with exit
+status 2; nothing is printed as a traceback. An interrupted run (SIGINT/SIGTERM) still writes its
+run folder and exits with 130.
 """
 
 from __future__ import annotations
@@ -30,6 +33,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", default=None, help="run folder (default: runs/<dataset>-<time>)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="compute device for mapping (default from config: auto)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--tracker", choices=["gt", "orbslam3"], default=None, help="tracking backend (default from config: gt)")
+    p.add_argument("--viewer", choices=["save", "spawn", "connect", "serve", "none"], default=None,
+                   help="rerun viewer: save recording.rrd (default), spawn the native viewer, connect to --rerun-url, serve gRPC + web viewer on 127.0.0.1, or none")
+    p.add_argument("--rerun-url", default=None, help="gRPC URL of a running rerun viewer for --viewer connect")
+    p.add_argument("--realtime", action="store_true", default=None,
+                   help="play the dataset at its frame rate; tracking never waits for mapping (default: lossless, mapping gets an iteration budget per keyframe)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a config value (repeatable)")
     return p
 
@@ -50,6 +59,17 @@ def _cli_extra(args: argparse.Namespace) -> dict:
         extra["dataset"] = ds
     if args.device is not None:
         extra["device"] = args.device
+    if getattr(args, "tracker", None) is not None:
+        extra["tracking"] = {"backend": args.tracker}
+    viewer = {}
+    if getattr(args, "viewer", None) is not None:
+        viewer["mode"] = args.viewer
+    if getattr(args, "rerun_url", None) is not None:
+        viewer["url"] = args.rerun_url
+    if viewer:
+        extra["viewer"] = viewer
+    if getattr(args, "realtime", None):
+        extra["runtime"] = {"realtime": True}
     return extra
 
 
@@ -79,27 +99,52 @@ def open_configured_dataset(cfg):
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    """Read the dataset with a progress bar and print a summary (the pipeline builds on this)."""
-    from tqdm import tqdm
+def _print_summary(out: Path, metrics: dict) -> None:
+    r = metrics.get("run", {})
+    print(f"run       {out}")
+    print(f"frames    {r.get('frames')} ({r.get('tracked')} tracked, {r.get('keyframes')} keyframes, "
+          f"{r.get('maps')} map(s), {r.get('subspaces')} subspace(s), {r.get('restarts')} restart(s))")
+    print(f"time      {r.get('wall_s')} s ({r.get('fps')} frames/s), map {r.get('map_mb')} MB")
+    if "ate" in metrics:
+        a = metrics["ate"]
+        print(f"ATE       rmse {a['rmse_cm']} cm, mean {a['mean_cm']} cm, max {a['max_cm']} cm")
+    if "heldout" in metrics:
+        h = metrics["heldout"]
+        sem = h.get("semantic", {})
+        print(f"held-out  {h.get('frames')} frames: depth L1 {h.get('depth_l1_cm')} cm, PSNR {h.get('psnr_db')} dB, "
+              f"SSIM {h.get('ssim')}" + (f", mIoU {sem.get('miou')} %" if sem else ""))
 
+
+def run(args: argparse.Namespace) -> int:
+    """Run the pipeline: processes, run folder, metrics; print a summary."""
     from semslam.config.loader import save_config
+    from semslam_app import runfolder
+    from semslam_app.finalize import finalize_run
+    from semslam_app.orchestrator import Orchestrator, RunFailed
 
     cfg = resolve(args)
-    seq = open_configured_dataset(cfg)
+    seq = open_configured_dataset(cfg)  # bad dataset input fails here, before any process starts
     out = Path(args.output) if args.output else default_run_folder(cfg.dataset.spec)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
-    n_valid = 0
-    for frame in tqdm(seq, desc=f"reading {seq.name}", unit="frame", file=sys.stderr):
-        n_valid += int((frame.depth > 0).any())
-    intr = seq.intrinsics
-    print(f"dataset   {seq.name}")
-    print(f"frames    {len(seq)} ({n_valid} with depth)")
-    print(f"camera    {intr.width}x{intr.height} fx={intr.fx:.1f} fy={intr.fy:.1f} cx={intr.cx:.1f} cy={intr.cy:.1f}")
-    print(f"poses     {'reference poses' if seq.has_poses else 'none'}")
-    print(f"run       {out}")
-    return 0
+    log = runfolder.RunLog(out / runfolder.RUN_LOG, echo=lambda line: print(f"[{PROG}] {line}", file=sys.stderr, flush=True))
+    try:
+        log(f"dataset {seq.name}: {len(seq)} frames; tracker {cfg.tracking.backend}; viewer {cfg.viewer.mode}; "
+            f"{'realtime' if cfg.runtime.realtime else 'lossless'}")
+        info = {"intrinsics": seq.intrinsics.to_dict(), "fps": float(getattr(seq, "fps", 30.0) or 30.0),
+                "class_names": list(getattr(seq, "class_names", None) or [])}
+        result = Orchestrator(cfg, out, log, info).run()
+        metrics = finalize_run(cfg, out, result, log)
+        if result.error:
+            raise RunFailed(f"{result.error}; run folder written to {out}")
+        _print_summary(out, metrics)
+        if result.interrupted:
+            log("interrupted: run folder written")
+            print(f"{PROG}: interrupted; run folder written to {out}", file=sys.stderr)
+            return 130
+        return 0
+    finally:
+        log.close()
 
 
 def main(argv: Optional[List[str]] = None) -> int:

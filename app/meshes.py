@@ -29,12 +29,15 @@ def clip_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:
 def global_submesh(local_mesh: trimesh.Trimesh, center: np.ndarray, key: SubspaceKey, size: float) -> trimesh.Trimesh:
     """A sub-mesh in its local frame moved to global coordinates (``t_G = t_S + c``) and clipped to
     its own cube (faces whose centroid lies inside; the cubes partition space, so neighbouring
-    sub-meshes do not overlap after clipping)."""
+    sub-meshes do not overlap after clipping). The grid may be shifted (``semslam_app.grid``): the
+    cube is the one of ``key`` whose centre is ``center``."""
+    c = np.asarray(center, dtype=np.float64)
     g = local_mesh.copy()
-    g.apply_translation(np.asarray(center, dtype=np.float64))
+    g.apply_translation(c)
     if len(g.faces) == 0:
         return g
-    return clip_faces(g, clip_to_subspace(g.triangles_center, key, size))
+    grid_origin = c - (np.asarray(key, dtype=np.float64) + 0.5) * size
+    return clip_faces(g, clip_to_subspace(g.triangles_center - grid_origin, key, size))
 
 
 def merge_meshes(parts: Sequence[trimesh.Trimesh]) -> trimesh.Trimesh:

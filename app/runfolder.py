@@ -7,6 +7,7 @@ Layout (``--output``)::
     run.log                  what the orchestrator did (starts, restarts, stops, errors)
     trajectory.txt           final pose of every tracked frame (TUM)
     trajectory_online.txt    pose of every frame when it was tracked (TUM)
+    frames.txt               one line per frame: index timestamp map_id state keyframe(0/1)
     keyframes.txt            final keyframe poses (TUM)
     reference.txt            the dataset's reference poses (TUM), when it has them
     maps/<map>/<subspace>/{checkpoint.pt, mesh.ply, mesh_semantic.ply}
@@ -31,6 +32,7 @@ PROCESSES_JSON = "processes.json"
 RUN_LOG = "run.log"
 TRAJECTORY = "trajectory.txt"
 TRAJECTORY_ONLINE = "trajectory_online.txt"
+FRAMES = "frames.txt"
 KEYFRAMES = "keyframes.txt"
 REFERENCE = "reference.txt"
 METRICS = "metrics.json"
@@ -67,23 +69,19 @@ def tum_line(timestamp: float, T_world_cam: np.ndarray) -> str:
 
 
 def write_tum(path: Path, rows: Iterable[Tuple[float, np.ndarray]]) -> int:
-    """Write ``(timestamp, T_world_cam (4, 4))`` rows in TUM format, sorted by time; returns the count."""
+    """Write ``(timestamp, T_world_cam (4, 4))`` rows as a TUM file sorted by time (through
+    ``semslam.eval.trajectory.write_tum``, written then renamed); returns the count."""
+    from semslam.eval.trajectory import Trajectory
+    from semslam.eval.trajectory import write_tum as _write
+
     rows = sorted(rows, key=lambda r: r[0])
-    text = "".join(tum_line(t, T) + "\n" for t, T in rows)
-    write_atomic(Path(path), text)
+    traj = Trajectory(np.array([r[0] for r in rows], dtype=np.float64),
+                      np.stack([r[1] for r in rows]) if rows else np.zeros((0, 4, 4)))
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    _write(tmp, traj)
+    os.replace(tmp, path)
     return len(rows)
-
-
-def read_tum_rows(path: Path) -> List[Tuple[float, np.ndarray]]:
-    """``(timestamp, (7,) tx ty tz qx qy qz qw)`` rows of a TUM file (comments and blanks skipped)."""
-    out = []
-    for line in Path(path).read_text().splitlines():
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        v = np.array([float(x) for x in line.split()])
-        out.append((float(v[0]), v[1:8]))
-    return out
 
 
 def map_megabytes(run: Path) -> float:
@@ -144,3 +142,17 @@ class RunLog:
     def close(self) -> None:
         if not self._f.closed:
             self._f.close()
+
+
+def read_frames(run: Path) -> List[Tuple[int, float, int, str, bool]]:
+    """Rows ``(index, timestamp, map_id, state, is_keyframe)`` of a run's frames.txt."""
+    p = Path(run) / FRAMES
+    if not p.is_file():
+        return []
+    out = []
+    for line in p.read_text().splitlines():
+        if not line.strip() or line.startswith("#"):
+            continue
+        i, t, m, state, kf = line.split()
+        out.append((int(i), float(t), int(m), state, kf == "1"))
+    return out

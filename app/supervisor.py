@@ -58,6 +58,8 @@ class ProcessRecord:
     started_at: float
     last_seen: float
     restarts: int = 0
+    heard: bool = False  # sent at least one heartbeat (its setup is over)
+    killed: bool = False  # killed by the orchestrator for its silence
     done: bool = False
     alive: bool = True
     exitcode: Optional[int] = None
@@ -69,6 +71,10 @@ class Supervisor:
 
     heartbeat_timeout_s: float
     max_restarts: int
+    #: mapper workers run at a lower priority: they may stay silent longer
+    worker_heartbeat_timeout_s: Optional[float] = None
+    #: a process's first heartbeat comes after its setup (imports, model building): allow this long
+    startup_grace_s: float = 120.0
     records: Dict[str, ProcessRecord] = field(default_factory=dict)
     restart_count: int = 0
 
@@ -84,6 +90,7 @@ class Supervisor:
         rec = self.records.get(role)
         if rec is not None and rec.alive:
             rec.last_seen = max(rec.last_seen, now)
+            rec.heard = True
 
     def mark_done(self, role: str) -> None:
         """The process finished its work (it may still be alive, waiting for its stop message)."""
@@ -94,7 +101,20 @@ class Supervisor:
     def silent(self, now: float) -> List[str]:
         """Live roles without a heartbeat for longer than the timeout (hung: treated as dead)."""
         return [r.role for r in self.records.values()
-                if r.alive and not r.done and now - r.last_seen > self.heartbeat_timeout_s]
+                if r.alive and not r.done and not r.killed and now - r.last_seen > self._timeout(r)]
+
+    def _timeout(self, rec: ProcessRecord) -> float:
+        if not rec.heard:
+            return self.startup_grace_s
+        if role_kind(rec.role) == "mapper" and self.worker_heartbeat_timeout_s is not None:
+            return self.worker_heartbeat_timeout_s
+        return self.heartbeat_timeout_s
+
+    def mark_killed(self, role: str) -> None:
+        """The orchestrator killed a silent process (reported once; its exit follows)."""
+        rec = self.records.get(role)
+        if rec is not None:
+            rec.killed = True
 
     def exited(self, role: str, exitcode: Optional[int], stopping: bool) -> Decision:
         """A process is gone. ``stopping``: the orchestrator asked everything to stop."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
@@ -18,12 +19,16 @@ class RuntimeConfig:
     are parked (checkpointed, idle until they get keyframes again). Workers run at ``worker_nice``
     (added to their OS niceness) so the tracker keeps its pace on a small CPU.
 
-    Supervision: a process silent for ``transport.heartbeat_timeout_s`` counts as dead; a dead mapper
-    worker is restarted from its checkpoint at most ``max_restarts`` times; a stop request ends
+    Supervision: a process silent for ``transport.heartbeat_timeout_s`` (a mapper worker:
+    ``worker_heartbeat_timeout_s``; before its first heartbeat: ``startup_grace_s``) counts as dead
+    and is killed; a dead mapper worker is restarted from its checkpoint at most ``max_restarts`` times; a stop request ends
     everything within ``stop_timeout_s`` (children still alive then are killed).
     """
 
     realtime: bool = False
+    # where each map's subspace grid sits: its first keyframe camera at the centre of cube (0, 0, 0),
+    # or the grid of the map frame itself ("world": cube corners on multiples of the size)
+    subspace_anchor: Literal["first_keyframe", "world"] = "first_keyframe"
     iterations_per_keyframe: int = 20
     final_iterations: int = 100
     max_training_workers: int = 2
@@ -35,7 +40,10 @@ class RuntimeConfig:
     preview_scale: float = 0.25
     live_mesh_voxel: float = 0.10
     mesh_voxel: float = 0.04
-    # supervision
+    # supervision: mapper workers run niced and may be starved on a busy CPU, so they get their own,
+    # longer heartbeat timeout (the other processes use transport.heartbeat_timeout_s)
+    worker_heartbeat_timeout_s: float = 120.0
+    startup_grace_s: float = 120.0
     max_restarts: int = 3
     stop_timeout_s: float = 10.0
     # viewer feed: every n-th frame's images go to the viewer, downscaled by this factor
@@ -56,7 +64,7 @@ class RuntimeConfig:
                 raise ValueError(f"runtime.{name} must be >= 1, got {getattr(self, name)}")
         if self.heldout_max_frames < 0:
             raise ValueError(f"runtime.heldout_max_frames must be >= 0, got {self.heldout_max_frames}")
-        for name in ("checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s",
+        for name in ("checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s", "worker_heartbeat_timeout_s", "startup_grace_s",
                      "live_mesh_voxel", "mesh_voxel"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"runtime.{name} must be > 0, got {getattr(self, name)}")

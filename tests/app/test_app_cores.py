@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from semslam.geometry import T_from_tum, make_T
+from semslam.eval.trajectory import read_tum
+from semslam.geometry import T_from_tum
 from semslam.mapping.worker_core import TrainingCap, WorkerSchedule
 from semslam_app import runfolder
 from semslam_app.heldout import composite_nearest, heldout_indices
@@ -36,11 +37,14 @@ def test_supervisor_restarts_mapper_and_fails_on_critical():
 
 
 def test_supervisor_silence_and_stop_order():
-    sup = Supervisor(heartbeat_timeout_s=5.0, max_restarts=3)
+    sup = Supervisor(heartbeat_timeout_s=5.0, max_restarts=3, startup_grace_s=30.0)
     for r in ("viewer", "source", "mapper/0/0_0_0", "tracker", "keyframes"):
         sup.started(r, 1, now=0.0)
-    sup.heartbeat("source", 8.0)
+    for r in ("viewer", "mapper/0/0_0_0", "tracker", "keyframes"):
+        sup.heartbeat(r, 1.0)
+    # the source has not finished its setup yet: within its start-up grace it is not silent
     assert set(sup.silent(9.0)) == {"viewer", "mapper/0/0_0_0", "tracker", "keyframes"}
+    assert "source" in sup.silent(31.0)
     sup.mark_done("tracker")
     assert "tracker" not in sup.silent(9.0)
     assert sup.stop_groups() == [["mapper/0/0_0_0"], ["keyframes"], ["tracker"], ["source"], ["viewer"]]
@@ -113,10 +117,10 @@ def test_tum_writer_round_trip(tmp_path):
         rows.append((t, T))
     p = tmp_path / "traj.txt"
     assert runfolder.write_tum(p, rows) == 3
-    back = runfolder.read_tum_rows(p)
-    assert [r[0] for r in back] == [0.5, 1.0, 2.0]
-    for (t, T), (tb, v) in zip(sorted(rows, key=lambda r: r[0]), back):
-        assert np.allclose(T_from_tum(v), T, atol=1e-6)
+    back = read_tum(p)
+    assert back.timestamps.tolist() == [0.5, 1.0, 2.0]
+    for (t, T), Tb in zip(sorted(rows, key=lambda r: r[0]), back.poses):
+        assert np.allclose(Tb, T, atol=1e-6)
 
 
 def test_atomic_json_and_shm_size(tmp_path):

@@ -1,0 +1,67 @@
+"""What the orchestrator hands a child process, and the child's entry point (spawn start method).
+
+A ``ProcessSpec`` is plain data (the resolved config as a dict, the endpoints as a dict, the run
+folder, the role and, for a mapper worker, its map and subspace); the child rebuilds its typed
+config through the one validation point and runs its node.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional
+
+
+@dataclass
+class ProcessSpec:
+    role: str
+    config: Dict[str, Any]
+    endpoints: Dict[str, Any]
+    run_dir: str
+    tracker_acks: str  # address of the tracker's keyframe-ack feed (manager PUSH -> tracker PULL)
+    map_id: Optional[int] = None
+    subspace: Optional[str] = None
+    extra: Dict[str, Any] = field(default_factory=dict)
+
+
+def load_spec_config(spec: ProcessSpec):
+    """The typed ``Config`` of a spec (validated again: children trust nothing)."""
+    from semslam.config.schema import Config
+    from semslam.config.typed import from_dict
+
+    return from_dict(Config, spec.config)
+
+
+def _node_for(spec: ProcessSpec):
+    kind = spec.role.split("/")[0]
+    if kind == "source":
+        from semslam_app.source_node import SourceNode as cls
+    elif kind == "tracker":
+        from semslam_app.tracker_node import TrackerNode as cls
+    elif kind == "keyframes":
+        from semslam_app.keyframes_node import KeyframesNode as cls
+    elif kind == "mapper":
+        from semslam_app.mapper_node import MapperNode as cls
+    elif kind == "viewer":
+        from semslam_app.viewer_node import ViewerNode as cls
+    else:
+        raise ValueError(f"unknown role {spec.role!r}")
+    return cls(spec)
+
+
+def child_main(spec: ProcessSpec) -> None:
+    """Body of every child process: ignore SIGINT, stop on SIGTERM or the stop message."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # before any import that could take long
+    # children never write to the terminal's stdout (the orchestrator's summary lives there)
+    sys.stdout = sys.stderr
+    from semslam.ipc.node import run_node
+
+    import semslam_app.messages  # noqa: F401  (registers the app's message kinds with the codec)
+
+    node = _node_for(spec)
+    code = run_node(node)
+    sys.stderr.flush()
+    os._exit(code)  # skip interpreter teardown of torch/zmq threads: everything is closed already

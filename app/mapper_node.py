@@ -1,0 +1,258 @@
+"""A mapper worker process: one neural field for one (map, subspace).
+
+The ``Mapper`` works in the subspace's local frame (centre c; poses in and outputs out are world
+coordinates). The worker trains by the ``WorkerSchedule`` (continuously in realtime mode, else the
+per-keyframe iteration budget, then the final refinement), publishes preview renders and a live
+mesh every K seconds, checkpoints every K seconds, when parked and at stop to
+``maps/<map>/<subspace>/checkpoint.pt`` (written then renamed), and runs at a lower OS priority
+than the tracker. A restarted worker resumes from its checkpoint and receives its keyframes again
+from the manager. Final sub-meshes (``mesh.ply``, ``mesh_semantic.ply``) are stored in the local
+frame of the subspace.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import List, Optional, Set
+
+import numpy as np
+
+from semslam.ipc.keyframe_store import keyframe_arrays
+from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MeshMsg, PoseUpdatesMsg,
+                                  PreviewMsg, StatsMsg)
+from semslam.keyframes.subspace import parse_key_id
+from semslam.mapping.worker_core import WorkerSchedule
+from semslam_app import runfolder
+from semslam_app.appnode import AppNode
+from semslam_app.labels import semantic_rgb
+from semslam_app.meshes import mesh_arrays, to_local
+from semslam_app.messages import KeyframeAckMsg, WorkerControlMsg, WorkerHelloMsg
+
+STATE_FILE = "worker.json"
+
+
+def save_mapper(mapper, path) -> None:
+    """Checkpoint ``mapper`` to ``path`` atomically (a crash mid-write keeps the previous one)."""
+    from semslam.mapping.checkpoint import save_checkpoint
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_checkpoint(mapper, tmp)
+    os.replace(tmp, path)
+
+
+def load_mapper(path, device: str):
+    from semslam.mapping.checkpoint import load_checkpoint
+
+    return load_checkpoint(path, device=device).mapper  # weights only: keyframes come again
+
+
+class MapperNode(AppNode):
+    def setup(self) -> None:
+        import torch
+
+        from semslam.mapping.mapper import Mapper
+        torch.set_num_threads(1)  # measured: more threads on a small CPU cost more than they give
+        try:
+            os.nice(self.cfg.runtime.worker_nice)
+        except OSError:
+            pass
+        rt = self.cfg.runtime
+        self.map_id = int(self.spec.map_id)
+        self.subspace = str(self.spec.subspace)
+        self.key = parse_key_id(self.subspace)
+        # the subspace in the map frame, as the manager placed its grid (see semslam_app.grid)
+        ex = self.spec.extra
+        self.center = np.asarray(ex["center"], dtype=np.float64)
+        self.cube_min = np.asarray(ex["bounds_min"], dtype=np.float64)
+        self.cube_max = np.asarray(ex["bounds_max"], dtype=np.float64)
+        margin = self.cfg.keyframes.margin
+        self.bounds_min = self.cube_min - margin
+        self.bounds_max = self.cube_max + margin
+        self.palette = self.make_palette()
+        self.dir = runfolder.subspace_dir(self.run_dir, self.map_id, self.subspace)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.ckpt = self.dir / runfolder.CHECKPOINT
+        self.trained: Set[int] = set()
+        device = self.cfg.device
+        if self.ckpt.is_file():
+            self.mapper = load_mapper(self.ckpt, device)
+            state = self.dir / STATE_FILE
+            if state.is_file():
+                self.trained = set(json.loads(state.read_text()).get("keyframes", []))
+            self.say(f"resumed from {self.ckpt} ({self.mapper.iterations} iterations)")
+        else:
+            self.mapper = Mapper(self.cfg.mapping, self.intrinsics, self.bounds_min, self.bounds_max,
+                                 centre=self.center, device=device, seed=self.cfg.seed)
+        now = time.monotonic()
+        self.sched = WorkerSchedule(realtime=rt.realtime, iterations_per_keyframe=rt.iterations_per_keyframe,
+                                    checkpoint_every_s=rt.checkpoint_every_s, preview_every_s=rt.preview_every_s,
+                                    mesh_every_s=rt.mesh_every_s, now=now)
+        self.feed = self.pull(self.endpoints.worker(self.map_id, self.subspace), bind=True, hwm=100000)
+        self.out = self.push(self.endpoints.workers_out)
+        self.viewer = self.pub(self.endpoints.viewer) if self.cfg.viewer.mode != "none" else None
+        self.chunk = 2
+        self.retiring = False
+        self.done_sent = False
+        self.last_loss = float("nan")
+        self.latest_pose: Optional[np.ndarray] = None
+        self.send(self.out, WorkerHelloMsg(role=self.role, map_id=self.map_id, subspace=self.subspace,
+                                           keyframe_ids=self.mapper.keyframe_ids), timeout_s=float("inf"))
+
+    # --- messages --------------------------------------------------------------------------------
+    def _ack(self, ids: List[int]) -> None:
+        if ids:
+            self.send(self.out, KeyframeAckMsg(keyframe_ids=ids, role=self.role), timeout_s=float("inf"))
+
+    def _on(self, msg) -> None:
+        m = self.mapper
+        if isinstance(msg, KeyframeMsg):
+            k = msg.keyframe_id
+            if k in m.keyframe_ids:
+                m.update_pose(k, msg.T_world_cam)
+            else:
+                arrays = keyframe_arrays(msg.images)
+                m.add_keyframe(k, arrays["rgb"], arrays["depth"], msg.T_world_cam,
+                               semantic_rgb(self.palette, arrays.get("semantic")))
+            self.latest_pose = msg.T_world_cam
+            is_new = k not in self.trained
+            self.trained.add(k)
+            self._ack(self.sched.on_keyframe(k, is_new))
+        elif isinstance(msg, PoseUpdatesMsg):
+            for k, T in msg.poses.items():
+                if k in m.keyframe_ids:
+                    m.update_pose(k, T)
+        elif isinstance(msg, KeyframeRemovedMsg):
+            for k in msg.keyframe_ids:
+                if k in m.keyframe_ids:
+                    m.remove_keyframe(k)
+                    self.sched.on_removed()
+        elif isinstance(msg, AssignMsg) and msg.full:
+            keep = set(msg.keyframe_ids)
+            for k in list(m.keyframe_ids):
+                if k not in keep:
+                    m.remove_keyframe(k)
+                    self.sched.on_removed()
+        elif isinstance(msg, WorkerControlMsg):
+            if msg.command == "park":
+                self._ack(self.sched.park())
+                self._checkpoint()
+            elif msg.command == "unpark":
+                self.sched.unpark()
+            elif msg.command == "finish":
+                self.sched.finish(msg.iterations)
+                self.done_sent = False
+            elif msg.command == "retire":
+                self.retiring = True
+                self.sched.finish(0)
+
+    # --- outputs ---------------------------------------------------------------------------------
+    def _checkpoint(self) -> None:
+        if self.mapper.iterations == 0 and not self.ckpt.exists():
+            return
+        save_mapper(self.mapper, self.ckpt)
+        runfolder.write_json_atomic(self.dir / STATE_FILE, {
+            "keyframes": sorted(self.trained), "iterations": self.mapper.iterations,
+            "center": self.center.tolist(), "cube_min": self.cube_min.tolist(), "cube_max": self.cube_max.tolist()})
+        self.sched.did("checkpoint", time.monotonic())
+
+    def _preview(self) -> None:
+        self.sched.did("preview", time.monotonic())
+        if self.viewer is None or self.latest_pose is None:
+            return
+        intr = self.intrinsics.scaled(self.cfg.runtime.preview_scale)
+        r = self.mapper.render(self.latest_pose, intr, normals=False)
+        self.publish(self.viewer, PreviewMsg(map_id=self.map_id, subspace=self.subspace,
+                                             images={"rgb": r["rgb"], "depth": r["depth"],
+                                                     "semantic": r.get("semantic_rgb")},
+                                             step=self.mapper.iterations, losses={"loss": self.last_loss},
+                                             T_world_cam=self.latest_pose))
+
+    def _mesh(self, voxel: float, final: bool):
+        from semslam.mapping.meshing import color_vertices, cull_outside_frusta, extract_mesh, semantic_mesh
+
+        self.sched.did("mesh", time.monotonic())
+        m = self.mapper
+        mesh = extract_mesh(m.sdf, self.bounds_min, self.bounds_max, voxel)
+        self.heartbeat()
+        if len(mesh.faces) and m.keyframe_ids:
+            poses = np.stack([m.keyframe_pose(k) for k in m.keyframe_ids])
+            mesh = cull_outside_frusta(mesh, poses, self.intrinsics, max_depth=self.cfg.keyframes.far + 1.0)
+        if len(mesh.faces) == 0:
+            return None, None
+        mesh = color_vertices(mesh, m.color)
+        sem = semantic_mesh(mesh, m.semantic_color, self.palette) if final else None
+        self.heartbeat()
+        if self.viewer is not None:
+            v, f, c = mesh_arrays(mesh)
+            sc = mesh_arrays(sem)[2] if sem is not None else None
+            self.publish(self.viewer, MeshMsg(map_id=self.map_id, subspace=self.subspace, vertices=v, faces=f,
+                                              colors=c, semantic_colors=sc))
+        return mesh, sem
+
+    def _write_meshes(self, final: bool) -> None:
+        voxel = self.cfg.runtime.mesh_voxel if final else self.cfg.runtime.live_mesh_voxel
+        mesh, sem = self._mesh(voxel, final)
+        if mesh is None:
+            return
+        # sub-meshes live in the subspace's local frame (t_S = t_G - c); the run merges them back
+        to_local(mesh, self.center).export(self.dir / runfolder.MESH)
+        if sem is not None:
+            to_local(sem, self.center).export(self.dir / runfolder.MESH_SEMANTIC)
+
+    def _report(self) -> None:
+        self._checkpoint()
+        self._write_meshes(final=True)
+        msg = DoneMsg(role=self.role, summary=self.summary())
+        self.send(self.out, msg, timeout_s=float("inf"))
+        self.send(self.out, StatsMsg(role=self.role, values={"finished": 1}), timeout_s=float("inf"))
+        self.done_sent = True
+
+    # --- node ------------------------------------------------------------------------------------
+    def step(self) -> bool:
+        n = self.sched.iterations_allowed(self.chunk)
+        msg = self.recv_nowait(self.feed) if n else self.recv(self.feed)
+        while msg is not None:
+            self._on(msg)
+            msg = self.recv_nowait(self.feed)
+        if self.stopping:
+            return True
+        n = self.sched.iterations_allowed(self.chunk)
+        if n and self.mapper.keyframe_ids:
+            stats = self.mapper.step(n)
+            self.last_loss = stats.loss
+            # aim at about half a second per step so control messages are seen promptly
+            per_it = stats.seconds / max(1, n)
+            self.chunk = int(np.clip(0.5 / max(per_it, 1e-3), 1, 50))
+            self._ack(self.sched.ran(n))
+            if self.viewer is not None:
+                self.publish(self.viewer, StatsMsg(role=self.role, values={
+                    "loss": float(stats.loss), "iterations": int(stats.total_iterations),
+                    "keyframes": len(self.mapper.keyframe_ids)}))
+        now = time.monotonic()
+        due = self.sched.due(now)
+        if "checkpoint" in due:
+            self._checkpoint()
+        if not self.sched.finishing:
+            if "preview" in due:
+                self._preview()
+            if "mesh" in due:
+                self._write_meshes(final=False)
+        if self.sched.finished and not self.done_sent:
+            self._report()
+            if self.retiring:
+                return False  # a non-active map's worker exits once its state is saved
+        return True
+
+    def summary(self) -> dict:
+        m = getattr(self, "mapper", None)
+        return {"iterations": int(m.iterations) if m else 0, "keyframes": len(m.keyframe_ids) if m else 0,
+                "map_id": self.map_id if m else -1, "subspace": getattr(self, "subspace", "")}
+
+    def teardown(self) -> None:
+        if getattr(self, "mapper", None) is not None and self.mapper.iterations > 0:
+            try:
+                self._checkpoint()
+            except Exception as e:  # a failed final checkpoint must not hide the stop
+                self.say(f"checkpoint at stop failed: {e}")

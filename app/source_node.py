@@ -1,0 +1,102 @@
+"""The source process: reads the dataset and writes every frame into the shared-memory ring.
+
+``--realtime``: frames are released at the dataset's frame rate and the ring overwrites the
+oldest unread slot (a slow tracker misses frames). Otherwise the ring waits for the tracker's
+ack before reusing a slot (lossless backpressure: nothing is dropped). A frame that fails to load
+is reported and skipped. After the last frame an end-of-stream message follows the frames; the
+process then idles, keeping the ring alive, until the orchestrator stops it.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import List, Optional
+
+import zmq
+
+from semslam.errors import DatasetError
+from semslam.ipc.messages import FrameMsg
+from semslam.ipc.shm import FrameRing
+from semslam_app.appnode import AppNode
+from semslam_app.messages import EndOfStreamMsg
+
+
+class SourceNode(AppNode):
+    def setup(self) -> None:
+        from semslam_app.cli import open_configured_dataset
+
+        self.seq = open_configured_dataset(self.cfg)
+        intr = self.seq.intrinsics
+        self.realtime = self.cfg.runtime.realtime
+        policy = self.cfg.transport.resolved_ring_policy(self.realtime)
+        self.ring: Optional[FrameRing] = None
+        if not self.endpoints.inline_arrays:
+            self.ring = FrameRing.create(self.endpoints.ring_name(), self.cfg.transport.ring_slots, intr.height,
+                                         intr.width, with_labels=True, policy=policy,
+                                         wait_timeout_s=self.cfg.transport.ring_wait_timeout_s)
+        self.out = self.push(self.endpoints.frames, bind=True)
+        self.next_index = 0
+        self.sent = 0
+        self.failed: List[int] = []
+        self.fps = float(getattr(self.seq, "fps", 30.0) or 30.0)
+        self.t0: Optional[float] = None
+        self.ts0: Optional[float] = None
+        self.ended = False
+
+    def _waiting(self) -> bool:
+        # called while the ring waits for the tracker: a long wait (mapping backpressure) is not a hang
+        self.heartbeat()
+        return self.check_stop()
+
+    def _message(self, frame) -> Optional[FrameMsg]:
+        if self.ring is None:
+            return FrameMsg(index=frame.index, timestamp=frame.timestamp, rgb=frame.rgb, depth=frame.depth,
+                            semantic=frame.semantic, instance=frame.instance, T_world_cam=frame.T_world_cam)
+        # lossless: waits (stop-aware) for the tracker to release the slot; None when stopped
+        ref = self.ring.write(frame, should_stop=self._waiting, timeout_s=float("inf"))
+        if ref is None:
+            return None
+        refs = self.ring.array_refs(ref)
+        return FrameMsg(index=frame.index, timestamp=frame.timestamp, rgb=refs["rgb"], depth=refs["depth"],
+                        semantic=refs.get("semantic"), instance=refs.get("instance"),
+                        T_world_cam=frame.T_world_cam, slot=ref)
+
+    def step(self) -> bool:
+        if self.ended:
+            self.wait(0.2)  # keep the ring mapped for the tracker until told to stop
+            return True
+        if self.next_index >= len(self.seq):
+            ok = self.send(self.out, EndOfStreamMsg(role=self.role, frames=self.sent, failed_frames=self.failed),
+                           timeout_s=float("inf"))
+            if ok:
+                self.ended = True
+                self.say(f"{self.sent} frames sent" + (f", {len(self.failed)} failed to load" if self.failed else ""))
+            return True
+        i = self.next_index
+        self.next_index += 1
+        try:
+            frame = self.seq[i]
+        except DatasetError as e:
+            self.failed.append(i)
+            self.say(f"frame {i} skipped: {e}")
+            return True
+        if self.realtime:
+            if self.t0 is None:
+                self.t0, self.ts0 = time.monotonic(), frame.timestamp
+            due = self.t0 + (frame.timestamp - self.ts0)
+            if not self.wait(max(0.0, due - time.monotonic())):
+                return True
+        msg = self._message(frame)
+        if msg is None:
+            return True
+        if self.send(self.out, msg, timeout_s=float("inf")):
+            self.sent += 1
+        return True
+
+    def summary(self) -> dict:
+        return {"frames": self.sent, "failed_frames": len(self.failed)}
+
+    def teardown(self) -> None:
+        if getattr(self, "ring", None) is not None:
+            self.ring.close()
+            self.ring.unlink()

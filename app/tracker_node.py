@@ -1,0 +1,229 @@
+"""The tracker process: frames in, poses, keyframes, pose updates and map events out.
+
+It runs one ``Tracker`` backend (``gt`` or ``orbslam3``), puts each keyframe's images into the
+keyframe store (shared memory, spilling to the run folder past its RAM budget; this process owns
+and unlinks it), and sends to the keyframe manager, in order: map events, removed keyframes,
+pose updates, the new keyframe. It publishes every frame's pose (and every n-th frame's images,
+downscaled) to the viewer.
+
+Pace: in realtime mode it never waits for mapping. Otherwise, before handing over a keyframe it
+waits until the manager acknowledged the previous one (every worker that got it spent its
+iteration budget): lossless backpressure from mapping to tracking.
+
+Run-folder files: ``trajectory_online.txt`` grows by one line per tracked frame and ``frames.txt``
+by one line per frame (index, timestamp, map, state, keyframe flag), both flushed so a crash keeps
+them; ``trajectory.txt`` and ``keyframes.txt`` (the backend's final poses) and ``reference.txt``
+(the frames' reference poses, when the dataset has them) are written at the end of the stream, or
+at stop.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional, Set
+
+import numpy as np
+
+from semslam.data.frame import RGBDFrame
+from semslam.geometry import Intrinsics
+from semslam.ipc.arrays import to_array
+from semslam.ipc.errors import StaleSlotError
+from semslam.ipc.keyframe_store import KeyframeStore
+from semslam.ipc.messages import (FrameMsg, KeyframeMsg, KeyframeRemovedMsg, MapEventMsg, PoseUpdatesMsg,
+                                  PreviewMsg, TrackMsg)
+from semslam.ipc.shm import FrameRing
+from semslam_app import runfolder
+from semslam_app.appnode import AppNode
+from semslam_app.messages import EndOfStreamMsg, KeyframeAckMsg
+
+
+def make_tracker(cfg, intrinsics: Intrinsics, run_dir, fps: float):
+    """The configured ``Tracker`` backend."""
+    if cfg.tracking.backend == "gt":
+        from semslam.tracking.gt import GtTracker
+
+        return GtTracker(cfg.tracking.gt)
+    from semslam.tracking.orbslam3 import OrbSlam3Tracker
+
+    return OrbSlam3Tracker(intrinsics, cfg.tracking.orbslam3, work_dir=run_dir, fps=fps)
+
+
+def _downscale(img: np.ndarray, factor: float, nearest: bool) -> np.ndarray:
+    import cv2
+
+    if factor >= 1.0:
+        return img
+    h, w = img.shape[:2]
+    size = (max(1, int(round(w * factor))), max(1, int(round(h * factor))))
+    return cv2.resize(img, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+
+class TrackerNode(AppNode):
+    def setup(self) -> None:
+        self.tracker = make_tracker(self.cfg, self.intrinsics, self.run_dir, self.fps)
+        self.realtime = self.cfg.runtime.realtime
+        self.store = KeyframeStore.create(self.endpoints.keyframe_prefix, self.run_dir / "spill",
+                                          self.cfg.transport.keyframe_ram_bytes)
+        self.frames_in = self.pull(self.endpoints.frames)
+        self.to_manager = self.push(self.endpoints.tracker, bind=True)
+        self.acks_in = self.pull(self.spec.tracker_acks, bind=True)
+        self.viewer = self.pub(self.endpoints.viewer) if self.cfg.viewer.mode != "none" else None
+        self.ring: Optional[FrameRing] = None
+        self.online = open(self.run_dir / runfolder.TRAJECTORY_ONLINE, "w", buffering=1)
+        self.frame_log = open(self.run_dir / runfolder.FRAMES, "w", buffering=1)
+        self.frame_log.write("# index timestamp map_id state keyframe\n")
+        self.reference = []  # (timestamp, reference T_world_cam) of every frame that has one
+        self.pending_acks: Set[int] = set()
+        self.kf_map: Dict[int, int] = {}
+        self.maps: Set[int] = set()
+        self.frames = self.tracked = self.dropped = 0
+        self.ended = False
+        self.final_written = False
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def _frame(self, msg: FrameMsg) -> Optional[RGBDFrame]:
+        if msg.slot is not None:
+            if self.ring is None:
+                self.ring = FrameRing.attach(msg.slot.name)
+            try:
+                arrays = self.ring.read(msg.slot, ack=True)
+            except StaleSlotError:
+                self.dropped += 1  # realtime: the source overwrote it before we got there
+                return None
+        else:
+            arrays = {k: (to_array(getattr(msg, k)) if getattr(msg, k) is not None else None)
+                      for k in ("rgb", "depth", "semantic", "instance")}
+        return RGBDFrame(index=msg.index, timestamp=msg.timestamp, rgb=arrays["rgb"], depth=arrays["depth"],
+                         semantic=arrays.get("semantic"), instance=arrays.get("instance"), T_world_cam=msg.T_world_cam)
+
+    def _drain_acks(self, timeout_ms: int = 0) -> None:
+        msg = self.recv(self.acks_in, timeout_ms) if timeout_ms else self.recv_nowait(self.acks_in)
+        while msg is not None:
+            if isinstance(msg, KeyframeAckMsg):
+                self.pending_acks.difference_update(msg.keyframe_ids)
+            msg = self.recv_nowait(self.acks_in)
+
+    def _wait_for_mapping(self) -> bool:
+        """Lossless mode: wait until the previous keyframe's mapping budget is spent."""
+        while self.pending_acks and not self.stopping:
+            self.heartbeat()
+            self._drain_acks(timeout_ms=self.cfg.transport.poll_timeout_ms)
+        return not self.stopping
+
+    def _publish_frame(self, frame: RGBDFrame, out) -> None:
+        if self.viewer is None:
+            return
+        self.publish(self.viewer, TrackMsg(frame_index=out.frame_index, timestamp=out.timestamp, state=out.state,
+                                           map_id=out.map_id, T_world_cam=out.T_world_cam, keyframe_id=out.keyframe_id))
+        rt = self.cfg.runtime
+        if frame.index % rt.viewer_frame_every == 0 or out.is_keyframe:
+            s = rt.viewer_image_scale
+            images = {"rgb": _downscale(frame.rgb, s, False), "depth": _downscale(frame.depth, s, True)}
+            if frame.semantic is not None:
+                images["semantic"] = _downscale(frame.semantic, s, True)
+            self.publish(self.viewer, PreviewMsg(map_id=out.map_id, subspace="camera", images=images,
+                                                 step=frame.index, T_world_cam=out.T_world_cam,
+                                                 losses={"scale": float(s)}))
+
+    def _handle(self, frame: RGBDFrame) -> None:
+        out = self.tracker.track(frame)
+        self.frames += 1
+        if frame.T_world_cam is not None:
+            self.reference.append((frame.timestamp, frame.T_world_cam))
+        self.frame_log.write(f"{frame.index} {frame.timestamp:.6f} {out.map_id} {out.state.value} "
+                             f"{int(out.is_keyframe and out.T_world_cam is not None)}\n")
+        self.maps.add(out.map_id)
+        if out.tracked:
+            self.tracked += 1
+            self.online.write(runfolder.tum_line(out.timestamp, out.T_world_cam) + "\n")
+        for ev in out.events:
+            self.send(self.to_manager, MapEventMsg(event=ev.kind, map_id=ev.map_id, frame_index=ev.frame_index,
+                                                   detail=ev.detail), timeout_s=float("inf"))
+            if self.viewer is not None:
+                self.publish(self.viewer, MapEventMsg(event=ev.kind, map_id=ev.map_id, frame_index=ev.frame_index,
+                                                      detail=ev.detail))
+        if out.removed_keyframes:
+            for k in out.removed_keyframes:
+                self.store.remove(k)
+                self.kf_map.pop(k, None)
+            self.send(self.to_manager, KeyframeRemovedMsg(keyframe_ids=list(out.removed_keyframes)),
+                      timeout_s=float("inf"))
+        if out.pose_updates:
+            by_map: Dict[int, Dict[int, np.ndarray]] = {}
+            for k, T in out.pose_updates.items():
+                by_map.setdefault(self.kf_map.get(k, out.map_id), {})[int(k)] = T
+            for m, poses in sorted(by_map.items()):
+                msg = PoseUpdatesMsg(map_id=m, poses=poses)
+                self.send(self.to_manager, msg, timeout_s=float("inf"))
+                if self.viewer is not None:
+                    self.publish(self.viewer, PoseUpdatesMsg(map_id=m, poses=poses))
+        if out.is_keyframe and out.T_world_cam is not None:
+            if not self.realtime and not self._wait_for_mapping():
+                return
+            ref = self.store.put(out.keyframe_id, frame.rgb, frame.depth, frame.semantic)
+            self.kf_map[out.keyframe_id] = out.map_id
+            images = ref
+            if self.endpoints.inline_arrays:
+                images = {"rgb": frame.rgb, "depth": frame.depth}
+                if frame.semantic is not None:
+                    images["semantic"] = frame.semantic
+            msg = KeyframeMsg(keyframe_id=out.keyframe_id, map_id=out.map_id, timestamp=out.timestamp,
+                              T_world_cam=out.T_world_cam, images=images, intrinsics=self.intrinsics.to_dict())
+            if not self.realtime:
+                self.pending_acks.add(out.keyframe_id)
+            self.send(self.to_manager, msg, timeout_s=float("inf"))
+        self._publish_frame(frame, out)
+
+    def _write_final(self) -> None:
+        if self.final_written:
+            return
+        self.final_written = True
+        traj = self.tracker.trajectory()
+        runfolder.write_tum(self.run_dir / runfolder.TRAJECTORY, [(t, T) for t, T, _ in traj])
+        kfs = self.tracker.keyframe_poses()
+        runfolder.write_tum(self.run_dir / runfolder.KEYFRAMES, [(t, T) for t, T, _ in kfs.values()])
+        if self.reference:
+            runfolder.write_tum(self.run_dir / runfolder.REFERENCE, self.reference)
+
+    # --- node ------------------------------------------------------------------------------------
+    def step(self) -> bool:
+        self._drain_acks()
+        if self.ended:
+            self.wait(0.2)  # the keyframe store must outlive the workers' reads: idle until stopped
+            return True
+        msg = self.recv(self.frames_in)
+        if msg is None:
+            return True
+        if isinstance(msg, EndOfStreamMsg):
+            if not self.realtime:
+                self._wait_for_mapping()
+            self._write_final()
+            self.send(self.to_manager, EndOfStreamMsg(role=self.role, frames=self.frames,
+                                                      failed_frames=msg.failed_frames), timeout_s=float("inf"))
+            self.ended = True
+            self.say(f"{self.frames} frames, {self.tracked} tracked, {len(self.tracker.keyframe_poses())} keyframes, "
+                     f"{len(self.maps)} map(s)" + (f", {self.dropped} dropped" if self.dropped else ""))
+            return True
+        if isinstance(msg, FrameMsg):
+            frame = self._frame(msg)
+            if frame is not None:
+                self._handle(frame)
+        return True
+
+    def summary(self) -> dict:
+        return {"frames": self.frames, "tracked": self.tracked, "dropped": self.dropped,
+                "keyframes": len(self.tracker.keyframe_poses()), "maps": max(1, len(self.maps)),
+                "complete": bool(self.ended)}
+
+    def teardown(self) -> None:
+        try:
+            if hasattr(self, "tracker"):
+                self._write_final()
+                self.tracker.close()
+        finally:
+            if hasattr(self, "online"):
+                self.online.close()
+                self.frame_log.close()
+            if getattr(self, "ring", None) is not None:
+                self.ring.close()
+            if hasattr(self, "store"):
+                self.store.unlink_all()

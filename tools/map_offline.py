@@ -225,13 +225,20 @@ def run(args) -> Dict:
     # --- meshes -----------------------------------------------------------------------------
     log("extracting meshes...")
     mesh = extract_mesh(mapper.sdf, bmin, bmax, args.mesh_voxel)
-    mesh = cull_outside_frusta(mesh, poses, intr, depths=np.stack(depths))
-    mesh_rgb = color_vertices(mesh, mapper.color)
-    mesh_rgb.export(out_dir / "mesh.ply")
-    if has_sem:
-        semantic_mesh(mesh, mapper.semantic_color, palette).export(out_dir / "mesh_semantic.ply")
+    if len(mesh.faces):
+        mesh = cull_outside_frusta(mesh, poses, intr, depths=np.stack(depths))
+    if len(mesh.faces):
+        mesh_rgb = color_vertices(mesh, mapper.color)
+        mesh_rgb.export(out_dir / "mesh.ply")
+        if has_sem:
+            semantic_mesh(mesh, mapper.semantic_color, palette).export(out_dir / "mesh_semantic.ply")
+        else:
+            mesh_rgb.export(out_dir / "mesh_semantic.ply")
     else:
-        mesh_rgb.export(out_dir / "mesh_semantic.ply")
+        # An untrained map has no zero level set yet; write empty (uncoloured) meshes all the same.
+        log("warning: the SDF has no surface inside the bounds: the meshes are empty")
+        for name in ("mesh.ply", "mesh_semantic.ply"):
+            mesh.export(out_dir / name)
     mesh_metrics = None
     ref_path = getattr(ds, "mesh_path", None)
     if ref_path is not None and Path(ref_path).is_file() and len(mesh.faces):

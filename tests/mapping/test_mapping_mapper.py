@@ -179,3 +179,19 @@ def test_local_frame_gives_the_same_map():
     b.step(5)
     pts = np.random.default_rng(0).uniform(-0.9, 0.9, (50, 3))
     np.testing.assert_allclose(a.sdf(pts), b.sdf(pts), atol=2e-4)
+
+
+def test_optional_terms_and_several_keyframes_per_step():
+    m = make_mapper(3, w_eikonal=0.1, keyframes_per_step=3, rays_per_step=100, sharpness_mode="scheduled",
+                    sharpness=50.0, sharpness_final=500.0, sharpness_iters=4)
+    st = m.step(4)
+    assert "eikonal" in st.terms and st.terms["eikonal"] > 0
+    assert st.rays == 400 and st.samples == 400 * 20
+    assert st.sharpness == pytest.approx(500.0)
+    # without semantics on any keyframe the semantic term is skipped, not NaN
+    m2 = Mapper(small_cfg(), INTR, [-1.05] * 3, [1.05] * 3)
+    T = poses(1)[0]
+    rgb, d, _ = cast(T)
+    m2.add_keyframe(0, rgb, d, T)
+    st2 = m2.step(2)
+    assert np.isfinite(st2.loss) and st2.terms.get("semantic", 0.0) == 0.0

@@ -15,7 +15,7 @@ import glob
 import sys
 import time
 from pathlib import Path
-from typing import Iterator, List
+from typing import Iterator, List, Optional
 
 import numpy as np
 
@@ -50,10 +50,10 @@ def read_images(paths: List[Path]) -> Iterator[np.ndarray]:
         yield img
 
 
-def dataset_images(spec: str, stride: int) -> Iterator[np.ndarray]:
+def dataset_images(spec: str, stride: int, fmt: Optional[str] = None) -> Iterator[np.ndarray]:
     from semslam.data.registry import open_dataset
 
-    seq = open_dataset(spec, stride=stride)
+    seq = open_dataset(spec, format=fmt, stride=stride)
     for frame in seq:
         yield frame.rgb
 
@@ -106,6 +106,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", nargs="+", default=[], help="image folders or glob patterns")
     ap.add_argument("--dataset", action="append", default=[], help="a dataset spec for open_dataset (repeatable)")
+    ap.add_argument("--format", default=None, help="loader of --dataset folders (e.g. synthetic)")
     ap.add_argument("--stride", type=int, default=5, help="frame stride for --dataset")
     ap.add_argument("--procedural", type=int, default=0, help="number of procedural texture images to add")
     ap.add_argument("--output", required=True, help="voc.txt or voc.txt.gz")
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
                 raise SemslamError("--images: no image files found")
             descs += images_descriptors(read_images(paths), args.features)
         for spec in args.dataset:
-            descs += images_descriptors(dataset_images(spec, args.stride), args.features)
+            descs += images_descriptors(dataset_images(spec, args.stride, args.format), args.features)
         if args.procedural:
             descs += images_descriptors(procedural_images(args.procedural, args.seed), args.features)
         if not descs:
@@ -143,5 +144,5 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # (the synthetic generator may spawn workers: keep the guard)
     sys.exit(main())

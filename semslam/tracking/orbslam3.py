@@ -37,6 +37,10 @@ DEPTH_MEDIAN_RANGE = (0.05, 20.0)
 
 # ORB-SLAM3 keeps process-wide state (its verbosity, the Atlas ids): one system at a time.
 _LOCK = threading.Lock()
+# ORB-SLAM3's Frame computes the camera's grid and intrinsics once per process, into static members,
+# from the first frame it ever sees: a later system with another camera would track with the first
+# camera's calibration. So a process serves one camera (the app runs the tracker in its own process).
+_PROCESS_CAMERA: Dict[str, object] = {}
 
 
 def import_binding():
@@ -126,6 +130,13 @@ class OrbSlam3Tracker:
         else:
             self.settings_path = write_settings(work_dir, intrinsics, orb_settings(self.config, fps), monocular)
         sensor = orbslam3.Sensor.MONOCULAR if monocular else orbslam3.Sensor.RGBD
+        self._camera = intrinsics.to_dict()
+        camera = self._camera
+        if _PROCESS_CAMERA.get("camera", camera) != camera:
+            raise SemslamError(
+                f"ORB-SLAM3 keeps the first camera's calibration for the whole process ({_PROCESS_CAMERA['camera']}); "
+                f"run the tracker for another camera ({camera}) in a new process"
+            )
         if not _LOCK.acquire(blocking=False):
             raise SemslamError("only one orbslam3 tracker can run in a process at a time")
         self._locked = True
@@ -161,6 +172,7 @@ class OrbSlam3Tracker:
             check_depth_scale(frame.depth, frame.index)
             self._depth_checked = bool(np.count_nonzero(frame.depth > 0) >= 0.01 * frame.depth.size)
         self._last_t = float(frame.timestamp)
+        _PROCESS_CAMERA.setdefault("camera", self._camera)  # the first frame fixes ORB-SLAM3's statics
         rgb = np.ascontiguousarray(frame.rgb)
         if self.config.monocular:
             result = self._system.process_mono_enhanced(rgb, float(frame.timestamp))

@@ -94,9 +94,16 @@ class KeyframesNode(AppNode):
                            images=base.images, intrinsics=base.intrinsics)
 
     def _route(self, routing: Routing, new_kf: Optional[int] = None) -> None:
-        fed = []
         for wk in routing.start_workers:
             self._worker(wk)
+        # the cap first: a worker must know it trains before the keyframe it trains on arrives
+        fed = [self._role(wk) for wk in sorted(routing.added) if self._role(wk) not in self.retired]
+        if fed:
+            to_park, to_unpark = self.cap.fed(fed)
+            for r in to_park:
+                self._command(r, "park")
+            for r in to_unpark:
+                self._command(r, "unpark")
         for wk, ids in sorted(routing.removed.items()):
             self._to_worker(wk, KeyframeRemovedMsg(keyframe_ids=ids, map_id=wk[0]))
         for wk, ids in sorted(routing.updated.items()):
@@ -107,16 +114,9 @@ class KeyframesNode(AppNode):
             if role in self.retired:
                 continue
             for k in ids:
-                self._to_worker(wk, self._keyframe_for(k))
                 if k == new_kf and not self.realtime:
                     self.pending.setdefault(k, set()).add(role)
-            fed.append(role)
-        if fed:
-            to_park, to_unpark = self.cap.fed(fed)
-            for r in to_park:
-                self._command(r, "park")
-            for r in to_unpark:
-                self._command(r, "unpark")
+                self._to_worker(wk, self._keyframe_for(k))
         if new_kf is not None and not self.realtime and not self.pending.get(new_kf):
             self._ack([new_kf])  # touched no live worker: nothing to wait for
 

@@ -53,7 +53,7 @@ class RuntimeConfig:
     # at this scale of the camera resolution (1.0 = full size)
     heldout_every: int = 5
     heldout_max_frames: int = 10
-    heldout_scale: float = 0.5
+    heldout_scale: float = 0.25
 
     def __post_init__(self) -> None:
         for name in ("iterations_per_keyframe", "final_iterations", "max_restarts"):

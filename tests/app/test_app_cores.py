@@ -177,3 +177,38 @@ def test_heldout_indices_skip_keyframes_and_lost_frames():
     assert idx == [1, 3, 6, 8, 11, 13, 15, 17, 19]
     few = heldout_indices(300, keyframe_ids=range(0, 300, 10), tracked=range(300), every=5, max_frames=4)
     assert len(few) == 4 and few[0] == 1 and few[-1] > 250
+
+
+def test_grid_anchored_at_first_keyframe():
+    from semslam_app.grid import SubspaceGrid
+
+    g = SubspaceGrid(size=5.0)
+    T0 = np.eye(4)
+    T0[:3, 3] = (0.2, -0.1, 1.4)
+    g.anchor_map(0, T0)
+    g.anchor_map(0, np.eye(4))  # later keyframes do not move the grid
+    assert np.allclose(g.center(0, (0, 0, 0)), T0[:3, 3])
+    lo, hi = g.bounds(0, (1, 0, 0))
+    assert np.allclose(lo, T0[:3, 3] + (2.5, -2.5, -2.5)) and np.allclose(hi - lo, 5.0)
+    T = np.eye(4)
+    T[:3, 3] = (3.0, 0.0, 0.0)
+    assert np.allclose(g.to_world(0, g.to_grid(0, T)), T)
+    assert np.allclose(g.to_grid(0, T)[:3, 3], (5.3, 2.6, 1.1))  # origin = T0 - size / 2
+    w = SubspaceGrid(size=5.0, anchor="world")
+    w.anchor_map(3, T0)
+    assert np.allclose(w.center(3, (0, 0, 0)), (2.5, 2.5, 2.5))
+
+
+def test_merge_clips_to_shifted_cubes():
+    size = 4.0
+    origin = np.array([0.3, -0.7, 0.1])
+    box = trimesh.creation.box(extents=(7.8, 1.0, 1.0)).subdivide().subdivide().subdivide()
+    box.apply_translation(origin + (4.0, 2.0, 2.0))  # spans cubes x = 0 and 1 of the shifted grid
+    parts = []
+    for i in range(2):
+        c = origin + (np.array([i, 0, 0]) + 0.5) * size
+        part = global_submesh(to_local(box, c), c, (i, 0, 0), size)
+        x = part.triangles_center[:, 0] - origin[0]
+        assert np.all((x >= i * size) & (x < (i + 1) * size))
+        parts.append(part)
+    assert merge_meshes(parts).area == pytest.approx(box.area, rel=1e-9)

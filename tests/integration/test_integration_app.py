@@ -1,0 +1,371 @@
+"""``semslam-app`` end to end, in a subprocess, on CPU, with the stub tracker (the design card's test).
+
+Runs (each shared by the assertions on it, module-scoped):
+
+- the main run on ``synthetic/small`` (viewer saved), during which one mapper worker is killed
+  with SIGKILL once it has a checkpoint: run folder contents, metrics, trajectories, meshes, the
+  recording's entities, the restart, nothing lost, nothing left behind;
+- scripted tracking loss and loop closure (two maps, two sets of checkpoints; the workers' keyframe
+  poses change), with the viewer killed early (SLAM goes on);
+- SIGINT to the orchestrator alone, started with SIGINT ignored as a shell may do;
+- the tracker killed (a critical process): ordered stop, one-line error, non-zero exit;
+- (slow) a slice of ``synthetic/apartment`` spanning several subspaces.
+
+Iteration budgets are tiny (``--set``): these tests check the runtime, not the map quality.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+# Small budgets: a few iterations per keyframe, few rays, coarse meshes, two held-out frames.
+BUDGET = [
+    "--device", "cpu",
+    "--set", "runtime.iterations_per_keyframe=10",
+    "--set", "runtime.final_iterations=40",
+    "--set", "runtime.worker_nice=0",
+    "--set", "runtime.checkpoint_every_s=2",
+    "--set", "runtime.preview_every_s=3",
+    "--set", "runtime.mesh_every_s=6",
+    "--set", "runtime.mesh_voxel=0.08",
+    "--set", "runtime.heldout_max_frames=2",
+    "--set", "mapping.rays_per_step=256",
+    "--set", "tracking.gt.keyframe_every=10",
+    "--set", "tracking.gt.keyframe_translation=0",
+    "--set", "tracking.gt.keyframe_rotation_deg=0",
+]
+# the small room in one or two 8 m cubes: few workers, a short run
+FAST = BUDGET + ["--set", "keyframes.subspace_size=8"]
+RUN_TIMEOUT_S = 600
+
+
+def _env(tmp_path_factory) -> dict:
+    env = dict(os.environ)
+    # the same per-session cache tests/conftest.py gives the other tests (scenes generated once)
+    env["SEMSLAM_CACHE"] = str(tmp_path_factory.getbasetemp() / "semslam-cache")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _start(args, out: Path, env: dict, ignore_sigint: bool = False) -> subprocess.Popen:
+    def pre():
+        if ignore_sigint:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    return subprocess.Popen([sys.executable, "-m", "semslam_app.cli", "--output", str(out), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True, preexec_fn=pre)
+
+
+def _processes(out: Path) -> dict:
+    try:
+        return json.loads((out / "processes.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def _wait_for(pred, proc: subprocess.Popen, timeout: float = RUN_TIMEOUT_S):
+    """Poll ``pred()`` until it returns something truthy; None if the run ended first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        if proc.poll() is not None:
+            return None
+        time.sleep(0.2)
+    return None
+
+
+def _finish(proc: subprocess.Popen) -> tuple:
+    try:
+        stdout, stderr = proc.communicate(timeout=RUN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        pytest.fail(f"semslam-app did not finish in {RUN_TIMEOUT_S} s:\n{stderr[-3000:]}")
+    return proc.returncode, stdout, stderr
+
+
+def _shm_prefix(out: Path) -> str:
+    for line in (out / "run.log").read_text().splitlines():
+        if "shared memory prefix" in line:
+            return line.rsplit(" ", 1)[-1]
+    raise AssertionError("run.log does not name the run's shared-memory prefix")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (not yet reaped by a dead parent's init) counts as gone
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def _assert_nothing_left(out: Path, pids) -> None:
+    prefix = _shm_prefix(out)
+    left = [p.name for p in Path("/dev/shm").iterdir() if p.name.startswith(prefix)]
+    assert left == [], f"shared-memory segments left behind: {left}"
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.1)
+    assert [p for p in pids if _alive(p)] == [], "child processes left behind"
+
+
+def _worker_state(folder: Path) -> dict:
+    p = folder / "worker.json"
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
+# --------------------------------------------------------------------------------------------------
+# the main run, with a worker killed by SIGKILL
+# --------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def main_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("app") / "run"
+    env = _env(tmp_path_factory)
+    proc = _start(["--dataset", "synthetic/small", "--max-frames", "40", "--viewer", "save", *FAST], out, env)
+    seen_pids = set()
+
+    def checkpointed_worker():
+        procs = _processes(out)
+        seen_pids.update(procs.values())
+        for role, pid in procs.items():
+            if role.startswith("mapper/") and (out / "maps" / role[len("mapper/"):] / "checkpoint.pt").is_file():
+                return role, pid
+        return None
+
+    victim = _wait_for(checkpointed_worker, proc)
+    before = {}
+    if victim is not None:
+        before = _worker_state(out / "maps" / victim[0][len("mapper/"):])
+        os.kill(victim[1], signal.SIGKILL)
+    rc, stdout, stderr = _finish(proc)
+    seen_pids.update(_processes(out).values())
+    return {"out": out, "rc": rc, "stdout": stdout, "stderr": stderr, "victim": victim, "before": before,
+            "pids": seen_pids}
+
+
+def test_main_run_succeeds_and_writes_the_run_folder(main_run):
+    out = main_run["out"]
+    assert main_run["rc"] == 0, main_run["stderr"][-3000:]
+    for name in ("config.yaml", "processes.json", "run.log", "trajectory.txt", "trajectory_online.txt",
+                 "keyframes.txt", "reference.txt", "frames.txt", "metrics.json", "mesh.ply", "mesh_semantic.ply",
+                 "recording.rrd"):
+        assert (out / name).is_file(), f"{name} missing from the run folder"
+    workers = sorted(p.parent for p in (out / "maps").glob("*/*/checkpoint.pt"))
+    assert workers, "no checkpoint in maps/<map>/<subspace>/"
+    assert all((w / "mesh.ply").is_file() for w in workers)
+    assert "run " in main_run["stdout"] and "ATE" in main_run["stdout"]
+
+
+def test_main_run_metrics_are_filled_in(main_run):
+    m = json.loads((main_run["out"] / "metrics.json").read_text())
+    r = m["run"]
+    assert set(r) >= {"frames", "tracked", "keyframes", "maps", "subspaces", "restarts", "wall_s", "fps", "map_mb"}
+    assert r["frames"] == 40 and r["tracked"] == 40
+    assert r["keyframes"] == 4  # every 10th frame with the translation and rotation rules off
+    assert r["maps"] == 1 and r["subspaces"] >= 1
+    assert r["wall_s"] > 0 and r["fps"] == pytest.approx(40 / r["wall_s"], rel=1e-2)
+    assert r["map_mb"] > 0
+    # the stub tracker replays the reference poses: no error
+    assert m["ate"]["rmse_cm"] < 0.01 and m["ate"]["max_cm"] < 0.01
+    h = m["heldout"]
+    assert set(h) >= {"frames", "depth_l1_cm", "psnr_db", "ssim", "lpips"}
+    assert h["frames"] >= 1 and 3.0 < h["psnr_db"] < 60.0 and 0.0 <= h["depth_l1_cm"] < 500.0
+
+
+def test_main_run_trajectories_use_the_dataset_timestamps(main_run):
+    from semslam.eval.trajectory import read_tum
+
+    out = main_run["out"]
+    traj, online, ref = (read_tum(out / n) for n in ("trajectory.txt", "trajectory_online.txt", "reference.txt"))
+    assert len(traj) == len(online) == len(ref) == 40
+    assert np.allclose(traj.timestamps, np.arange(40) / 30.0, atol=1e-6)
+    assert np.allclose(traj.poses, ref.poses, atol=1e-6)
+    kf = read_tum(out / "keyframes.txt")
+    assert np.allclose(kf.timestamps, np.arange(0, 40, 10) / 30.0, atol=1e-6)
+
+
+def test_main_run_merged_mesh_is_not_empty(main_run):
+    out = main_run["out"]
+    mesh = trimesh.load(out / "mesh.ply", process=False, force="mesh")
+    sem = trimesh.load(out / "mesh_semantic.ply", process=False, force="mesh")
+    assert len(mesh.faces) > 100 and len(sem.faces) > 100
+    assert np.all(np.isfinite(mesh.vertices))
+
+
+def test_processes_json_is_a_flat_role_to_pid_map(main_run):
+    procs = _processes(main_run["out"])
+    assert {"source", "tracker", "keyframes", "viewer"} <= set(procs)
+    assert any(r.startswith("mapper/0/") for r in procs)
+    assert all(isinstance(v, int) and v > 0 for v in procs.values())
+
+
+def test_killed_worker_is_restarted_and_loses_nothing(main_run):
+    out = main_run["out"]
+    assert main_run["victim"] is not None, "no worker had a checkpoint while the run was alive"
+    role, pid = main_run["victim"]
+    log = (out / "run.log").read_text()
+    assert f"restart {role} " in log
+    assert json.loads((out / "metrics.json").read_text())["run"]["restarts"] >= 1
+    assert _processes(out)[role] != pid
+    assert f"[{role}] resumed from" in main_run["stderr"]
+    after = _worker_state(out / "maps" / role[len("mapper/"):])
+    assert set(main_run["before"].get("keyframes", [])) <= set(after["keyframes"])
+    assert after["iterations"] >= main_run["before"].get("iterations", 0)
+    # every keyframe reached some worker
+    kf_ids = {int(line.split()[0]) for line in (out / "frames.txt").read_text().splitlines()
+              if line and not line.startswith("#") and line.split()[4] == "1"}
+    trained = set()
+    for w in (out / "maps").glob("*/*"):
+        trained |= set(_worker_state(w).get("keyframes", []))
+    assert kf_ids <= trained
+
+
+def test_recording_has_the_expected_entities(main_run):
+    import rerun as rr
+
+    paths = {str(p) for p in rr.chunk.RrdReader(str(main_run["out"] / "recording.rrd")).store().schema().entity_paths()}
+    paths = {p if p.startswith("/") else "/" + p for p in paths}
+    for expected in ("/world/camera", "/world/camera/image/rgb", "/world/camera/image/depth", "/world/trajectory",
+                     "/world/keyframes", "/world/subspaces"):
+        assert expected in paths, f"{expected} not in the recording ({sorted(paths)[:20]})"
+    assert any(p.startswith("/world/mesh/0/") for p in paths)
+    assert any(p.startswith("/mapper/0/") and "/loss/" in p for p in paths)
+
+
+def test_main_run_leaves_no_segment_and_no_process(main_run):
+    _assert_nothing_left(main_run["out"], main_run["pids"])
+
+
+# --------------------------------------------------------------------------------------------------
+# scripted tracking loss + loop closure, viewer killed
+# --------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def atlas_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("app") / "run"
+    env = _env(tmp_path_factory)
+    args = ["--dataset", "synthetic/small", "--max-frames", "50", "--viewer", "save", *FAST,
+            "--set", "tracking.gt.lose_tracking=[[15, 20]]", "--set", "tracking.gt.loop_closures=[45]",
+            "--set", "tracking.gt.drift_translation=0.004", "--set", "tracking.gt.seed=3"]
+    proc = _start(args, out, env)
+    viewer = _wait_for(lambda: _processes(out).get("viewer"), proc)
+    if viewer is not None:
+        _wait_for(lambda: (out / "recording.rrd").exists(), proc, timeout=120)
+        os.kill(viewer, signal.SIGKILL)
+    rc, stdout, stderr = _finish(proc)
+    return {"out": out, "rc": rc, "stdout": stdout, "stderr": stderr, "viewer": viewer}
+
+
+def test_tracking_loss_gives_two_maps_with_their_checkpoints(atlas_run):
+    out = atlas_run["out"]
+    assert atlas_run["rc"] == 0, atlas_run["stderr"][-3000:]
+    m = json.loads((out / "metrics.json").read_text())["run"]
+    assert m["maps"] == 2 and m["tracked"] == 45
+    assert list((out / "maps" / "0").glob("*/checkpoint.pt")) and list((out / "maps" / "1").glob("*/checkpoint.pt"))
+    assert (out / "mesh.ply").is_file()
+
+
+def test_loop_closure_changes_the_workers_keyframe_poses(atlas_run):
+    from semslam.eval.trajectory import read_tum
+    from semslam.mapping.checkpoint import load_checkpoint
+
+    out = atlas_run["out"]
+    final = read_tum(out / "keyframes.txt")
+    online = read_tum(out / "trajectory_online.txt")
+    final_at = {round(t, 6): T for t, T in zip(final.timestamps, final.poses)}
+    online_at = {round(t, 6): T for t, T in zip(online.timestamps, online.poses)}
+    moved = 0
+    for ck in (out / "maps" / "1").glob("*/checkpoint.pt"):
+        for kf_id, T in load_checkpoint(ck).keyframe_poses.items():
+            t = round(kf_id / 30.0, 6)  # keyframe id = frame index; small is at 30 Hz
+            assert np.allclose(T, final_at[t], atol=1e-5), "worker keyframe pose is not the corrected one"
+            moved += np.linalg.norm(T[:3, 3] - online_at[t][:3, 3]) > 1e-3
+    assert moved >= 1, "the loop closure moved no keyframe of the workers"
+
+
+def test_dead_viewer_does_not_stop_slam(atlas_run):
+    assert atlas_run["viewer"] is not None
+    log = (atlas_run["out"] / "run.log").read_text()
+    assert "the viewer died" in log
+    assert atlas_run["rc"] == 0
+
+
+# --------------------------------------------------------------------------------------------------
+# SIGINT to the orchestrator alone (started with SIGINT ignored)
+# --------------------------------------------------------------------------------------------------
+
+def test_sigint_stops_everything_and_writes_the_run_folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("app") / "run"
+    env = _env(tmp_path_factory)
+    proc = _start(["--dataset", "synthetic/small", "--viewer", "none", *FAST], out, env, ignore_sigint=True)
+    assert _wait_for(lambda: any(r.startswith("mapper/") for r in _processes(out)), proc), proc.communicate()[1][-2000:]
+    pids = set(_processes(out).values())
+    t0 = time.monotonic()
+    os.kill(proc.pid, signal.SIGINT)
+    rc, stdout, stderr = _finish(proc)
+    assert rc == 130, stderr[-2000:]
+    assert "SIGINT received" in (out / "run.log").read_text()
+    # stop (<= 10 s) plus the run folder's finishing; the log says when the stop ended
+    assert time.monotonic() - t0 < 60
+    for name in ("config.yaml", "metrics.json", "trajectory_online.txt", "trajectory.txt", "run.log"):
+        assert (out / name).is_file(), name
+    assert json.loads((out / "metrics.json").read_text())["run"]["interrupted"] is True
+    _assert_nothing_left(out, pids | set(_processes(out).values()))
+
+
+# --------------------------------------------------------------------------------------------------
+# a critical process dies
+# --------------------------------------------------------------------------------------------------
+
+def test_dead_tracker_stops_the_run_with_a_one_line_error(tmp_path_factory):
+    out = tmp_path_factory.mktemp("app") / "run"
+    env = _env(tmp_path_factory)
+    proc = _start(["--dataset", "synthetic/small", "--viewer", "none", *FAST], out, env)
+    assert _wait_for(lambda: any(r.startswith("mapper/") for r in _processes(out)), proc), proc.communicate()[1][-2000:]
+    pids = set(_processes(out).values())
+    os.kill(_processes(out)["tracker"], signal.SIGKILL)
+    rc, stdout, stderr = _finish(proc)
+    assert rc == 2
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("semslam-app: error: the tracker process died") and "Traceback" not in stderr
+    assert (out / "metrics.json").is_file() and (out / "trajectory.txt").is_file()
+    _assert_nothing_left(out, pids)
+
+
+# --------------------------------------------------------------------------------------------------
+# several subspaces (slow: generating the apartment takes minutes)
+# --------------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_apartment_slice_spans_several_subspaces(tmp_path_factory):
+    out = tmp_path_factory.mktemp("app") / "run"
+    env = _env(tmp_path_factory)
+    proc = _start(["--dataset", "synthetic/apartment", "--viewer", "none", "--set", "dataset.stride=8",
+                   "--max-frames", "60", *BUDGET, "--set", "tracking.gt.keyframe_every=4"], out, env)
+    rc, stdout, stderr = _finish(proc)
+    assert rc == 0, stderr[-3000:]
+    workers = list((out / "maps" / "0").glob("*/checkpoint.pt"))
+    assert len(workers) >= 3
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["run"]["subspaces"] == len(workers)
+    merged = trimesh.load(out / "mesh.ply", process=False, force="mesh")
+    parts = [trimesh.load(p, process=False, force="mesh") for p in (out / "maps" / "0").glob("*/mesh.ply")]
+    assert len(parts) >= 2 and len(merged.faces) > max(len(p.faces) for p in parts) * 0.5

@@ -29,13 +29,13 @@ import argparse
 import hashlib
 import json
 import os
+import selectors
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -274,10 +274,9 @@ def cache_root() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "semslam"
 
 
-def _render_frames(scene: str, seed: int, noise: DepthNoise, folder: str, indices: Sequence[int]) -> int:
-    """Render and write ``indices`` into ``folder`` (a worker's job; returns how many)."""
-    sc = SyntheticScene(scene, seed)
-    poses = sc.poses()
+def _render_frames(sc: SyntheticScene, poses: np.ndarray, noise: DepthNoise, folder: str, indices: Sequence[int]) -> int:
+    """Render and write frames ``indices`` into ``folder``; returns how many."""
+    seed = sc.seed
     out = Path(folder)
     for i in indices:
         view = sc.render(poses[i])
@@ -326,17 +325,14 @@ def generate(scene: str, output: Path, seed: int = 0, noise: DepthNoise = DepthN
         for sub in ("results", "semantic_class", "semantic_instance"):
             (tmp / sub).mkdir()
         _write_static(sc, poses, tmp, noise)
-        chunks = [list(range(a, min(a + 10, n))) for a in range(0, n, 10)]
         bar = _Progress(n, f"synthetic/{scene}", progress)
         if workers <= 1:
-            for c in chunks:
-                bar.update(_render_frames(scene, seed, noise, str(tmp), c))
+            for i in range(n):
+                bar.update(_render_frames(sc, poses, noise, str(tmp), [i]))
         else:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                futs = [pool.submit(_render_frames, scene, seed, noise, str(tmp), c) for c in chunks]
-                for fut in as_completed(futs):
-                    bar.update(fut.result())
+            _run_workers(scene, seed, noise, tmp, n, workers, bar)
         bar.close(time.time() - t0)
+        os.chmod(tmp, 0o755)  # mkdtemp makes it private
         os.rename(tmp, output)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -344,15 +340,71 @@ def generate(scene: str, output: Path, seed: int = 0, noise: DepthNoise = DepthN
     return output
 
 
+def _run_workers(scene: str, seed: int, noise: DepthNoise, folder: Path, n: int, workers: int, bar: "_Progress") -> None:
+    """Render frames ``k::workers`` in ``workers`` child processes (plain subprocesses: no
+    multiprocessing semaphores in /dev/shm), each printing one line per finished frame."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    code = "import sys; from semslam.data.synthetic import _worker_main; sys.exit(_worker_main(sys.argv[1:]))"
+    procs, logs = [], []
+    try:
+        for k in range(workers):
+            log = tempfile.TemporaryFile()
+            args = [scene, str(seed), repr(noise.sigma), repr(noise.holes), str(folder), str(k), str(workers), str(n)]
+            procs.append(subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, stderr=log, env=env))
+            logs.append(log)
+        sel = selectors.DefaultSelector()
+        for p in procs:
+            sel.register(p.stdout, selectors.EVENT_READ)
+        open_pipes = len(procs)
+        while open_pipes:
+            for key, _ in sel.select():
+                if key.fileobj.readline():
+                    bar.update(1)
+                else:
+                    sel.unregister(key.fileobj)
+                    open_pipes -= 1
+        for p, log in zip(procs, logs):
+            if p.wait() != 0:
+                log.seek(0)
+                lines = log.read().decode(errors="replace").strip().splitlines() or ["(no output)"]
+                raise RuntimeError(f"synthetic/{scene}: a rendering worker failed: {lines[-1]}")
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            if p.stdout:
+                p.stdout.close()
+        for log in logs:
+            log.close()
+
+
+def _worker_main(argv: Sequence[str]) -> int:
+    """Child process of ``_run_workers``: render every ``workers``-th frame from ``k``."""
+    scene, seed, sigma, holes, folder, k, workers, n = argv
+    noise = DepthNoise(float(sigma), float(holes))
+    sc = SyntheticScene(scene, int(seed))
+    poses = sc.poses()
+    for i in range(int(k), int(n), int(workers)):
+        _render_frames(sc, poses, noise, folder, [i])
+        print(i, flush=True)
+    return 0
+
+
 class _Progress:
     """A one-line progress report on stderr (stdout stays clean)."""
 
     def __init__(self, total: int, what: str, enabled: bool) -> None:
         self.total, self.what, self.enabled, self.done = total, what, enabled, 0
+        self._last = -1.0
 
     def update(self, k: int) -> None:
         self.done += k
-        if self.enabled:
+        now = time.time()
+        if self.enabled and (now - self._last > 0.5 or self.done == self.total):
+            self._last = now
             print(f"\rgenerating {self.what}: {self.done}/{self.total} frames", end="", file=sys.stderr, flush=True)
 
     def close(self, seconds: float) -> None:

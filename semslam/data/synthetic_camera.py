@@ -22,14 +22,17 @@ def look_pose(position: np.ndarray, yaw: float, pitch: float) -> np.ndarray:
 
 
 def orbit_path(n: int, axes=(1.0, 0.7), height: float = 1.4) -> np.ndarray:
-    """``(n, 4, 4)``: an ellipse about the room centre, looking outwards (the view sweeps 360
-    degrees, so every wall is seen), with gentle periodic height, pitch and yaw variation."""
+    """``(n, 4, 4)``: an ellipse about the room centre, looking outwards and 34 degrees to the
+    left of the radial direction (the view sweeps 360 degrees, so every wall is seen), with
+    gentle periodic height, pitch and yaw variation."""
     poses = []
     for k in range(n):
         th = 2.0 * np.pi * k / (n - 1)  # the last frame repeats the first view: the loop closes
         pos = np.array([axes[0] * np.cos(th), axes[1] * np.sin(th), height + 0.08 * np.sin(2 * th)])
-        yaw = th + 0.15 * np.sin(3 * th)
-        pitch = -0.2 + 0.06 * np.sin(2 * th + 1.0)
+        # looking obliquely at the walls and down at the floor: a view filled by one wall facing
+        # the camera at one depth leaves rotation and sideways translation ambiguous for PnP
+        yaw = th + 0.6 + 0.15 * np.sin(3 * th)
+        pitch = -0.32 + 0.06 * np.sin(2 * th + 1.0)
         poses.append(look_pose(pos, yaw, pitch))
     return np.stack(poses)
 

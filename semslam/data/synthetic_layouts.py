@@ -64,7 +64,7 @@ class _Builder:
         return np.clip(np.asarray(_BASE[cls]) * self.rng.uniform(0.85, 1.15) + self.rng.normal(0, 0.04, 3), 0.05, 0.95)
 
     def add(self, kind: str, cls: str, iid: int, center, size, yaw: float = 0.0, name: str = "",
-            tile_range=(0.08, 0.2)) -> None:
+            cell_range=(0.08, 0.2)) -> None:
         n = NUM_FACES[kind]
         base = self._colour(cls)
         circ = None
@@ -72,7 +72,7 @@ class _Builder:
             circ = 2 * np.pi * size[0]
         elif kind == "sphere":
             circ = 2 * np.pi * size[0]
-        texs = tuple(make_texture(self.rng, base, tile_range, wrap_circumference=circ if (kind != "cylinder" or f == 0) else None)
+        texs = tuple(make_texture(self.rng, base, cell_range, wrap_circumference=circ if (kind != "cylinder" or f == 0) else None)
                      for f in range(n))
         self.layout.primitives.append(Primitive(kind=kind, center=tuple(float(c) for c in center),
                                                 size=tuple(float(s) for s in size), classes=(CLASS_ID[cls],) * n,
@@ -85,7 +85,7 @@ class _Builder:
         walls = [self.instance("wall", f"wall {s}") for s in ("-x", "+x", "-y", "+y")]
         classes = (CLASS_ID["wall"],) * 4 + (CLASS_ID["floor"], CLASS_ID["ceiling"])
         instances = tuple(walls) + (floor, ceiling)
-        texs = tuple(make_texture(self.rng, self._colour(c), (0.1, 0.25)) for c in ("wall",) * 4 + ("floor", "ceiling"))
+        texs = tuple(make_texture(self.rng, self._colour(c), (0.1, 0.22)) for c in ("wall",) * 4 + ("floor", "ceiling"))
         self.layout.primitives.append(Primitive(kind="box", center=tuple((lo + hi) / 2), size=tuple((hi - lo) / 2),
                                                 classes=classes, instances=instances, textures=texs, inverted=True,
                                                 name="shell"))
@@ -177,7 +177,7 @@ class _Builder:
         c[wall_axis] -= wall_sign * t
         half = [half_wh[0], half_wh[0], half_wh[1]]
         half[wall_axis] = t
-        self.add("box", "picture", iid, c, half, name="picture", tile_range=(0.05, 0.12))
+        self.add("box", "picture", iid, c, half, name="picture", cell_range=(0.05, 0.12))
 
 
 def room_layout(seed: int = 0) -> Layout:

@@ -177,16 +177,18 @@ def surface_frame(p: Primitive, points: np.ndarray, face: int) -> Tuple[np.ndarr
     n = len(q)
     ones = np.ones(n)
     if p.kind == "box":
-        q_l = q @ p.R
         axis, positive = divmod(int(face), 2)
-        nl = np.zeros((n, 3))
-        nl[:, axis] = 1.0 if positive else -1.0
-        if p.inverted:
-            nl = -nl
+        R = p.R
+        h = np.asarray(p.size)
+        # the normal is constant over a face; local coordinates column by column (a (N, 3) @
+        # (3, 3) matmul is several times slower than this)
+        sign = (1.0 if positive else -1.0) * (-1.0 if p.inverted else 1.0)
+        normal = np.broadcast_to(sign * R[:, axis], (n, 3))
         others = [k for k in range(3) if k != axis]
+        cols = [(q[:, 0] * R[0, k] + q[:, 1] * R[1, k] + q[:, 2] * R[2, k]) if p.yaw else q[:, k] for k in others]
         # offset by the half size so texture coordinates start at a face corner
-        uv = q_l[:, others] + np.asarray(p.size)[others]
-        return nl @ p.R.T, uv, ones
+        uv = np.stack([cols[0] + h[others[0]], cols[1] + h[others[1]]], axis=1)
+        return normal, uv, ones
     if p.kind == "cylinder":
         r, hh = p.size
         if face == 0:

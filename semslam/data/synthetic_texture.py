@@ -1,10 +1,12 @@
 """Procedural, band-limited surface textures of the synthetic scene.
 
-A texture is a mosaic of rectangular tiles (optionally offset every other row, like bricks) whose
-colours come from a seeded hash of the tile index: non-repeating, rich in L-, T- and X-junctions
-(corners ORB finds), and piecewise constant, so a neural field can learn it. Every lookup is
-box-filtered over the pixel footprint (at least ``MIN_SOFTNESS``): edges are anti-aliased
-exactly, with no per-pixel noise.
+A texture is a Voronoi mosaic: the plane is cut into cells around seeded, jittered points of a
+grid of pitch ``cell`` metres, each cell painted one colour of a palette chosen by a hash of its
+grid index. The cell corners are Y-junctions at random angles and the layout never repeats, so ORB
+finds many distinctive corners and cannot match a pattern shifted by one cell (the failure of
+regular tile grids); the colours are piecewise constant, so a neural field can learn them. Every
+lookup is box-filtered across the cell boundary over the pixel footprint (at least
+``MIN_SOFTNESS``): anti-aliased edges, no per-pixel noise.
 """
 
 from __future__ import annotations
@@ -20,22 +22,20 @@ MIN_SOFTNESS = 0.004
 
 @dataclass(frozen=True)
 class Texture:
-    """A tile mosaic on a surface parameterised by ``uv`` in metres.
+    """A Voronoi mosaic on a surface parameterised by ``uv`` in metres.
 
-    ``palette``: colours (K, 3) in [0, 1]; ``tile``: tile size (u, v) in metres; ``bricks``:
-    offset odd rows by half a tile; ``wrap_u``: number of tiles around a closed surface (cylinder,
-    sphere) so the seam is a tile edge; ``seed``: the hash seed.
+    ``palette``: colours (K, 3) in [0, 1]; ``cell``: grid pitch of the cell centres (m);
+    ``wrap_u``: number of cells around a closed surface (cylinder, sphere) so the seam matches;
+    ``seed``: the hash seed.
     """
 
     palette: Tuple[Tuple[float, float, float], ...]
-    tile: Tuple[float, float]
+    cell: float
     seed: int
-    bricks: bool = False
     wrap_u: Optional[int] = None
 
     def to_dict(self) -> dict:
-        return {"palette": [list(c) for c in self.palette], "tile": list(self.tile), "seed": self.seed,
-                "bricks": self.bricks, "wrap_u": self.wrap_u}
+        return {"palette": [list(c) for c in self.palette], "cell": self.cell, "seed": self.seed, "wrap_u": self.wrap_u}
 
 
 def _hash(i: np.ndarray, j: np.ndarray, seed: int) -> np.ndarray:
@@ -53,56 +53,83 @@ def _hash(i: np.ndarray, j: np.ndarray, seed: int) -> np.ndarray:
     return h
 
 
-def _tile_colour(tex: Texture, i: np.ndarray, j: np.ndarray, palette: np.ndarray) -> np.ndarray:
-    if tex.wrap_u:
-        i = np.mod(i, tex.wrap_u)
-    h = _hash(i, j, tex.seed)
-    idx = (h % np.uint64(len(palette))).astype(np.int64)
-    # a small brightness jitter per tile, so neighbouring tiles of one palette colour still differ
-    jitter = ((h >> np.uint64(8)) % np.uint64(256)).astype(np.float64) / 255.0 - 0.5
-    return palette[idx] * (1.0 + 0.16 * jitter)[:, None]
-
-
-def _edge_blend(x: np.ndarray, size: float, width: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cell index, side of the nearer edge (-1 / +1) and that neighbour's box-filter weight."""
-    s = x / size
-    cell = np.floor(s)
-    f = s - cell
-    side = np.where(f < 0.5, -1, 1)
-    dist = np.minimum(f, 1.0 - f) * size
-    weight = np.clip(0.5 - dist / width, 0.0, 0.5)
-    return cell.astype(np.int64), side, weight
-
-
 def sample_texture(tex: Texture, uv: np.ndarray, footprint: np.ndarray, u_scale: Optional[np.ndarray] = None) -> np.ndarray:
     """Albedo ``(N, 3)`` float64 of ``tex`` at ``uv: (N, 2)`` metres, box-filtered over
-    ``footprint: (N,)`` metres. ``u_scale: (N,)`` (> 0) widens the filter along u where the
+    ``footprint: (N,)`` metres. ``u_scale: (N,)`` (> 0) widens the filter where the
     parameterisation compresses u (a sphere towards its poles)."""
     palette = np.asarray(tex.palette, dtype=np.float64)
-    su, sv = tex.tile
+    s = tex.cell
     width = np.maximum(footprint, MIN_SOFTNESS)
-    j, sy, ay = _edge_blend(uv[:, 1], sv, width)
-    width_u = width if u_scale is None else width / u_scale
-    out = np.zeros((len(uv), 3))
-    for row, wrow in ((j, 1.0 - ay), (j + sy, ay)):
-        shift = 0.5 * su * np.mod(row, 2) if tex.bricks else 0.0
-        i, sx, ax = _edge_blend(uv[:, 0] + shift, su, width_u)
-        c = (1.0 - ax)[:, None] * _tile_colour(tex, i, row, palette) + ax[:, None] * _tile_colour(tex, i + sx, row, palette)
-        out += wrow[:, None] * c
-    return out
+    if u_scale is not None:
+        width = width / u_scale
+    n = len(uv)
+    if n == 0:
+        return np.zeros((0, 3))
+    g = np.floor(uv / s).astype(np.int64)
+    d1 = np.full(n, np.inf)
+    d2 = np.full(n, np.inf)
+    x1 = y1 = x2 = y2 = np.zeros(n)
+    h1 = h2 = np.zeros(n, dtype=np.uint64)
+    # the cell centres and hashes of the grid block the lookups touch, computed once per cell
+    lo = g.min(axis=0) - 1
+    span = g.max(axis=0) + 2 - lo
+    if span[0] * span[1] > 4_000_000:
+        raise ValueError(f"texture lookup spans {span[0]} x {span[1]} cells (uv out of range?)")
+    ti, tj = np.meshgrid(np.arange(lo[0], lo[0] + span[0]), np.arange(lo[1], lo[1] + span[1]), indexing="ij")
+    ti, tj = ti.ravel(), tj.ravel()
+    th = _hash(np.mod(ti, tex.wrap_u) if tex.wrap_u else ti, tj, tex.seed)
+    tpx = (ti + 0.1 + 0.8 * _unit(th, 0)) * s
+    tpy = (tj + 0.1 + 0.8 * _unit(th, 10)) * s
+    base = (g[:, 0] - lo[0]) * span[1] + (g[:, 1] - lo[1])
+    # nearest and second-nearest cell centres among the 3 x 3 neighbouring grid cells
+    # (np.where throughout: masked assignment is several times slower here)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            k = base + (di * span[1] + dj)
+            h, px, py = th[k], tpx[k], tpy[k]
+            d = (uv[:, 0] - px) ** 2 + (uv[:, 1] - py) ** 2
+            first = d < d1
+            second = d < d2
+            # a new nearest pushes the old one to second place
+            d2 = np.where(first, d1, np.where(second, d, d2))
+            x2 = np.where(first, x1, np.where(second, px, x2))
+            y2 = np.where(first, y1, np.where(second, py, y2))
+            h2 = np.where(first, h1, np.where(second, h, h2))
+            d1 = np.where(first, d, d1)
+            x1 = np.where(first, px, x1)
+            y1 = np.where(first, py, y1)
+            h1 = np.where(first, h, h1)
+    # distance to the bisector of the two nearest centres: the cell edge
+    sep = np.maximum(np.hypot(x2 - x1, y2 - y1), 1e-9)
+    edge = (d2 - d1) / (2.0 * sep)
+    blend = np.clip(0.5 - edge / width, 0.0, 0.5)
+    c1, c2 = _cell_colour(h1, palette), _cell_colour(h2, palette)
+    return c1 + blend[:, None] * (c2 - c1)
 
 
-def make_texture(rng: np.random.Generator, base_rgb: Tuple[float, float, float], tile_range=(0.08, 0.2),
-                 bricks: Optional[bool] = None, wrap_circumference: Optional[float] = None) -> Texture:
-    """A seeded texture around ``base_rgb``: four tones of the base colour plus one accent."""
+def _unit(h: np.ndarray, shift: int) -> np.ndarray:
+    """10 bits of ``h`` from ``shift`` as a float in [0, 1]."""
+    return ((h >> np.uint64(shift)) & np.uint64(1023)).astype(np.float64) / 1023.0
+
+
+def _cell_colour(h: np.ndarray, palette: np.ndarray) -> np.ndarray:
+    idx = ((h >> np.uint64(20)) % np.uint64(len(palette))).astype(np.int64)
+    # a small brightness jitter per cell, so neighbouring cells of one palette colour still differ
+    jitter = ((h >> np.uint64(24)) & np.uint64(255)).astype(np.float64) / 255.0 - 0.5
+    return palette[idx] * (1.0 + 0.2 * jitter)[:, None]
+
+
+def make_texture(rng: np.random.Generator, base_rgb: Tuple[float, float, float], cell_range=(0.08, 0.2),
+                 wrap_circumference: Optional[float] = None) -> Texture:
+    """A seeded texture around ``base_rgb``: five tones of the base colour plus two accents."""
     base = np.asarray(base_rgb, dtype=np.float64)
-    tones = [base * f for f in (0.62, 0.82, 1.0, 1.18)]
-    accent = np.clip(base * 0.5 + rng.uniform(0.2, 0.8, 3) * 0.5, 0, 1)
-    palette = tuple(tuple(float(v) for v in np.clip(c + rng.normal(0, 0.03, 3), 0.02, 0.98)) for c in tones + [accent])
-    su, sv = (float(round(rng.uniform(*tile_range), 3)) for _ in range(2))
+    # five tones of the base colour (distinct grey levels for ORB) and two accents of other hues
+    tones = [base * f for f in (0.55, 0.75, 0.92, 1.08, 1.25)]
+    accents = [np.clip(base * 0.4 + rng.uniform(0.15, 0.85, 3) * 0.6, 0, 1) for _ in range(2)]
+    palette = tuple(tuple(float(v) for v in np.clip(c + rng.normal(0, 0.03, 3), 0.02, 0.98)) for c in tones + accents)
+    cell = float(round(rng.uniform(*cell_range), 3))
     wrap = None
     if wrap_circumference is not None:
-        wrap = max(3, int(round(wrap_circumference / su)))
-        su = wrap_circumference / wrap
-    return Texture(palette=palette, tile=(su, sv), seed=int(rng.integers(0, 2**31 - 1)),
-                   bricks=bool(rng.random() < 0.4) if bricks is None else bricks, wrap_u=wrap)
+        wrap = max(3, int(round(wrap_circumference / cell)))
+        cell = wrap_circumference / wrap
+    return Texture(palette=palette, cell=cell, seed=int(rng.integers(0, 2**31 - 1)), wrap_u=wrap)

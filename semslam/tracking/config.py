@@ -63,7 +63,9 @@ class OrbSlam3Config:
       points deeper than their product count as far.
     - Bookkeeping thresholds: a keyframe moved by more than ``pose_update_translation`` (m) or
       ``pose_update_rotation_deg`` is sent as a pose update; at least ``loop_min_keyframes`` keyframes
-      moved by more than ``loop_min_translation`` (m) at once make a loop closure.
+      moved by more than ``loop_min_translation`` (m) at once make a loop closure when
+      ``loop_signal`` is ``poses``; with ``log`` (default) ORB-SLAM3's own "Loop detected" output
+      (read from the process's stdout, passed through unchanged) says when a loop closed.
     """
 
     vocabulary: Optional[str] = None
@@ -80,6 +82,7 @@ class OrbSlam3Config:
     pose_update_rotation_deg: float = 0.01
     loop_min_keyframes: int = 5
     loop_min_translation: float = 0.02
+    loop_signal: Literal["log", "poses"] = "log"
 
     def __post_init__(self) -> None:
         for name in ("baseline", "depth_threshold", "loop_min_translation"):

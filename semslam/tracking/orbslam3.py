@@ -12,6 +12,8 @@ Depth goes in as the frames carry it: float32 metres, with ``RGBD.DepthMapFactor
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -41,6 +43,59 @@ _LOCK = threading.Lock()
 # from the first frame it ever sees: a later system with another camera would track with the first
 # camera's calibration. So a process serves one camera (the app runs the tracker in its own process).
 _PROCESS_CAMERA: Dict[str, object] = {}
+
+
+class StdoutTap:
+    """Counts ORB-SLAM3's loop and merge announcements on the process's stdout (fd 1).
+
+    ORB-SLAM3's loop-closing thread prints "*Loop detected" / "*Merge detected" and the binding
+    exposes no other sign of it. fd 1 is pointed at a pipe; a thread reads it line by line, passes
+    every byte on to the original stdout and counts the announcements. ``take()`` returns the count
+    since the last call. ``close()`` restores fd 1.
+    """
+
+    MARKERS = (b"*Loop detected", b"*Merge detected")
+
+    def __init__(self) -> None:
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        r, w = os.pipe()
+        os.dup2(w, 1)
+        os.close(w)
+        self._r = r
+        self._count = 0
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._pump, name="orbslam3-stdout", daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        buf = b""
+        while True:
+            chunk = os.read(self._r, 65536)
+            if not chunk:
+                break
+            os.write(self._saved, chunk)
+            buf += chunk
+            *lines, buf = buf.split(b"\n")
+            n = sum(1 for line in lines if any(m in line for m in self.MARKERS))
+            if n:
+                with self._lock:
+                    self._count += n
+        os.close(self._r)
+
+    def take(self) -> int:
+        with self._lock:
+            n, self._count = self._count, 0
+        return n
+
+    def close(self) -> None:
+        if self._saved < 0:
+            return
+        sys.stdout.flush()
+        os.dup2(self._saved, 1)  # closes the pipe's write end: the reader sees EOF
+        self._thread.join(timeout=2.0)
+        os.close(self._saved)
+        self._saved = -1
 
 
 def import_binding():
@@ -151,6 +206,7 @@ class OrbSlam3Tracker:
             self._release()
             raise
         self._core = OrbSlam3Core(core_params(self.config))
+        self._tap = StdoutTap() if self.config.loop_signal == "log" else None
         self._depth_checked = monocular
         self._last_t: Optional[float] = None
         self.steps: Optional[List[BindingStep]] = [] if record else None
@@ -186,7 +242,8 @@ class OrbSlam3Tracker:
             for t, R, tv in self._system.get_keyframe_points()
         ]
         step = BindingStep(frame.index, float(frame.timestamp), state,
-                           None if T_cw is None else np.asarray(T_cw, dtype=np.float64), keyframes)
+                           None if T_cw is None else np.asarray(T_cw, dtype=np.float64), keyframes,
+                           None if self._tap is None else self._tap.take())
         if self.steps is not None:
             self.steps.append(step)
         return self._core.step(step)
@@ -212,6 +269,8 @@ class OrbSlam3Tracker:
         try:
             self._system.shutdown()
         finally:
+            if self._tap is not None:
+                self._tap.close()
             self._release()
 
     def _release(self) -> None:

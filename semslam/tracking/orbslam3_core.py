@@ -11,11 +11,16 @@ snapshots (``BindingStep``) into the tracker interface's outputs, so it can be t
 - Pose updates: a keyframe whose pose moved by more than the thresholds since the last pose reported
   for it (local BA, loop closing, global BA) goes into ``pose_updates``; all of one snapshot form one
   batch.
-- Loop closures: the binding gives no signal, so a batch is a loop closure when at least
-  ``loop_min_keyframes`` keyframes moved by more than ``loop_min_translation`` each at once (local BA
-  moves a window by millimetres; a loop correction moves the drifted part of the map by the drift).
-  The event's ``detail`` says how many keyframes it moved. A global BA after a loop closure within
-  ``loop_cooldown_frames`` is not counted as a second loop.
+- Loop closures: ORB-SLAM3's own word when the wrapper can hear it (``BindingStep.loop_signals``:
+  the number of "*Loop detected" / "*Merge detected" lines its loop-closing thread printed since the
+  last frame; ``None`` when not listened to). After a signal, the first batch that moves at least
+  ``loop_min_keyframes`` keyframes (the correction landing), or the batch ``loop_cooldown_frames``
+  later at the latest, carries the LOOP_CLOSURE event. Without signals, a batch is a loop closure when
+  at least ``loop_min_keyframes`` keyframes moved by more than ``loop_min_translation`` each at once
+  (local BA usually moves a window by millimetres; a loop correction moves the drifted part of the
+  map by the drift) -- a guess that a bad local BA can fool. The event's ``detail`` says how many
+  keyframes it moved. A global BA after a loop closure within ``loop_cooldown_frames`` is not
+  counted as a second loop.
 - Culled keyframes: a keyframe that leaves the active map's list while the map stays is reported in
   ``removed_keyframes``; its pose is kept relative to the nearest remaining keyframe (as ORB-SLAM keeps
   a culled keyframe's pose relative to its parent), so frames referring to it still get final poses.
@@ -64,6 +69,7 @@ class BindingStep:
     state: TrackState
     T_cam_world: Optional[np.ndarray]
     keyframes: List[Tuple[float, np.ndarray]] = field(default_factory=list)
+    loop_signals: Optional[int] = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +111,7 @@ class OrbSlam3Core:
         self._active: List[int] = []  # keyframe ids in the active map, in the binding's order
         self._frames: List[_Frame] = []
         self._last_loop_frame: Optional[int] = None
+        self._pending_loop: Optional[int] = None  # frame of an announced loop not yet seen in the poses
         self.loop_closures = 0
 
     # --- matching -----------------------------------------------------------------------------
@@ -188,14 +195,24 @@ class OrbSlam3Core:
                         moved_big += 1
             self._active = [k for k in listed if k in self._kf_pose]
 
-        if moved_big >= self.params.loop_min_keyframes:
+        loop_now = False
+        if s.loop_signals is not None:
+            if s.loop_signals > 0 and self._pending_loop is None:
+                self._pending_loop = s.frame_index
+            if self._pending_loop is not None and (
+                len(updates) >= self.params.loop_min_keyframes
+                or s.frame_index - self._pending_loop >= self.params.loop_cooldown_frames
+            ):
+                loop_now, self._pending_loop = True, None
+        elif moved_big >= self.params.loop_min_keyframes:
             cool = self._last_loop_frame is not None and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
-            if not cool:
-                self.loop_closures += 1
-                events.append(MapEvent(MapEventKind.LOOP_CLOSURE, self.map_id, s.frame_index,
-                                       f"loop closure moved {len(updates)} keyframes ({moved_big} by more than "
-                                       f"{self.params.loop_min_translation * 100:.0f} cm)"))
+            loop_now = not cool
             self._last_loop_frame = s.frame_index
+        if loop_now:
+            self.loop_closures += 1
+            events.append(MapEvent(MapEventKind.LOOP_CLOSURE, self.map_id, s.frame_index,
+                                   f"loop closure moved {len(updates)} keyframes ({moved_big} by more than "
+                                   f"{self.params.loop_min_translation * 100:.0f} cm)"))
 
         T_world_cam: Optional[np.ndarray] = None
         if s.state == TrackState.OK and s.T_cam_world is not None:
@@ -300,6 +317,7 @@ def save_steps(path, steps: List[BindingStep], tol: float = 1e-7) -> None:
         T_cam_world=T_cw.astype(np.float32),  # the binding's own precision
         kf_rows=np.array(kf_rows, np.float64).reshape(-1, 14),
         kf_spans=np.array(spans, np.float64).reshape(-1, 3),
+        loop_signals=np.array([-1 if s.loop_signals is None else s.loop_signals for s in steps], np.int16),
     )
 
 
@@ -327,5 +345,7 @@ def load_steps(path) -> List[BindingStep]:
         for t in sorted(members[i]):
             hist = [T for step, T in pose_at[t] if step <= i]
             kfs.append((t, hist[-1]))
-        steps.append(BindingStep(int(z["frame_index"][i]), float(z["timestamp"][i]), codes[int(z["state"][i])], T_cw, kfs))
+        sig = int(z["loop_signals"][i]) if "loop_signals" in z.files else -1
+        steps.append(BindingStep(int(z["frame_index"][i]), float(z["timestamp"][i]), codes[int(z["state"][i])], T_cw, kfs,
+                                 None if sig < 0 else sig))
     return steps

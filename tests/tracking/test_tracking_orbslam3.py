@@ -184,3 +184,24 @@ def test_one_camera_per_process(tmp_path, room0_frames):
         trk.track(frames[0])  # the process's camera is now room0's
     with pytest.raises(SemslamError, match="in a new process"):
         OrbSlam3Tracker(SMALL, OrbSlam3Config(), work_dir=tmp_path)
+
+
+def test_stdout_tap_counts_and_passes_through(capfd):
+    import os
+    import time
+
+    from semslam.tracking.orbslam3 import StdoutTap
+
+    tap = StdoutTap()
+    try:
+        os.write(1, b"Loop closing thread says:\n*Loop detected\nsomething else\n*Merge detected\n")
+        deadline = time.time() + 5
+        n = 0
+        while n < 2 and time.time() < deadline:
+            n += tap.take()
+            time.sleep(0.01)
+    finally:
+        tap.close()
+    assert n == 2 and tap.take() == 0
+    out = capfd.readouterr().out
+    assert "*Loop detected\nsomething else\n" in out

@@ -166,3 +166,29 @@ def test_timestamps_must_increase(steps):
     core.step(steps[0])
     with pytest.raises(ValueError, match="not after"):
         core.step(BindingStep(1, steps[0].timestamp, TrackState.OK, None, []))
+
+
+def test_loop_closure_from_binding_signal(steps):
+    corrected = _with_correction(steps, 100, np.array([0.05, 0.0, -0.03]), first_kf_time=1.0)
+    for s in corrected:
+        s.loop_signals = 0
+    corrected[97].loop_signals = 1  # ORB-SLAM3 announced the loop; the correction lands at step 100
+    core, outs = _run(corrected)
+    loops = [(o.frame_index, e) for o in outs for e in o.events if e.kind == MapEventKind.LOOP_CLOSURE]
+    assert [f for f, _ in loops] == [100] and core.loop_closures == 1
+    # with signals listened to, a big move that ORB-SLAM3 did not announce is no loop closure
+    for s in corrected:
+        s.loop_signals = 0
+    assert _run(corrected)[0].loop_closures == 0
+
+
+def test_signal_without_correction_still_reported(steps):
+    quiet = copy.deepcopy(steps[:130])
+    for s in quiet:
+        s.loop_signals = 0
+    quiet[20].loop_signals = 2
+    core, outs = _run(quiet, CoreParams(loop_cooldown_frames=30))
+    # reported with the first batch of >= 5 keyframe updates after the signal, or 30 frames later
+    expected = next((o.frame_index for o in outs[20:] if len(o.pose_updates) >= 5), None)
+    expected = 50 if expected is None or expected > 50 else expected
+    assert [o.frame_index for o in outs for e in o.events if e.kind == MapEventKind.LOOP_CLOSURE] == [expected]

@@ -25,7 +25,7 @@ from semslam.data.base import FrameSequence
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
 from semslam.data.registry import register_format
-from semslam.data.scannet import check_frame_sizes, check_options, intrinsics_override, numbered_files
+from semslam.data.loader_utils import check_frame_sizes, check_options, intrinsics_override, numbered_files
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
 

@@ -27,7 +27,7 @@ from semslam.data.base import FrameSequence
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
 from semslam.data.registry import register_format
-from semslam.data.scannet import check_frame_sizes, check_options, image_size, intrinsics_override, read_matrix_txt
+from semslam.data.loader_utils import check_frame_sizes, check_options, image_size, intrinsics_override, read_matrix_txt
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
 

@@ -45,7 +45,7 @@ import trimesh
 from semslam.data.io import write_depth, write_labels, write_rgb
 from semslam.data.registry import register_format
 from semslam.data.replica import ReplicaSequence
-from semslam.data.scannet import check_options
+from semslam.data.loader_utils import check_options
 from semslam.data.synthetic_camera import corridor_loop_path, orbit_path, path_length
 from semslam.data.synthetic_layouts import CLASS_NAMES, LAYOUTS, Layout
 from semslam.data.synthetic_primitives import primitive_mesh

@@ -32,7 +32,7 @@ from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
-from semslam.data.scannet import check_frame_sizes, check_options, image_size
+from semslam.data.loader_utils import check_frame_sizes, check_options, image_size
 from semslam.geometry import Intrinsics, T_from_tum, check_rigid
 
 DEPTH_SCALE = 5000.0

@@ -124,7 +124,7 @@ MY_CONFIGS = sorted(p for d in ("tum", "scannet", "7scenes", "azure") for p in (
 @pytest.mark.parametrize("path", MY_CONFIGS, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_dataset_configs_load_and_name_valid_options(path):
     from semslam.config import load_config
-    from semslam.data.scannet import check_options
+    from semslam.data.loader_utils import check_options
 
     cfg = load_config(path)
     fmt = cfg.dataset.format or cfg.dataset.spec.split("/")[0]

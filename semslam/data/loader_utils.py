@@ -1,0 +1,95 @@
+"""Helpers every dataset loader shares: option checks, size checks, matrix files, numbered files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from semslam.data.io import read_png16
+from semslam.errors import DatasetError
+from semslam.geometry import Intrinsics
+
+#: options ``FrameSequence.__init__`` takes, accepted by every loader
+BASE_OPTIONS = ("stride", "max_frames", "depth_sparsity", "seed")
+
+
+def check_options(fmt: str, options: Mapping[str, Any], extra: Sequence[str]) -> None:
+    """Raise ``DatasetError`` naming the first option that loader ``fmt`` does not know."""
+    known = tuple(BASE_OPTIONS) + tuple(extra)
+    for key in options:
+        if key not in known:
+            raise DatasetError(f"unknown option '{key}' for dataset format '{fmt}' (known: {', '.join(known)})")
+
+
+def check_frame_sizes(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_path: Path, intr: Intrinsics) -> None:
+    """Raise ``DatasetError`` naming both files when colour and depth differ in size, or depth
+    and the intrinsics do."""
+    if rgb.shape[:2] != depth.shape:
+        raise DatasetError(
+            f"colour '{rgb_path}' is {rgb.shape[1]}x{rgb.shape[0]} but depth '{depth_path}' is {depth.shape[1]}x{depth.shape[0]}"
+        )
+    if depth.shape != (intr.height, intr.width):
+        raise DatasetError(
+            f"depth '{depth_path}' is {depth.shape[1]}x{depth.shape[0]} but the intrinsics say {intr.width}x{intr.height}"
+        )
+
+
+def read_matrix_txt(path: Path, shape: Tuple[int, int]) -> np.ndarray:
+    """A whitespace-separated numeric matrix file as ``shape`` float64 (may hold inf/nan).
+
+    Raises ``DatasetError`` naming the file (and line) when it is missing, unreadable, or not
+    ``shape`` numbers.
+    """
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise DatasetError(f"pose/matrix file '{path}' is missing") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"cannot read '{path}': {e.__class__.__name__}") from None
+    rows = [(n, line.replace(",", " ").split()) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
+    if len(rows) != shape[0]:
+        raise DatasetError(f"'{path}' has {len(rows)} rows, expected a {shape[0]}x{shape[1]} matrix")
+    out = np.empty(shape, dtype=np.float64)
+    for r, (lineno, fields) in enumerate(rows):
+        if len(fields) != shape[1]:
+            raise DatasetError(f"{path}:{lineno}: expected {shape[1]} numbers, got {len(fields)}")
+        for c, f in enumerate(fields):
+            try:
+                out[r, c] = float(f)
+            except ValueError:
+                raise DatasetError(f"{path}:{lineno}: '{f}' is not a number") from None
+    return out
+
+
+def numbered_files(folder: Path, suffixes: Iterable[str]) -> Dict[int, Path]:
+    """``{N: path}`` of the files ``<N><suffix>`` in ``folder`` (N a non-negative integer)."""
+    out: Dict[int, Path] = {}
+    suffixes = tuple(suffixes)
+    for p in folder.iterdir():
+        for suf in suffixes:
+            if p.name.lower().endswith(suf):
+                stem = p.name[: -len(suf)]
+                if stem.isdigit():
+                    out.setdefault(int(stem), p)
+                break
+    return out
+
+
+def intrinsics_override(intr: Intrinsics, override: Optional[Mapping[str, Any]], what: str) -> Intrinsics:
+    """``intr`` with the keys of ``override`` (``fx, fy, cx, cy, width, height, distortion``) replaced."""
+    if not override:
+        return intr
+    unknown = set(override) - {"fx", "fy", "cx", "cy", "width", "height", "distortion"}
+    if unknown:
+        raise DatasetError(f"{what}: unknown intrinsics keys {sorted(unknown)}")
+    d = intr.to_dict()
+    d.update(override)
+    return Intrinsics.from_dict(d)
+
+
+def image_size(path: Path) -> Tuple[int, int]:
+    """``(width, height)`` of an image file (reads it)."""
+    img = read_png16(path)
+    return int(img.shape[1]), int(img.shape[0])

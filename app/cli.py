@@ -11,6 +11,7 @@ run folder and exits with 130.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from pathlib import Path
@@ -115,6 +116,10 @@ def _print_summary(out: Path, metrics: dict) -> None:
               f"SSIM {h.get('ssim')}" + (f", mIoU {sem.get('miou')} %" if sem else ""))
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the pipeline: processes, run folder, metrics; print a summary."""
     from semslam.config.loader import save_config
@@ -134,7 +139,12 @@ def run(args: argparse.Namespace) -> int:
         info = {"intrinsics": seq.intrinsics.to_dict(), "fps": float(getattr(seq, "fps", 30.0) or 30.0),
                 "class_names": list(getattr(seq, "class_names", None) or [])}
         result = Orchestrator(cfg, out, log, info).run()
+        # a stop request while the run folder is being finished only cuts the evaluation short
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, _interrupt)
         metrics = finalize_run(cfg, out, result, log)
+        if metrics["run"].get("interrupted"):
+            result.interrupted = True
         if result.error:
             raise RunFailed(f"{result.error}; run folder written to {out}")
         _print_summary(out, metrics)

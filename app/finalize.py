@@ -173,6 +173,9 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True) -> dict:
             h = heldout_block(cfg, run, seq, log)
             if h is not None:
                 metrics["heldout"] = h
+        except KeyboardInterrupt:  # SIGINT/SIGTERM while evaluating: the rest of the folder still gets written
+            log("held-out evaluation interrupted: skipped")
+            metrics["run"]["interrupted"] = True
         except Exception as e:
             log(f"held-out evaluation failed: {type(e).__name__}: {e}")
     if meshes.get("main_map") is not None:

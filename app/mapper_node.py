@@ -151,15 +151,18 @@ class MapperNode(AppNode):
     def _checkpoint(self) -> None:
         if self.mapper.iterations == 0 and not self.ckpt.exists():
             return
+        t0 = time.monotonic()
         save_mapper(self.mapper, self.ckpt)
         runfolder.write_json_atomic(self.dir / STATE_FILE, {
             "keyframes": sorted(self.trained), "iterations": self.mapper.iterations,
             "center": self.center.tolist(), "cube_min": self.cube_min.tolist(), "cube_max": self.cube_max.tolist()})
-        self.sched.did("checkpoint", time.monotonic())
+        now = time.monotonic()
+        self.sched.did("checkpoint", now, now - t0)
 
     def _preview(self) -> None:
-        self.sched.did("preview", time.monotonic())
+        t0 = time.monotonic()
         if self.viewer is None or self.latest_pose is None:
+            self.sched.did("preview", t0)
             return
         intr = self.intrinsics.scaled(self.cfg.runtime.preview_scale)
         r = self.mapper.render(self.latest_pose, intr, normals=False)
@@ -168,11 +171,13 @@ class MapperNode(AppNode):
                                                      "semantic": r.get("semantic_rgb")},
                                              step=self.mapper.iterations, losses={"loss": self.last_loss},
                                              T_world_cam=self.latest_pose))
+        now = time.monotonic()
+        self.sched.did("preview", now, now - t0)
 
     def _mesh(self, voxel: float, final: bool):
         from semslam.mapping.meshing import color_vertices, cull_outside_frusta, extract_mesh, semantic_mesh
 
-        self.sched.did("mesh", time.monotonic())
+        t0 = time.monotonic()
         m = self.mapper
         mesh = extract_mesh(m.sdf, self.bounds_min, self.bounds_max, voxel)
         self.heartbeat()
@@ -180,10 +185,12 @@ class MapperNode(AppNode):
             poses = np.stack([m.keyframe_pose(k) for k in m.keyframe_ids])
             mesh = cull_outside_frusta(mesh, poses, self.intrinsics, max_depth=self.cfg.keyframes.far + 1.0)
         if len(mesh.faces) == 0:
+            self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
             return None, None
         mesh = color_vertices(mesh, m.color)
         sem = semantic_mesh(mesh, m.semantic_color, self.palette) if final else None
         self.heartbeat()
+        self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
         if self.viewer is not None:
             v, f, c = mesh_arrays(mesh)
             sc = mesh_arrays(sem)[2] if sem is not None else None

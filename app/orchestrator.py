@@ -219,6 +219,13 @@ class Orchestrator:
         self.hb.setsockopt(zmq.LINGER, 0)
         self.hb.bind(self.endpoints.heartbeat)
         self.log(f"run {self.endpoints.run_id}: shared memory prefix {self.endpoints.shm_prefix}")
+        intr = self.dataset_info.get("intrinsics")
+        if intr:
+            t = cfg.transport
+            ring = runfolder.shm_bytes(t.ring_slots, intr["height"], intr["width"], 0)
+            self.log(f"shared memory: frame ring {ring / 1e6:.1f} MB + keyframes "
+                     f"{runfolder.keyframe_bytes(intr['height'], intr['width']) / 1e6:.2f} MB each, "
+                     f"at most {t.keyframe_ram_bytes / 1e6:.0f} MB (transport.keyframe_ram_mb; older ones spill to files)")
         old_handlers = self.install_signal_handlers()
         try:
             roles = (["viewer"] if cfg.viewer.mode != "none" else []) + ["keyframes", "tracker", "source"]

@@ -105,11 +105,23 @@ def subspace_folders(run: Path) -> List[Tuple[int, str, Path]]:
     return sorted(out, key=lambda r: (r[0], r[1]))
 
 
-def shm_bytes(ring_slots: int, height: int, width: int, with_labels: bool, keyframe_budget_bytes: int) -> int:
-    """Shared memory a run needs: the frame ring (rgb uint8 x3 + depth float32 [+ semantic and
-    instance int32] per pixel, per slot) plus the keyframe store's RAM budget."""
-    per_pixel = 3 + 4 + (8 if with_labels else 0)
-    return int(ring_slots) * int(height) * int(width) * per_pixel + int(keyframe_budget_bytes)
+def keyframe_bytes(height: int, width: int) -> int:
+    """Shared memory one keyframe takes in the keyframe store (rgb, depth, semantic planes + header)."""
+    return 1024 + int(height) * int(width) * (3 + 4 + 4)
+
+
+def shm_bytes(ring_slots: int, height: int, width: int, keyframe_budget_bytes: int,
+              num_keyframes: Optional[int] = None) -> int:
+    """Shared memory a run needs at most: the frame ring (``FrameRing.nbytes_for``, with label planes)
+    plus the keyframe store, which holds ``num_keyframes`` keyframes up to its RAM budget (older
+    keyframes spill to files past it); without a count, the whole budget."""
+    from semslam.ipc.shm import FrameRing
+
+    ring = FrameRing.nbytes_for(int(ring_slots), int(height), int(width), True)
+    store = int(keyframe_budget_bytes)
+    if num_keyframes is not None:
+        store = min(store, int(num_keyframes) * keyframe_bytes(height, width))
+    return ring + store
 
 
 def run_block(*, frames: int, tracked: int, keyframes: int, maps: int, subspaces: int, restarts: int,

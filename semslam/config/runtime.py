@@ -37,7 +37,7 @@ class RuntimeConfig:
     checkpoint_every_s: float = 30.0
     preview_every_s: float = 10.0
     mesh_every_s: float = 30.0
-    preview_scale: float = 0.25
+    preview_scale: float = 0.125
     live_mesh_voxel: float = 0.10
     mesh_voxel: float = 0.04
     # supervision: mapper workers run niced and may be starved on a busy CPU, so they get their own,

@@ -38,9 +38,15 @@ class WorkerSchedule:
     _final_left: Optional[int] = None
     _last: Dict[str, float] = field(default_factory=dict)
     _dirty: bool = False  # trained since the last checkpoint
+    #: at most this fraction of the wall time goes to each periodic output (previews and live meshes
+    #: are slow on a CPU): after an output that took c seconds the next one waits at least c / share
+    output_share: float = 0.15
+    _every: Dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._last = {"checkpoint": self.now, "preview": self.now, "mesh": self.now}
+        self._every = {"checkpoint": self.checkpoint_every_s, "preview": self.preview_every_s,
+                       "mesh": self.mesh_every_s}
 
     # --- inputs ----------------------------------------------------------------------------------
     def on_keyframe(self, kf_id: int, is_new: bool) -> List[int]:
@@ -111,16 +117,19 @@ class WorkerSchedule:
     def due(self, now: float) -> Set[str]:
         """Which of ``checkpoint``, ``preview``, ``mesh`` are due at ``now``."""
         out = set()
-        if self._dirty and now - self._last["checkpoint"] >= self.checkpoint_every_s:
+        if self._dirty and now - self._last["checkpoint"] >= self._every["checkpoint"]:
             out.add("checkpoint")
-        if self.iterations > 0 and now - self._last["preview"] >= self.preview_every_s:
+        if self.iterations > 0 and now - self._last["preview"] >= self._every["preview"]:
             out.add("preview")
-        if self.iterations > 0 and now - self._last["mesh"] >= self.mesh_every_s:
+        if self.iterations > 0 and now - self._last["mesh"] >= self._every["mesh"]:
             out.add("mesh")
         return out
 
-    def did(self, what: str, now: float) -> None:
+    def did(self, what: str, now: float, cost_s: float = 0.0) -> None:
+        """Output ``what`` was made at ``now`` and took ``cost_s`` seconds (see ``output_share``)."""
         self._last[what] = now
+        base = {"checkpoint": self.checkpoint_every_s, "preview": self.preview_every_s, "mesh": self.mesh_every_s}[what]
+        self._every[what] = max(base, cost_s / self.output_share)
         if what == "checkpoint":
             self._dirty = False
 

@@ -129,8 +129,14 @@ def test_atomic_json_and_shm_size(tmp_path):
     runfolder.write_json_atomic(p, {"source": 1, "tracker": 2})
     assert json.loads(p.read_text()) == {"source": 1, "tracker": 2}
     assert [x.name for x in tmp_path.iterdir()] == ["processes.json"]  # no temp file left
-    assert runfolder.shm_bytes(8, 480, 640, True, 0) == 8 * 480 * 640 * 15
-    assert runfolder.shm_bytes(2, 10, 10, False, 100) == 2 * 100 * 7 + 100
+    from semslam.ipc.shm import FrameRing
+
+    ring = FrameRing.nbytes_for(8, 480, 640, True)
+    assert ring >= 8 * 480 * 640 * 15
+    kf = runfolder.keyframe_bytes(480, 640)
+    assert runfolder.shm_bytes(8, 480, 640, 2 * 2**30) == ring + 2 * 2**30
+    assert runfolder.shm_bytes(8, 480, 640, 2 * 2**30, num_keyframes=50) == ring + 50 * kf
+    assert runfolder.shm_bytes(8, 480, 640, 10 * kf, num_keyframes=50) == ring + 10 * kf  # the budget caps it
 
 
 def test_run_block_values():
@@ -212,3 +218,15 @@ def test_merge_clips_to_shifted_cubes():
         assert np.all((x >= i * size) & (x < (i + 1) * size))
         parts.append(part)
     assert merge_meshes(parts).area == pytest.approx(box.area, rel=1e-9)
+
+
+def test_slow_outputs_are_spaced_to_their_share_of_the_time():
+    s = _sched(realtime=True)
+    s.on_keyframe(1, is_new=True)
+    s.ran(1)
+    assert "preview" in s.due(2.0)
+    s.did("preview", 2.0, cost_s=3.0)  # a 3 s render: at most output_share of the time
+    assert "preview" not in s.due(2.0 + 3.0 / s.output_share - 0.1)
+    assert "preview" in s.due(2.0 + 3.0 / s.output_share + 0.1)
+    s.did("preview", 30.0, cost_s=0.01)  # fast again: back to the configured period
+    assert "preview" in s.due(32.0)

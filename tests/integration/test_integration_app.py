@@ -258,11 +258,33 @@ def test_main_run_leaves_no_segment_and_no_process(main_run):
 # scripted tracking loss + loop closure, viewer killed
 # --------------------------------------------------------------------------------------------------
 
+def _copy_with_broken_frame(env: dict, dest: Path, broken: int) -> Path:
+    """The small scene copied as a Replica folder, with colour image ``broken`` unreadable."""
+    import shutil
+
+    old = os.environ.get("SEMSLAM_CACHE")
+    os.environ["SEMSLAM_CACHE"] = env["SEMSLAM_CACHE"]
+    try:
+        from semslam.data import open_dataset
+
+        folder = open_dataset("synthetic/small").mesh_path.parent
+    finally:
+        if old is None:
+            os.environ.pop("SEMSLAM_CACHE", None)
+        else:
+            os.environ["SEMSLAM_CACHE"] = old
+    shutil.copytree(folder, dest)
+    (dest / "results" / f"frame{broken:06d}.jpg").write_bytes(b"not a jpeg")
+    return dest
+
+
 @pytest.fixture(scope="module")
 def atlas_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("app") / "run"
+    base = tmp_path_factory.mktemp("app")
+    out = base / "run"
     env = _env(tmp_path_factory)
-    args = ["--dataset", "synthetic/small", "--max-frames", "50", "--viewer", "save", *FAST,
+    data = _copy_with_broken_frame(env, base / "small-replica", broken=33)
+    args = ["--dataset", str(data), "--format", "replica", "--max-frames", "50", "--viewer", "save", *FAST,
             "--set", "tracking.gt.lose_tracking=[[15, 20]]", "--set", "tracking.gt.loop_closures=[45]",
             "--set", "tracking.gt.drift_translation=0.004", "--set", "tracking.gt.seed=3"]
     proc = _start(args, out, env)
@@ -278,7 +300,7 @@ def test_tracking_loss_gives_two_maps_with_their_checkpoints(atlas_run):
     out = atlas_run["out"]
     assert atlas_run["rc"] == 0, atlas_run["stderr"][-3000:]
     m = json.loads((out / "metrics.json").read_text())["run"]
-    assert m["maps"] == 2 and m["tracked"] == 45
+    assert m["maps"] == 2 and m["tracked"] == 44  # 15-19 lost, 33 unreadable
     assert list((out / "maps" / "0").glob("*/checkpoint.pt")) and list((out / "maps" / "1").glob("*/checkpoint.pt"))
     assert (out / "mesh.ply").is_file()
 
@@ -299,6 +321,14 @@ def test_loop_closure_changes_the_workers_keyframe_poses(atlas_run):
             assert np.allclose(T, final_at[t], atol=1e-5), "worker keyframe pose is not the corrected one"
             moved += np.linalg.norm(T[:3, 3] - online_at[t][:3, 3]) > 1e-3
     assert moved >= 1, "the loop closure moved no keyframe of the workers"
+
+
+def test_unreadable_frame_is_reported_and_skipped(atlas_run):
+    out = atlas_run["out"]
+    assert "[source] frame 33 skipped" in atlas_run["stderr"] and "frame000033" in atlas_run["stderr"]
+    indices = [int(line.split()[0]) for line in (out / "frames.txt").read_text().splitlines()
+               if line and not line.startswith("#")]
+    assert 33 not in indices and len(indices) == 49
 
 
 def test_dead_viewer_does_not_stop_slam(atlas_run):

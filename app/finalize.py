@@ -159,6 +159,12 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True) -> dict:
         frames=n_frames, tracked=tracked, keyframes=keyframes, maps=maps, subspaces=len(subspaces),
         restarts=result.restarts, wall_s=result.wall_s, map_mb=runfolder.map_megabytes(run))}
     metrics["run"]["interrupted"] = bool(result.interrupted)
+    src = result.summaries.get("source", {})
+    # realtime: frames the tracker missed (overwritten in the ring); any pace: frames that failed to load
+    metrics["run"]["dropped_frames"] = int(trk.get("dropped", 0))
+    metrics["run"]["failed_frames"] = int(src.get("failed_frames", 0))
+    if "track_ms_per_frame" in trk:
+        metrics["run"]["track_ms_per_frame"] = float(trk["track_ms_per_frame"])
     if result.error:
         metrics["run"]["error"] = result.error
     try:

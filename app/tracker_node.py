@@ -19,6 +19,7 @@ at stop.
 
 from __future__ import annotations
 
+import time
 from typing import Dict, Optional, Set
 
 import numpy as np
@@ -76,6 +77,7 @@ class TrackerNode(AppNode):
         self.kf_map: Dict[int, int] = {}
         self.maps: Set[int] = set()
         self.frames = self.tracked = self.dropped = 0
+        self.track_s = 0.0  # time inside the backend's track()
         self.ended = False
         self.final_written = False
 
@@ -125,7 +127,9 @@ class TrackerNode(AppNode):
                                                  losses={"scale": float(s)}))
 
     def _handle(self, frame: RGBDFrame) -> None:
+        t0 = time.perf_counter()
         out = self.tracker.track(frame)
+        self.track_s += time.perf_counter() - t0
         self.frames += 1
         if frame.T_world_cam is not None:
             self.reference.append((frame.timestamp, frame.T_world_cam))
@@ -211,6 +215,7 @@ class TrackerNode(AppNode):
 
     def summary(self) -> dict:
         return {"frames": self.frames, "tracked": self.tracked, "dropped": self.dropped,
+                "track_ms_per_frame": round(1000.0 * self.track_s / max(1, self.frames), 3),
                 "keyframes": len(self.tracker.keyframe_poses()), "maps": max(1, len(self.maps)),
                 "complete": bool(self.ended)}
 

@@ -9,7 +9,9 @@ binding call plus semslam's bookkeeping; the binding call alone is reported as
 ``binding_ms_per_frame``); ATE of the final trajectory against the reference (SE3, or Sim3 with
 ``--monocular``). App: ``semslam-app --realtime --tracker orbslam3`` on the same frames, mapping on
 with its default budget; its run folder's metrics.json gives the tracker's time per frame and the
-frames it dropped. JSON keys: ``bare_ms_per_frame``, ``app_ms_per_frame``, ``ratio`` (bare / app),
+frames it dropped (PENDING on the app side: the tracker node does not yet write its time per frame
+into metrics.json, so ``app_ms_per_frame`` and ``ratio`` stay null until it writes
+``track_ms_per_frame``; the frames the app's tracker saw are counted from frames.txt). JSON keys: ``bare_ms_per_frame``, ``app_ms_per_frame``, ``ratio`` (bare / app),
 ``app_dropped_frames``, plus the ATEs and frame counts.
 """
 
@@ -110,7 +112,8 @@ def _find(d: Any, keys) -> Optional[Any]:
     return None
 
 
-def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_frames: Optional[int], out: Path) -> Dict[str, Any]:
+def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_frames: Optional[int], out: Path,
+            timeout_s: float = 900.0) -> Dict[str, Any]:
     """Run ``semslam-app --realtime --tracker orbslam3`` and read its metrics.json."""
     cmd = [sys.executable, "-m", "semslam_app", "--dataset", dataset, "--tracker", "orbslam3", "--realtime",
            "--viewer", "none", "--output", str(out)]
@@ -121,7 +124,10 @@ def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_fra
     if vocabulary:
         cmd += ["--set", f"tracking.orbslam3.vocabulary={vocabulary}"]
     t = time.time()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return {"app_command": " ".join(cmd), "app_error": f"the app did not finish within {timeout_s:.0f} s"}
     res: Dict[str, Any] = {"app_command": " ".join(cmd), "app_returncode": proc.returncode, "app_wall_s": time.time() - t}
     if proc.returncode != 0:
         res["app_error"] = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
@@ -129,6 +135,10 @@ def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_fra
     metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
     res["app_ms_per_frame"] = _find(metrics, ["track_ms_per_frame", "tracker_ms_per_frame", "ms_per_frame"])
     res["app_dropped_frames"] = _find(metrics, ["dropped_frames", "dropped"])
+    if res["app_dropped_frames"] is None and (out / "frames.txt").is_file():
+        # frames the tracker never saw (realtime: the source overwrote them)
+        seen = sum(1 for l in (out / "frames.txt").read_text().splitlines() if l.strip() and not l.startswith("#"))
+        res["app_frames_tracked_by_app"] = seen
     res["app_loop_closures"] = _find(metrics, ["loop_closures"])
     if (out / "reference.txt").is_file() and (out / "trajectory.txt").is_file():
         from semslam_app.eval_cli import evaluate_run
@@ -148,6 +158,7 @@ def main(argv=None) -> int:
     ap.add_argument("--depth-sparsity", type=float, default=0.0)
     ap.add_argument("--repeat", type=int, default=1, help="bare runs (ORB-SLAM3 is multi-threaded: results vary)")
     ap.add_argument("--no-app", action="store_true", help="bare tracker only")
+    ap.add_argument("--app-timeout", type=float, default=900.0, help="seconds the app may take (default 900)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     fmt = args.format or ("7scenes" if Path(args.dataset) == DEFAULT_DATA else None)
@@ -169,7 +180,7 @@ def main(argv=None) -> int:
         res["app_dropped_frames"] = None
         if not args.no_app:
             with tempfile.TemporaryDirectory() as tmp:
-                res.update(app_run(args.dataset, fmt, args.vocabulary, args.max_frames, Path(tmp) / "run"))
+                res.update(app_run(args.dataset, fmt, args.vocabulary, args.max_frames, Path(tmp) / "run", args.app_timeout))
             if res.get("app_ms_per_frame"):
                 res["ratio"] = res["bare_ms_per_frame"] / float(res["app_ms_per_frame"])
     except SemslamError as e:

@@ -3,7 +3,10 @@
 A tracker is a pure core: it takes frames in order and returns what happened, and it owns no
 socket or process. The tracker node of the runtime wraps one of these.
 
-Keyframe ids are the ``index`` of the frame that became the keyframe (unique within a run).
+Keyframe ids are the ``index`` of the frame that became the keyframe (unique within a run). A
+backend may report a keyframe a frame or two late (ORB-SLAM3 inserts keyframes from its mapping
+thread): then ``keyframe_id`` names that earlier frame, and the caller takes the keyframe's images
+and pose from the frame it names.
 Map ids count from 0 in the order maps are started.
 """
 
@@ -51,7 +54,8 @@ class TrackingOutput:
 
     - ``T_world_cam``: (4, 4) float64 camera-to-world of this frame in the active map's frame, or
       None when tracking failed for it.
-    - ``keyframe_id``: set when this frame became a keyframe (then equal to ``frame_index``).
+    - ``keyframe_id``: set when a frame became a keyframe: this frame's index, or a recent earlier
+      frame's when the backend reports it late.
     - ``pose_updates``: keyframe id -> new (4, 4) T_world_cam, for keyframes whose pose changed
       (local BA, loop closing) since the last output; ids of any map.
     - ``removed_keyframes``: ids of keyframes the backend culled or discarded with a reset map.

@@ -241,7 +241,10 @@ def run(args) -> Dict:
             mesh.export(out_dir / name)
     mesh_metrics = None
     ref_path = getattr(ds, "mesh_path", None)
-    if ref_path is not None and Path(ref_path).is_file() and len(mesh.faces):
+    if ref_path is not None and Path(ref_path).is_file() and not len(mesh.faces):
+        # nothing reconstructed: nothing is complete, accuracy is undefined
+        mesh_metrics = {"accuracy_cm": None, "completion_cm": None, "completion_ratio": 0.0}
+    elif ref_path is not None and Path(ref_path).is_file():
         import trimesh
 
         log("mesh metrics against the observed part of the reference mesh...")

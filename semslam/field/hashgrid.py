@@ -156,6 +156,9 @@ class _HashLookup(torch.autograd.Function):
         flat, w = ctx.saved_tensors
         grad_table = None
         if ctx.needs_input_grad[0]:
+            # The incoming gradient is a permuted view of the MLP input's gradient: make each
+            # feature plane contiguous once, or every product below strides through memory.
+            grad_out = grad_out.contiguous()
             grad_table = torch.zeros(ctx.table_shape, dtype=grad_out.dtype, device=grad_out.device)
             for f in range(ctx.table_shape[0]):
                 g = (grad_out[f][:, None, :] * w).reshape(-1)  # (L * 8 * N,)

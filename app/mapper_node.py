@@ -31,6 +31,19 @@ from semslam_app.meshes import mesh_arrays, to_local
 from semslam_app.messages import KeyframeAckMsg, WorkerControlMsg, WorkerHelloMsg
 
 STATE_FILE = "worker.json"
+#: keyframe depth kept for mesh culling: every CULL_STRIDE-th pixel; faces further than
+#: CULL_MARGIN_M behind every keyframe's measured depth are culled
+CULL_STRIDE = 4
+CULL_MARGIN_M = 0.10
+
+
+def _subsample(depth: np.ndarray, stride: int) -> np.ndarray:
+    """Nearest-neighbour ``(H / s, W / s)`` copy of ``depth`` matching ``Intrinsics.scaled(1 / s)``."""
+    import cv2
+
+    h, w = depth.shape
+    size = (int(round(w / stride)), int(round(h / stride)))
+    return cv2.resize(np.ascontiguousarray(depth, np.float32), size, interpolation=cv2.INTER_NEAREST)
 
 
 def save_mapper(mapper, path) -> None:
@@ -93,6 +106,7 @@ class MapperNode(AppNode):
         self.out = self.push(self.endpoints.workers_out)
         self.viewer = self.pub(self.endpoints.viewer) if self.cfg.viewer.mode != "none" else None
         self.chunk = 2
+        self.cull_depths = {}  # keyframe id -> (H / s, W / s) depth, to cull surfaces no keyframe saw
         self.retiring = False
         self.done_sent = False
         self.last_loss = float("nan")
@@ -115,6 +129,7 @@ class MapperNode(AppNode):
                 arrays = keyframe_arrays(msg.images)
                 m.add_keyframe(k, arrays["rgb"], arrays["depth"], msg.T_world_cam,
                                semantic_rgb(self.palette, arrays.get("semantic")))
+                self.cull_depths[k] = _subsample(arrays["depth"], CULL_STRIDE)
             self.latest_pose = msg.T_world_cam
             is_new = k not in self.trained
             self.trained.add(k)
@@ -125,6 +140,7 @@ class MapperNode(AppNode):
                     m.update_pose(k, T)
         elif isinstance(msg, KeyframeRemovedMsg):
             for k in msg.keyframe_ids:
+                self.cull_depths.pop(k, None)
                 if k in m.keyframe_ids:
                     m.remove_keyframe(k)
                     self.sched.on_removed()
@@ -181,9 +197,14 @@ class MapperNode(AppNode):
         m = self.mapper
         mesh = extract_mesh(m.sdf, self.bounds_min, self.bounds_max, voxel)
         self.heartbeat()
-        if len(mesh.faces) and m.keyframe_ids:
-            poses = np.stack([m.keyframe_pose(k) for k in m.keyframe_ids])
-            mesh = cull_outside_frusta(mesh, poses, self.intrinsics, max_depth=self.cfg.keyframes.far + 1.0)
+        ids = [k for k in m.keyframe_ids if k in self.cull_depths]
+        if len(mesh.faces) and ids:
+            # keep faces some keyframe saw: in its frustum and not behind its measured depth (the
+            # network's guesses beyond walls and in unseen space go)
+            poses = np.stack([m.keyframe_pose(k) for k in ids])
+            depths = np.stack([self.cull_depths[k] for k in ids])
+            mesh = cull_outside_frusta(mesh, poses, self.intrinsics.scaled(1.0 / CULL_STRIDE), depths=depths,
+                                       max_depth=self.cfg.keyframes.far + 1.0, depth_margin=CULL_MARGIN_M)
         if len(mesh.faces) == 0:
             self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
             return None, None

@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         # a stop request while the run folder is being finished only cuts the evaluation short
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, _interrupt)
-        metrics = finalize_run(cfg, out, result, log)
+        metrics = finalize_run(cfg, out, result, log, seq=seq)
         if metrics["run"].get("interrupted"):
             result.interrupted = True
         if result.error:

@@ -137,8 +137,9 @@ def heldout_block(cfg, run: Path, seq, log) -> Optional[Dict[str, object]]:
     return block
 
 
-def finalize_run(cfg, run: Path, result, log, evaluate: bool = True) -> dict:
-    """Write what the processes could not: the trajectory fallback, merged meshes, metrics.json."""
+def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -> dict:
+    """Write what the processes could not: the trajectory fallback, merged meshes, metrics.json.
+    ``seq``: the run's dataset, already opened (opened again when not given)."""
     from semslam_app.cli import open_configured_dataset
 
     run = Path(run)
@@ -175,7 +176,7 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True) -> dict:
         log(f"ATE not computed: {e}")
     if evaluate and not result.interrupted and not result.error:
         try:
-            seq = open_configured_dataset(cfg)
+            seq = seq if seq is not None else open_configured_dataset(cfg)
             h = heldout_block(cfg, run, seq, log)
             if h is not None:
                 metrics["heldout"] = h

@@ -14,7 +14,7 @@ from semslam.data import open_dataset
 from semslam.data.synthetic import (
     DepthNoise, SyntheticScene, SyntheticSequence, cache_root, generate, known_scenes, load_class_mesh, scene_sdf,
 )
-from semslam.data.synthetic_camera import path_length
+from semslam.data.synthetic_camera import loop_return_index, orbit_path, path_length
 from semslam.data.synthetic_primitives import primitive_mesh, primitive_sdf
 from semslam.errors import DatasetError
 from semslam.geometry import invert_T, transform_points
@@ -22,12 +22,9 @@ from semslam.geometry.camera import backproject_depth, project_points
 
 
 @pytest.fixture(scope="module")
-def small(tmp_path_factory) -> SyntheticSequence:
-    # module-scoped, so it runs before the per-test cache fixture of conftest: point at the same
-    # per-session cache here (never the user's)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("SEMSLAM_CACHE", str(tmp_path_factory.getbasetemp() / "semslam-cache"))
-        return open_dataset("synthetic/small")
+def small() -> SyntheticSequence:
+    # generated into the per-session test cache that conftest sets (never the user's)
+    return open_dataset("synthetic/small")
 
 
 @pytest.fixture(scope="module")
@@ -197,7 +194,12 @@ def test_room0_and_apartment_descriptions():
     assert room.intrinsics.width == 640 and room.intrinsics.fx == 525.0
     poses = room.poses()
     assert len(poses) >= 300 and path_length(poses) >= 4.0
-    assert np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3]) < 0.3
+    # the orbit returns to its start, then flies its first part again (for the loop closer)
+    r = loop_return_index(len(poses), room.variant.overlap)
+    assert room.variant.overlap >= 0.2 and 200 <= r < len(poses) - 50
+    assert np.allclose(poses[r], poses[0], atol=1e-9)
+    assert np.allclose(poses[r + 40], poses[40], atol=1e-9)
+    assert np.linalg.norm(poses[r // 2, :3, 3] - poses[0, :3, 3]) > 1.0  # it went round in between
     apt = SyntheticScene("apartment")
     lo = np.min([p.aabb()[0] for p in apt.primitives], axis=0)
     hi = np.max([p.aabb()[1] for p in apt.primitives], axis=0)
@@ -259,3 +261,15 @@ def test_depth_noise_model():
     np.testing.assert_array_equal(DepthNoise().apply(depth, (0, 1)), depth)
     with pytest.raises(DatasetError):
         DepthNoise(sigma=-1.0)
+
+
+def test_orbit_overlap_revisits_the_start():
+    plain = orbit_path(61)
+    again = orbit_path(79, overlap=0.3)
+    r = loop_return_index(79, 0.3)
+    assert r == 60
+    # the same orbit sampled at the same angles, then its first 30 % once more
+    assert np.allclose(again[: r + 1], plain, atol=1e-9)
+    assert np.allclose(again[r:], plain[: 79 - r], atol=1e-9)
+    with pytest.raises(ValueError, match="overlap"):
+        orbit_path(10, overlap=-0.1)

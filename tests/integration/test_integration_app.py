@@ -50,9 +50,8 @@ RUN_TIMEOUT_S = 600
 
 
 def _env(tmp_path_factory) -> dict:
+    # os.environ holds the per-session cache tests/conftest.py set (scenes generated once)
     env = dict(os.environ)
-    # the same per-session cache tests/conftest.py gives the other tests (scenes generated once)
-    env["SEMSLAM_CACHE"] = str(tmp_path_factory.getbasetemp() / "semslam-cache")
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
@@ -262,17 +261,9 @@ def _copy_with_broken_frame(env: dict, dest: Path, broken: int) -> Path:
     """The small scene copied as a Replica folder, with colour image ``broken`` unreadable."""
     import shutil
 
-    old = os.environ.get("SEMSLAM_CACHE")
-    os.environ["SEMSLAM_CACHE"] = env["SEMSLAM_CACHE"]
-    try:
-        from semslam.data import open_dataset
+    from semslam.data import open_dataset
 
-        folder = open_dataset("synthetic/small").mesh_path.parent
-    finally:
-        if old is None:
-            os.environ.pop("SEMSLAM_CACHE", None)
-        else:
-            os.environ["SEMSLAM_CACHE"] = old
+    folder = open_dataset("synthetic/small").mesh_path.parent  # the session cache env also names
     shutil.copytree(folder, dest)
     (dest / "results" / f"frame{broken:06d}.jpg").write_bytes(b"not a jpeg")
     return dest

@@ -1,4 +1,4 @@
-"""Camera paths of the synthetic scenes: smooth, closed loops (the last frame returns to the
+"""Camera paths of the synthetic scenes: smooth, closed loops (a later frame returns to the
 first frame's pose, so a loop closer can fire). Poses are ``T_world_cam`` (OpenCV
 camera axes) in the z-up world of the layouts."""
 
@@ -21,13 +21,22 @@ def look_pose(position: np.ndarray, yaw: float, pitch: float) -> np.ndarray:
     return make_T(np.stack([right, down, forward], axis=1), position)
 
 
-def orbit_path(n: int, axes=(1.0, 0.7), height: float = 1.4) -> np.ndarray:
+def orbit_path(n: int, axes=(1.0, 0.7), height: float = 1.4, overlap: float = 0.0) -> np.ndarray:
     """``(n, 4, 4)``: an ellipse about the room centre, looking outwards and 34 degrees to the
     left of the radial direction (the view sweeps 360 degrees, so every wall is seen), with
-    gentle periodic height, pitch and yaw variation."""
+    gentle periodic height, pitch and yaw variation.
+
+    ``overlap``: the fraction of a revolution flown again after the start is reached (the frame
+    ``round((n - 1) / (1 + overlap))`` repeats the first frame's pose). A loop closer needs this
+    second pass: it recognises the start only after a few keyframes inside the revisited region,
+    and its correction only reaches frames tracked after that; a path that stops exactly at the
+    start ends before either happens."""
+    if overlap < 0:
+        raise ValueError(f"overlap must be >= 0, got {overlap}")
     poses = []
     for k in range(n):
-        th = 2.0 * np.pi * k / (n - 1)  # the last frame repeats the first view: the loop closes
+        # one revolution every (n - 1) / (1 + overlap) frames
+        th = 2.0 * np.pi * (1.0 + overlap) * k / (n - 1)
         pos = np.array([axes[0] * np.cos(th), axes[1] * np.sin(th), height + 0.08 * np.sin(2 * th)])
         # looking obliquely at the walls and down at the floor: a view filled by one wall facing
         # the camera at one depth leaves rotation and sideways translation ambiguous for PnP
@@ -35,6 +44,11 @@ def orbit_path(n: int, axes=(1.0, 0.7), height: float = 1.4) -> np.ndarray:
         pitch = -0.32 + 0.06 * np.sin(2 * th + 1.0)
         poses.append(look_pose(pos, yaw, pitch))
     return np.stack(poses)
+
+
+def loop_return_index(n: int, overlap: float) -> int:
+    """Index of the frame of ``orbit_path(n, overlap=overlap)`` whose pose repeats frame 0's."""
+    return int(round((n - 1) / (1.0 + overlap)))
 
 
 def corridor_loop_path(n: int, half_length: float, half_width: float, height: float = 1.4,

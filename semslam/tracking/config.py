@@ -60,7 +60,11 @@ class OrbSlam3Config:
       dataset's intrinsics into the run folder (the ORB parameters below then apply).
     - ``monocular``: RGB only (scale unknown; evaluate with Sim3).
     - ``baseline`` (m) and ``depth_threshold`` (baselines): ORB-SLAM3's ``Stereo.b`` / ``Stereo.ThDepth``;
-      points deeper than their product count as far.
+      points deeper than their product count as far. The default 0.08 m x 20 = 1.6 m (not
+      ORB-SLAM3's usual 3.2 m) keeps keyframes coming: ORB-SLAM3 inserts one when fewer than 100
+      close points are tracked while more than 70 new close ones are seen, a rule that never fires
+      when nearly every point of an indoor view counts as close (synthetic/room0 then got 16
+      keyframes in 300 frames and drifted 4-12 cm; with 1.6 m about 55 and 2 cm; 7-Scenes 2.8 -> 2.2 cm).
     - Bookkeeping thresholds: a keyframe moved by more than ``pose_update_translation`` (m) or
       ``pose_update_rotation_deg`` is sent as a pose update; at least ``loop_min_keyframes`` keyframes
       moved by more than ``loop_min_translation`` (m) at once make a loop closure when
@@ -77,7 +81,7 @@ class OrbSlam3Config:
     fast_threshold: int = 20
     fast_min_threshold: int = 7
     baseline: float = 0.08
-    depth_threshold: float = 40.0
+    depth_threshold: float = 20.0
     pose_update_translation: float = 1e-4
     pose_update_rotation_deg: float = 0.01
     loop_min_keyframes: int = 5

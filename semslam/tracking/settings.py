@@ -24,7 +24,10 @@ class OrbSettings:
 
     - ``baseline_m`` and ``th_depth``: ORB-SLAM3's virtual stereo baseline (``Stereo.b``) and the
       close/far threshold in baselines (``Stereo.ThDepth``): points deeper than ``baseline_m *
-      th_depth`` metres are "far" and need two views to be triangulated.
+      th_depth`` metres are "far" and need two views to be triangulated. The close/far split also
+      drives keyframe insertion (a keyframe when < 100 close points are tracked and > 70 new close
+      ones are seen): 1.6 m (not ORB-SLAM3's usual 3.2 m) keeps keyframes coming indoors, see
+      ``OrbSlam3Config.depth_threshold``.
     """
 
     n_features: int = 1000
@@ -33,7 +36,7 @@ class OrbSettings:
     ini_th_fast: int = 20
     min_th_fast: int = 7
     baseline_m: float = 0.08
-    th_depth: float = 40.0
+    th_depth: float = 20.0
     depth_map_factor: float = 1.0
     fps: float = 30.0
     rgb: bool = True

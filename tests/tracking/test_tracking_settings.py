@@ -19,7 +19,7 @@ def test_generated_rgbd_settings(tmp_path):
     assert p["Camera1.cy"] == 240.0 and p["Camera.width"] == 640 and p["Camera.height"] == 480
     assert p["RGBD.DepthMapFactor"] == 1.0  # float32 metres go in as they are
     assert p["ORBextractor.nFeatures"] == 1200 and p["Camera.fps"] == 30 and p["Camera.RGB"] == 1
-    assert p["Stereo.b"] * p["Stereo.ThDepth"] == pytest.approx(3.2)  # close/far threshold in metres
+    assert p["Stereo.b"] * p["Stereo.ThDepth"] == pytest.approx(1.6)  # close/far threshold in metres
     text = path.read_text()
     assert text.startswith("%YAML:1.0\n") and "Camera1.fx: 585.0\n" in text
 

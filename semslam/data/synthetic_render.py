@@ -50,9 +50,10 @@ def _screen_rect(p: Primitive, T_cam_world: np.ndarray, intr: Intrinsics) -> Opt
 
 
 def cast_rays(prims: Sequence[Primitive], origin: np.ndarray, dirs: np.ndarray, uv: np.ndarray,
-              T_cam_world: np.ndarray, intr: Intrinsics) -> Hits:
+              T_cam_world: np.ndarray, intr: Intrinsics, grid: Optional[Tuple[int, int]] = None) -> Hits:
     """Nearest hits of rays ``origin + t * dirs`` (``dirs: (N, 3)`` world, ``uv: (N, 2)`` their
-    pixel coordinates, used to skip primitives outside their projected rectangle)."""
+    pixel coordinates, used to skip primitives outside their projected rectangle). ``grid=(H, W)``
+    says the rays are every pixel centre in row-major order (rectangles become index ranges)."""
     n = len(dirs)
     best_t = np.full(n, np.inf)
     best_p = np.full(n, -1, dtype=np.int32)
@@ -63,6 +64,15 @@ def cast_rays(prims: Sequence[Primitive], origin: np.ndarray, dirs: np.ndarray, 
             continue
         if rect is None:
             idx = None
+        elif grid is not None:
+            # the full pixel grid in row-major order: the rectangle's rows and columns directly
+            u0, u1, v0, v1 = rect
+            H, W = grid
+            c = np.arange(max(0, int(np.ceil(u0))), min(W - 1, int(np.floor(u1))) + 1)
+            r = np.arange(max(0, int(np.ceil(v0))), min(H - 1, int(np.floor(v1))) + 1)
+            if len(c) == 0 or len(r) == 0:
+                continue
+            idx = (r[:, None] * W + c[None, :]).ravel()
         else:
             u0, u1, v0, v1 = rect
             idx = np.flatnonzero((uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1))
@@ -139,7 +149,7 @@ def render_view(prims: Sequence[Primitive], intr: Intrinsics, T_world_cam: np.nd
     u, v = u.ravel(), v.ravel()
     uv = np.stack([u, v], axis=1)
     dirs = camera_rays(intr, T_world_cam, u, v)
-    hits = cast_rays(prims, origin, dirs, uv, T_cam_world, intr)
+    hits = cast_rays(prims, origin, dirs, uv, T_cam_world, intr, grid=(H, W))
     pixel_angle = 1.0 / max(intr.fx, intr.fy)
     colour = shade(prims, origin, dirs, hits, pixel_angle)
     if supersample:
@@ -153,14 +163,14 @@ def render_view(prims: Sequence[Primitive], intr: Intrinsics, T_world_cam: np.nd
         edge[:-1, :] |= dy
         idx = np.flatnonzero(edge.ravel())
         if len(idx):
-            acc = np.zeros((len(idx), 3))
-            for ou, ov in _SUBPIXEL:
-                su, sv = u[idx] + ou, v[idx] + ov
-                sd = camera_rays(intr, T_world_cam, su, sv)
-                sh = cast_rays(prims, origin, sd, np.stack([su, sv], axis=1), T_cam_world, intr)
-                # the sub-samples are half a pixel apart: their footprint is half a pixel
-                acc += shade(prims, origin, sd, sh, 0.5 * pixel_angle)
-            colour[idx] = acc / len(_SUBPIXEL)
+            # all sub-samples of all edge pixels in one batch (the per-primitive work is paid once)
+            su = np.concatenate([u[idx] + ou for ou, _ in _SUBPIXEL])
+            sv = np.concatenate([v[idx] + ov for _, ov in _SUBPIXEL])
+            sd = camera_rays(intr, T_world_cam, su, sv)
+            sh = cast_rays(prims, origin, sd, np.stack([su, sv], axis=1), T_cam_world, intr)
+            # the sub-samples are half a pixel apart: their footprint is half a pixel
+            sub = shade(prims, origin, sd, sh, 0.5 * pixel_angle).reshape(len(_SUBPIXEL), len(idx), 3)
+            colour[idx] = sub.mean(axis=0)
     cls_table, inst_table = label_tables(prims)
     hit = hits.prim >= 0
     pk = np.where(hit, hits.prim, 0)

@@ -66,10 +66,6 @@ def sample_texture(tex: Texture, uv: np.ndarray, footprint: np.ndarray, u_scale:
     if n == 0:
         return np.zeros((0, 3))
     g = np.floor(uv / s).astype(np.int64)
-    d1 = np.full(n, np.inf)
-    d2 = np.full(n, np.inf)
-    x1 = y1 = x2 = y2 = np.zeros(n)
-    h1 = h2 = np.zeros(n, dtype=np.uint64)
     # the cell centres and hashes of the grid block the lookups touch, computed once per cell
     lo = g.min(axis=0) - 1
     span = g.max(axis=0) + 2 - lo
@@ -78,32 +74,33 @@ def sample_texture(tex: Texture, uv: np.ndarray, footprint: np.ndarray, u_scale:
     ti, tj = np.meshgrid(np.arange(lo[0], lo[0] + span[0]), np.arange(lo[1], lo[1] + span[1]), indexing="ij")
     ti, tj = ti.ravel(), tj.ravel()
     th = _hash(np.mod(ti, tex.wrap_u) if tex.wrap_u else ti, tj, tex.seed)
-    tpx = (ti + 0.1 + 0.8 * _unit(th, 0)) * s
-    tpy = (tj + 0.1 + 0.8 * _unit(th, 10)) * s
+    # centres relative to the block's corner, in float32 (micrometre precision over a block of
+    # metres): the (N, 9) gathers and distances below are the hot loop of the renderer
+    o = lo.astype(np.float64) * s
+    tpx = ((ti + 0.1 + 0.8 * _unit(th, 0)) * s - o[0]).astype(np.float32)
+    tpy = ((tj + 0.1 + 0.8 * _unit(th, 10)) * s - o[1]).astype(np.float32)
+    colours = _cell_colour(th, palette)  # (cells, 3): one colour per cell of the block
     base = (g[:, 0] - lo[0]) * span[1] + (g[:, 1] - lo[1])
-    # nearest and second-nearest cell centres among the 3 x 3 neighbouring grid cells
-    # (np.where throughout: masked assignment is several times slower here)
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            k = base + (di * span[1] + dj)
-            h, px, py = th[k], tpx[k], tpy[k]
-            d = (uv[:, 0] - px) ** 2 + (uv[:, 1] - py) ** 2
-            first = d < d1
-            second = d < d2
-            # a new nearest pushes the old one to second place
-            d2 = np.where(first, d1, np.where(second, d, d2))
-            x2 = np.where(first, x1, np.where(second, px, x2))
-            y2 = np.where(first, y1, np.where(second, py, y2))
-            h2 = np.where(first, h1, np.where(second, h, h2))
-            d1 = np.where(first, d, d1)
-            x1 = np.where(first, px, x1)
-            y1 = np.where(first, py, y1)
-            h1 = np.where(first, h, h1)
+    # nearest and second-nearest cell centres among the 3 x 3 neighbouring grid cells: all nine
+    # squared distances at once, then two arg-minima (the first of equal distances wins)
+    offsets = np.array([di * span[1] + dj for di in (-1, 0, 1) for dj in (-1, 0, 1)])
+    k9 = base[:, None] + offsets[None, :]  # (N, 9) block indices
+    lu = (uv[:, 0] - o[0]).astype(np.float32)[:, None]
+    lv = (uv[:, 1] - o[1]).astype(np.float32)[:, None]
+    d = np.square(lu - tpx[k9])
+    d += np.square(lv - tpy[k9])
+    rows = np.arange(n)
+    i1 = np.argmin(d, axis=1)
+    d1 = d[rows, i1].astype(np.float64)
+    d[rows, i1] = np.inf
+    i2 = np.argmin(d, axis=1)
+    d2 = d[rows, i2].astype(np.float64)
+    k1, k2 = k9[rows, i1], k9[rows, i2]
     # distance to the bisector of the two nearest centres: the cell edge
-    sep = np.maximum(np.hypot(x2 - x1, y2 - y1), 1e-9)
+    sep = np.maximum(np.hypot(tpx[k2] - tpx[k1], tpy[k2] - tpy[k1]).astype(np.float64), 1e-9)
     edge = (d2 - d1) / (2.0 * sep)
     blend = np.clip(0.5 - edge / width, 0.0, 0.5)
-    c1, c2 = _cell_colour(h1, palette), _cell_colour(h2, palette)
+    c1, c2 = colours[k1], colours[k2]
     return c1 + blend[:, None] * (c2 - c1)
 
 

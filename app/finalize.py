@@ -164,6 +164,7 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -
     # realtime: frames the tracker missed (overwritten in the ring); any pace: frames that failed to load
     metrics["run"]["dropped_frames"] = int(trk.get("dropped", 0))
     metrics["run"]["failed_frames"] = int(src.get("failed_frames", 0))
+    metrics["run"]["loop_closures"] = int(trk.get("loop_closures", 0))
     if "track_ms_per_frame" in trk:
         metrics["run"]["track_ms_per_frame"] = float(trk["track_ms_per_frame"])
     if result.error:

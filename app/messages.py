@@ -11,6 +11,7 @@ meshes...). These are the application's control messages between its processes:
 - ``WorkerControlMsg``: manager -> worker: ``park``, ``unpark``, ``finish`` (final refinement, then
   checkpoint, mesh, done), ``retire`` (map became non-active: checkpoint, mesh, exit).
 - ``WorkerRequestMsg``: manager -> orchestrator: start the worker of (map, subspace) with centre c.
+- ``RunLogMsg``: any process -> orchestrator: a line for run.log (loop closures, new maps).
 """
 
 from __future__ import annotations
@@ -77,6 +78,16 @@ class WorkerControlMsg(Message):
     def __post_init__(self) -> None:
         if self.command not in WORKER_COMMANDS:
             raise ValueError(f"worker command must be one of {WORKER_COMMANDS}, got {self.command!r}")
+
+
+@register
+@dataclass
+class RunLogMsg(Message):
+    KIND: ClassVar[str] = "app.run_log"
+    VERSION: ClassVar[int] = 1
+
+    role: str
+    line: str
 
 
 @register

@@ -31,7 +31,7 @@ from semslam.ipc.messages import DoneMsg, HeartbeatMsg, StopMsg
 from semslam.ipc.segment import sweep_segments
 from semslam_app import runfolder
 from semslam_app.entry import ProcessSpec, child_main
-from semslam_app.messages import WorkerRequestMsg
+from semslam_app.messages import RunLogMsg, WorkerRequestMsg
 from semslam_app.supervisor import Action, Supervisor, mapper_role, parse_mapper_role, role_kind
 
 
@@ -145,6 +145,8 @@ class Orchestrator:
                 self.log(f"{msg.role} failed: {msg.error}")
             if msg.role == "keyframes" and msg.summary.get("complete"):
                 self.sup.mark_done("keyframes")
+        elif isinstance(msg, RunLogMsg):
+            self.log(f"{msg.role}: {msg.line}")
         elif isinstance(msg, WorkerRequestMsg):
             role = mapper_role(msg.map_id, msg.subspace)
             if msg.center is not None:

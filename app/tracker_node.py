@@ -6,6 +6,11 @@ and unlinks it), and sends to the keyframe manager, in order: map events, remove
 pose updates, the new keyframe. It publishes every frame's pose (and every n-th frame's images,
 downscaled) to the viewer.
 
+A backend may name a keyframe a frame or two late (ORB-SLAM3 decides in its mapping thread): the
+images and pose of the frame it names are kept for the last ``RECENT_FRAMES`` frames. Loop closures
+and new maps are counted and reported to the orchestrator for run.log (``loop closure moved N
+keyframes``).
+
 Pace: in realtime mode it never waits for mapping. Otherwise, before handing over a keyframe it
 waits until the manager acknowledged the previous one (every worker that got it spent its
 iteration budget): lossless backpressure from mapping to tracking.
@@ -20,7 +25,8 @@ at stop.
 from __future__ import annotations
 
 import time
-from typing import Dict, Optional, Set
+from collections import OrderedDict
+from typing import Dict, Optional, Set, Tuple
 
 import numpy as np
 
@@ -34,7 +40,11 @@ from semslam.ipc.messages import (FrameMsg, KeyframeMsg, KeyframeRemovedMsg, Map
 from semslam.ipc.shm import FrameRing
 from semslam_app import runfolder
 from semslam_app.appnode import AppNode
-from semslam_app.messages import EndOfStreamMsg, KeyframeAckMsg
+from semslam_app.messages import EndOfStreamMsg, KeyframeAckMsg, RunLogMsg
+from semslam.tracking.base import MapEventKind
+
+#: frames kept for keyframes the backend reports late (ORB-SLAM3: one or two frames)
+RECENT_FRAMES = 16
 
 
 def make_tracker(cfg, intrinsics: Intrinsics, run_dir, fps: float):
@@ -78,6 +88,9 @@ class TrackerNode(AppNode):
         self.maps: Set[int] = set()
         self.frames = self.tracked = self.dropped = 0
         self.track_s = 0.0  # time inside the backend's track()
+        self.loop_closures = 0
+        # frame index -> (frame, T_world_cam when tracked), the last RECENT_FRAMES frames
+        self.recent: "OrderedDict[int, Tuple[RGBDFrame, Optional[np.ndarray]]]" = OrderedDict()
         self.ended = False
         self.final_written = False
 
@@ -139,7 +152,16 @@ class TrackerNode(AppNode):
         if out.tracked:
             self.tracked += 1
             self.online.write(runfolder.tum_line(out.timestamp, out.T_world_cam) + "\n")
+        self.recent[frame.index] = (frame, out.T_world_cam if out.tracked else None)
+        while len(self.recent) > RECENT_FRAMES:
+            self.recent.popitem(last=False)
         for ev in out.events:
+            if ev.kind is MapEventKind.LOOP_CLOSURE:
+                self.loop_closures += 1
+            if ev.kind in (MapEventKind.LOOP_CLOSURE, MapEventKind.NEW_MAP, MapEventKind.MAP_RESET):
+                line = f"{ev.kind.value.replace('_', ' ')} at frame {ev.frame_index} (map {ev.map_id}): {ev.detail}"
+                self.say(line)
+                self.notify(RunLogMsg(role=self.role, line=line))
             self.send(self.to_manager, MapEventMsg(event=ev.kind, map_id=ev.map_id, frame_index=ev.frame_index,
                                                    detail=ev.detail), timeout_s=float("inf"))
             if self.viewer is not None:
@@ -160,22 +182,41 @@ class TrackerNode(AppNode):
                 self.send(self.to_manager, msg, timeout_s=float("inf"))
                 if self.viewer is not None:
                     self.publish(self.viewer, PoseUpdatesMsg(map_id=m, poses=poses))
-        if out.is_keyframe and out.T_world_cam is not None:
+        kf = self._keyframe_source(out)
+        if kf is not None:
+            kf_frame, T_kf = kf
             if not self.realtime and not self._wait_for_mapping():
                 return
-            ref = self.store.put(out.keyframe_id, frame.rgb, frame.depth, frame.semantic)
+            ref = self.store.put(out.keyframe_id, kf_frame.rgb, kf_frame.depth, kf_frame.semantic)
             self.kf_map[out.keyframe_id] = out.map_id
             images = ref
             if self.endpoints.inline_arrays:
-                images = {"rgb": frame.rgb, "depth": frame.depth}
-                if frame.semantic is not None:
-                    images["semantic"] = frame.semantic
-            msg = KeyframeMsg(keyframe_id=out.keyframe_id, map_id=out.map_id, timestamp=out.timestamp,
-                              T_world_cam=out.T_world_cam, images=images, intrinsics=self.intrinsics.to_dict())
+                images = {"rgb": kf_frame.rgb, "depth": kf_frame.depth}
+                if kf_frame.semantic is not None:
+                    images["semantic"] = kf_frame.semantic
+            msg = KeyframeMsg(keyframe_id=out.keyframe_id, map_id=out.map_id, timestamp=kf_frame.timestamp,
+                              T_world_cam=T_kf, images=images, intrinsics=self.intrinsics.to_dict())
             if not self.realtime:
                 self.pending_acks.add(out.keyframe_id)
             self.send(self.to_manager, msg, timeout_s=float("inf"))
         self._publish_frame(frame, out)
+
+    def _keyframe_source(self, out) -> Optional[Tuple[RGBDFrame, np.ndarray]]:
+        """The frame a keyframe report names and its pose (this frame's, or a recent one's when the
+        backend reported it late: the backend's current keyframe pose, else the frame's tracked
+        pose); None when nothing became a keyframe or the frame is no longer held."""
+        if not out.is_keyframe:
+            return None
+        if out.keyframe_id == out.frame_index:
+            return (self.recent[out.frame_index][0], out.T_world_cam) if out.T_world_cam is not None else None
+        held = self.recent.get(out.keyframe_id)
+        if held is None:
+            self.say(f"keyframe {out.keyframe_id} reported after its frame was dropped from the recent frames: skipped")
+            return None
+        kf_frame, T_tracked = held
+        known = self.tracker.keyframe_poses().get(out.keyframe_id)
+        T = known[1] if known is not None else T_tracked
+        return (kf_frame, T) if T is not None else None
 
     def _write_final(self) -> None:
         if self.final_written:
@@ -217,6 +258,7 @@ class TrackerNode(AppNode):
         return {"frames": self.frames, "tracked": self.tracked, "dropped": self.dropped,
                 "track_ms_per_frame": round(1000.0 * self.track_s / max(1, self.frames), 3),
                 "keyframes": len(self.tracker.keyframe_poses()), "maps": max(1, len(self.maps)),
+                "loop_closures": self.loop_closures,
                 "complete": bool(self.ended)}
 
     def teardown(self) -> None:

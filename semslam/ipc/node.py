@@ -200,6 +200,16 @@ class Node:
         except zmq.Again:
             log.warning("%s: could not report done (orchestrator not reading)", self.role)
 
+    def notify(self, msg: Message) -> bool:
+        """Send ``msg`` to the supervisor on the heartbeat channel (never blocking; False if dropped)."""
+        if self._heartbeat is None:
+            return False
+        try:
+            self._heartbeat.send(self._stamp_encode(msg), zmq.NOBLOCK)
+            return True
+        except zmq.Again:
+            return False
+
     def heartbeat(self, force: bool = False) -> None:
         """Send a heartbeat if one is due (dropped, never blocking, when nobody reads)."""
         now = time.monotonic()

@@ -132,7 +132,7 @@ class GtTracker:
             # The current frame is re-localised against the corrected map: its drift is gone too.
             T_est = T_map_cam_ref @ _random_rigid(self._rng, cfg.translation_noise, cfg.rotation_noise_deg)
             events.append(MapEvent(MapEventKind.LOOP_CLOSURE, self._map_id, frame.index,
-                                   f"{len(pose_updates)} keyframes corrected"))
+                                   f"loop closure moved {len(pose_updates)} keyframes"))
 
         keyframe_id = None
         if self._is_new_keyframe(T_est):

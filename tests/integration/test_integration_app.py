@@ -312,6 +312,9 @@ def test_loop_closure_changes_the_workers_keyframe_poses(atlas_run):
             assert np.allclose(T, final_at[t], atol=1e-5), "worker keyframe pose is not the corrected one"
             moved += np.linalg.norm(T[:3, 3] - online_at[t][:3, 3]) > 1e-3
     assert moved >= 1, "the loop closure moved no keyframe of the workers"
+    assert json.loads((out / "metrics.json").read_text())["run"]["loop_closures"] == 1
+    lines = [ln for ln in (out / "run.log").read_text().splitlines() if "loop closure" in ln]
+    assert len(lines) == 1 and "at frame 45" in lines[0] and "moved" in lines[0], lines
 
 
 def test_unreadable_frame_is_reported_and_skipped(atlas_run):

@@ -13,7 +13,7 @@ import numpy as np
 
 from semslam.keyframes.subspace import parse_key_id, subspace_center
 from semslam_app import runfolder
-from semslam_app.heldout import HeldoutFrame, evaluate_heldout, heldout_indices
+from semslam_app.heldout import HeldoutFrame, clip_to_cube, evaluate_heldout, heldout_indices
 from semslam_app.meshes import global_submesh, load_mesh, merge_meshes
 
 
@@ -99,13 +99,16 @@ def heldout_block(cfg, run: Path, seq, log) -> Optional[Dict[str, object]]:
     kcfg = cfg.keyframes
     mappers: Dict[Tuple[int, str], object] = {}
     size = kcfg.subspace_size
-    origins = {}
+    origins, cubes = {}, {}
     for wk, ck in ckpts.items():
         state = ck.parent / "worker.json"
         c = subspace_center(parse_key_id(wk[1]), size)
         if state.is_file():
             c = np.asarray(json.loads(state.read_text()).get("center", c), dtype=np.float64)
         origins[wk] = c - subspace_center(parse_key_id(wk[1]), size)
+        # the network answers for its cube grown by the keyframe margin (world frame of its map)
+        half = 0.5 * size + kcfg.margin
+        cubes[wk] = (c - half, c + half)
 
     def _touches(fr: HeldoutFrame, wk) -> bool:
         T = np.array(fr.T_world_cam, dtype=np.float64)
@@ -121,7 +124,9 @@ def heldout_block(cfg, run: Path, seq, log) -> Optional[Dict[str, object]]:
             if wk not in mappers:
                 mappers[wk] = load_checkpoint(ckpts[wk], device=cfg.device).mapper
             mapper = mappers[wk]
-            fns.append(lambda T, intr, _m=mapper: _m.render(T, intr, normals=False, uint8=False))
+            lo, hi = cubes[wk]
+            fns.append(lambda T, intr, _m=mapper, _lo=lo, _hi=hi: clip_to_cube(
+                _m.render(T, intr, normals=False, uint8=False), T, intr, _lo, _hi))
         return fns
 
     hf: List[HeldoutFrame] = []

@@ -1,7 +1,9 @@
 """Held-out evaluation of a run: frames that are not keyframes, rendered from the map's networks.
 
 A held-out frame is rendered, at its tracked pose, by every subspace network of its map whose
-cube its frustum touches; the renders are composited per pixel by the nearest surface (the
+cube its frustum touches; each network answers only for its own cube (a surface it renders outside
+the cube grown by the keyframe margin is dropped: there it extrapolates from the few keyframes
+that reached over the border), and the renders are composited per pixel by the nearest surface (the
 smallest rendered depth among the networks that see a surface there). Its measured depth is
 never used to render (only to score). Pure functions over arrays and callables.
 """
@@ -69,6 +71,21 @@ def composite_nearest(renders: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.
     }
     if all("semantic_rgb" in r and r["semantic_rgb"] is not None for r in renders):
         out["semantic_rgb"] = np.stack([_as_unit_rgb(r["semantic_rgb"]) for r in renders])[source, ii, jj]
+    return out
+
+
+def clip_to_cube(render: Dict[str, np.ndarray], T_world_cam: np.ndarray, intrinsics, lo: np.ndarray,
+                 hi: np.ndarray) -> Dict[str, np.ndarray]:
+    """``render`` with ``acc`` set to 0 where its surface point (the rendered z-depth back-projected
+    from ``T_world_cam``) lies outside the box ``[lo, hi]`` (world metres, ``(3,)`` each)."""
+    from semslam.geometry import transform_points
+    from semslam.geometry.camera import backproject_depth
+
+    depth = np.asarray(render["depth"], np.float32)
+    pts = transform_points(np.asarray(T_world_cam, np.float64), backproject_depth(depth, intrinsics).reshape(-1, 3))
+    inside = np.all((pts >= np.asarray(lo)) & (pts <= np.asarray(hi)), axis=1).reshape(depth.shape)
+    out = dict(render)
+    out["acc"] = np.where(inside & (depth > 0), np.asarray(render["acc"], np.float32), 0.0).astype(np.float32)
     return out
 
 

@@ -13,7 +13,7 @@ from semslam.eval.trajectory import read_tum
 from semslam.geometry import T_from_tum
 from semslam.mapping.worker_core import TrainingCap, WorkerSchedule
 from semslam_app import runfolder
-from semslam_app.heldout import composite_nearest, heldout_indices
+from semslam_app.heldout import clip_to_cube, composite_nearest, heldout_indices
 from semslam_app.meshes import global_submesh, merge_meshes, to_local
 from semslam_app.supervisor import Action, Supervisor, mapper_role, parse_mapper_role
 
@@ -176,6 +176,25 @@ def test_composite_takes_nearest_surface():
     assert np.all(out["depth"][:, 2:] == 1.0) and np.all(out["depth"][:, :2] == 3.0)
     assert np.all(out["rgb"][:, 2:] == 1.0) and np.all(out["rgb"][:, :2] == 0.0)
     assert np.all(out["source"][:, 2:] == 1)
+
+
+def test_surfaces_outside_a_networks_cube_are_dropped():
+    from semslam.geometry import Intrinsics, make_T
+
+    intr = Intrinsics(fx=50.0, fy=50.0, cx=19.5, cy=14.5, width=40, height=30)
+    T = make_T(np.eye(3), np.array([0.0, 0.0, 0.0]))  # looking down +z
+    depth = np.full((30, 40), 2.0, np.float32)
+    depth[:, 30:] = 4.0  # a farther surface on the right, behind the cube
+    depth[0, 0] = 0.0  # no surface
+    r = {"rgb": np.zeros((30, 40, 3), np.float32), "depth": depth, "acc": np.ones((30, 40), np.float32)}
+    out = clip_to_cube(r, T, intr, lo=np.array([-5.0, -5.0, 0.5]), hi=np.array([5.0, 5.0, 3.0]))
+    assert np.all(out["acc"][1:, :30] == 1.0) and np.all(out["acc"][:, 30:] == 0.0) and out["acc"][0, 0] == 0.0
+    assert np.all(out["depth"] == depth) and np.all(r["acc"] == 1.0)  # only acc changes; the input is kept
+    # composited with a network whose cube holds the far surface, the far one wins there
+    other = {"rgb": np.ones((30, 40, 3), np.float32), "depth": depth.copy(), "acc": np.ones((30, 40), np.float32)}
+    other = clip_to_cube(other, T, intr, lo=np.array([-5.0, -5.0, 3.0]), hi=np.array([5.0, 5.0, 6.0]))
+    comp = composite_nearest([out, other])
+    assert np.all(comp["source"][1:, :30] == 0) and np.all(comp["source"][:, 30:] == 1)
 
 
 def test_heldout_indices_skip_keyframes_and_lost_frames():

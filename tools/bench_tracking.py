@@ -9,9 +9,7 @@ binding call plus semslam's bookkeeping; the binding call alone is reported as
 ``binding_ms_per_frame``); ATE of the final trajectory against the reference (SE3, or Sim3 with
 ``--monocular``). App: ``semslam-app --realtime --tracker orbslam3`` on the same frames, mapping on
 with its default budget; its run folder's metrics.json gives the tracker's time per frame and the
-frames it dropped (PENDING on the app side: the tracker node does not yet write its time per frame
-into metrics.json, so ``app_ms_per_frame`` and ``ratio`` stay null until it writes
-``track_ms_per_frame``; the frames the app's tracker saw are counted from frames.txt). JSON keys: ``bare_ms_per_frame``, ``app_ms_per_frame``, ``ratio`` (bare / app),
+frames it dropped (``run.track_ms_per_frame``, ``run.dropped_frames``). JSON keys: ``bare_ms_per_frame``, ``app_ms_per_frame``, ``ratio`` (bare / app),
 ``app_dropped_frames``, plus the ATEs and frame counts.
 """
 
@@ -99,19 +97,6 @@ def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocu
     return res
 
 
-def _find(d: Any, keys) -> Optional[Any]:
-    """The first value under any of ``keys`` in a nested dict."""
-    if isinstance(d, dict):
-        for k in keys:
-            if k in d:
-                return d[k]
-        for v in d.values():
-            hit = _find(v, keys)
-            if hit is not None:
-                return hit
-    return None
-
-
 def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_frames: Optional[int], out: Path,
             timeout_s: float = 900.0) -> Dict[str, Any]:
     """Run ``semslam-app --realtime --tracker orbslam3`` and read its metrics.json."""
@@ -133,13 +118,12 @@ def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_fra
         res["app_error"] = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
         return res
     metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
-    res["app_ms_per_frame"] = _find(metrics, ["track_ms_per_frame", "tracker_ms_per_frame", "ms_per_frame"])
-    res["app_dropped_frames"] = _find(metrics, ["dropped_frames", "dropped"])
-    if res["app_dropped_frames"] is None and (out / "frames.txt").is_file():
-        # frames the tracker never saw (realtime: the source overwrote them)
-        seen = sum(1 for l in (out / "frames.txt").read_text().splitlines() if l.strip() and not l.startswith("#"))
-        res["app_frames_tracked_by_app"] = seen
-    res["app_loop_closures"] = _find(metrics, ["loop_closures"])
+    run = metrics.get("run", {})
+    res["app_ms_per_frame"] = run.get("track_ms_per_frame")
+    res["app_dropped_frames"] = run.get("dropped_frames")
+    res["app_frames"] = run.get("frames")
+    res["app_tracked"] = run.get("tracked")
+    res["app_loop_closures"] = run.get("loop_closures")
     if (out / "reference.txt").is_file() and (out / "trajectory.txt").is_file():
         from semslam_app.eval_cli import evaluate_run
 

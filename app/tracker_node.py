@@ -38,13 +38,46 @@ from semslam.ipc.keyframe_store import KeyframeStore
 from semslam.ipc.messages import (FrameMsg, KeyframeMsg, KeyframeRemovedMsg, MapEventMsg, PoseUpdatesMsg,
                                   PreviewMsg, TrackMsg)
 from semslam.ipc.shm import FrameRing
+from semslam.tracking.base import MapEventKind
 from semslam_app import runfolder
 from semslam_app.appnode import AppNode
 from semslam_app.messages import EndOfStreamMsg, KeyframeAckMsg, RunLogMsg
-from semslam.tracking.base import MapEventKind
 
 #: frames kept for keyframes the backend reports late (ORB-SLAM3: one or two frames)
 RECENT_FRAMES = 16
+
+
+class RecentFrames:
+    """The last ``size`` frames with the pose each was tracked at, so a keyframe the backend
+    reports a few frames late still gets the images and pose of the frame it names."""
+
+    def __init__(self, size: int = RECENT_FRAMES) -> None:
+        self.size = size
+        self._frames: "OrderedDict[int, Tuple[RGBDFrame, Optional[np.ndarray]]]" = OrderedDict()
+
+    def add(self, frame: RGBDFrame, T_world_cam: Optional[np.ndarray]) -> None:
+        """Hold ``frame`` and its tracked pose (None when it was not tracked)."""
+        self._frames[frame.index] = (frame, T_world_cam)
+        while len(self._frames) > self.size:
+            self._frames.popitem(last=False)
+
+    def keyframe_source(self, out, keyframe_pose) -> Optional[Tuple[RGBDFrame, np.ndarray]]:
+        """The frame ``out.keyframe_id`` names and its pose: ``out``'s own pose for this frame;
+        for an earlier frame the backend's current pose of that keyframe (``keyframe_pose(id)``,
+        None if unknown), else the pose it was tracked at. None when nothing became a keyframe,
+        the frame is no longer held, or it has no pose."""
+        if not out.is_keyframe:
+            return None
+        held = self._frames.get(out.keyframe_id)
+        if held is None:
+            return None
+        frame, T_tracked = held
+        if out.keyframe_id == out.frame_index:
+            T = out.T_world_cam
+        else:
+            known = keyframe_pose(out.keyframe_id)
+            T = known if known is not None else T_tracked
+        return (frame, T) if T is not None else None
 
 
 def make_tracker(cfg, intrinsics: Intrinsics, run_dir, fps: float):
@@ -89,8 +122,7 @@ class TrackerNode(AppNode):
         self.frames = self.tracked = self.dropped = 0
         self.track_s = 0.0  # time inside the backend's track()
         self.loop_closures = 0
-        # frame index -> (frame, T_world_cam when tracked), the last RECENT_FRAMES frames
-        self.recent: "OrderedDict[int, Tuple[RGBDFrame, Optional[np.ndarray]]]" = OrderedDict()
+        self.recent = RecentFrames()
         self.ended = False
         self.final_written = False
 
@@ -152,9 +184,7 @@ class TrackerNode(AppNode):
         if out.tracked:
             self.tracked += 1
             self.online.write(runfolder.tum_line(out.timestamp, out.T_world_cam) + "\n")
-        self.recent[frame.index] = (frame, out.T_world_cam if out.tracked else None)
-        while len(self.recent) > RECENT_FRAMES:
-            self.recent.popitem(last=False)
+        self.recent.add(frame, out.T_world_cam if out.tracked else None)
         for ev in out.events:
             if ev.kind is MapEventKind.LOOP_CLOSURE:
                 self.loop_closures += 1
@@ -202,21 +232,15 @@ class TrackerNode(AppNode):
         self._publish_frame(frame, out)
 
     def _keyframe_source(self, out) -> Optional[Tuple[RGBDFrame, np.ndarray]]:
-        """The frame a keyframe report names and its pose (this frame's, or a recent one's when the
-        backend reported it late: the backend's current keyframe pose, else the frame's tracked
-        pose); None when nothing became a keyframe or the frame is no longer held."""
-        if not out.is_keyframe:
-            return None
-        if out.keyframe_id == out.frame_index:
-            return (self.recent[out.frame_index][0], out.T_world_cam) if out.T_world_cam is not None else None
-        held = self.recent.get(out.keyframe_id)
-        if held is None:
-            self.say(f"keyframe {out.keyframe_id} reported after its frame was dropped from the recent frames: skipped")
-            return None
-        kf_frame, T_tracked = held
-        known = self.tracker.keyframe_poses().get(out.keyframe_id)
-        T = known[1] if known is not None else T_tracked
-        return (kf_frame, T) if T is not None else None
+        """The images and pose of the keyframe ``out`` reports (see ``RecentFrames``)."""
+        def known(k: int) -> Optional[np.ndarray]:
+            kp = self.tracker.keyframe_poses().get(k)
+            return kp[1] if kp is not None else None
+
+        src = self.recent.keyframe_source(out, known)
+        if src is None and out.is_keyframe and out.keyframe_id != out.frame_index:
+            self.say(f"keyframe {out.keyframe_id}: its frame is no longer held or has no pose: skipped")
+        return src
 
     def _write_final(self) -> None:
         if self.final_written:

@@ -249,3 +249,36 @@ def test_slow_outputs_are_spaced_to_their_share_of_the_time():
     assert "preview" in s.due(2.0 + 3.0 / s.output_share + 0.1)
     s.did("preview", 30.0, cost_s=0.01)  # fast again: back to the configured period
     assert "preview" in s.due(32.0)
+
+
+def test_late_keyframes_take_the_frame_they_name():
+    from semslam.data.frame import RGBDFrame
+    from semslam.tracking.base import TrackingOutput, TrackState
+    from semslam_app.tracker_node import RecentFrames
+
+    def frame(i):
+        return RGBDFrame(index=i, timestamp=i / 30.0, rgb=np.full((4, 5, 3), i, np.uint8),
+                         depth=np.full((4, 5), 1.0 + i, np.float32))
+
+    def pose(x):
+        T = np.eye(4)
+        T[0, 3] = x
+        return T
+
+    recent = RecentFrames(size=3)
+    for i in range(6):
+        recent.add(frame(i), pose(0.1 * i) if i != 4 else None)
+    now = TrackingOutput(frame_index=5, timestamp=5 / 30.0, state=TrackState.OK, map_id=0, T_world_cam=pose(0.5))
+    assert recent.keyframe_source(now, lambda k: None) is None  # not a keyframe
+    now.keyframe_id = 5
+    f, T = recent.keyframe_source(now, lambda k: pose(9.0))
+    assert f.index == 5 and T[0, 3] == 0.5  # this frame: its own pose
+    now.keyframe_id = 3  # reported two frames late
+    f, T = recent.keyframe_source(now, lambda k: None)
+    assert f.index == 3 and f.rgb[0, 0, 0] == 3 and T[0, 3] == pytest.approx(0.3)
+    f, T = recent.keyframe_source(now, lambda k: pose(7.0) if k == 3 else None)
+    assert f.index == 3 and T[0, 3] == 7.0  # the backend's current keyframe pose wins
+    now.keyframe_id = 4  # held, but never tracked and unknown to the backend
+    assert recent.keyframe_source(now, lambda k: None) is None
+    now.keyframe_id = 2  # fell out of the last 3 frames
+    assert recent.keyframe_source(now, lambda k: pose(1.0)) is None

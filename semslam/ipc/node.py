@@ -194,10 +194,7 @@ class Node:
             summary = self.summary() if ok else {}
         except Exception as e:  # a broken summary must not hide the run's outcome
             summary, ok, error = {}, False, f"summary failed: {e}"
-        msg = DoneMsg(role=self.role, summary=summary, ok=ok, error=error)
-        try:
-            self._heartbeat.send(self._stamp_encode(msg), zmq.NOBLOCK)
-        except zmq.Again:
+        if not self.notify(DoneMsg(role=self.role, summary=summary, ok=ok, error=error)):
             log.warning("%s: could not report done (orchestrator not reading)", self.role)
 
     def notify(self, msg: Message) -> bool:
@@ -216,10 +213,7 @@ class Node:
         if self._heartbeat is None or (not force and now < self._next_heartbeat):
             return
         self._next_heartbeat = now + self.config.heartbeat_period_s
-        try:
-            self._heartbeat.send(self._stamp_encode(HeartbeatMsg(role=self.role, pid=os.getpid())), zmq.NOBLOCK)
-        except zmq.Again:
-            pass
+        self.notify(HeartbeatMsg(role=self.role, pid=os.getpid()))
 
     # ---- socket helpers -----------------------------------------------------------------
     def socket(self, kind: int, address: str, bind: bool, hwm: Optional[int] = None) -> zmq.Socket:

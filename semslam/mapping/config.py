@@ -50,8 +50,8 @@ PROFILES: Dict[str, Dict[str, object]] = {
 class MappingConfig:
     """Neural field mapper settings. ``profile`` picks the size preset (``auto``: paper on CUDA, cpu on CPU).
 
-    Losses (every weight here; 0 disables a term): L1 colour, L2 depth (valid depth only), L2
-    semantic colour (non-black pixels only), Co-SLAM/ESLAM-style SDF supervision on samples of rays
+    Losses (every weight here; 0 disables a term): L1 colour, L2 depth (valid depth only), L2 (or,
+    with ``semantic_loss: robust``, Geman-McClure) semantic colour (non-black pixels only), Co-SLAM/ESLAM-style SDF supervision on samples of rays
     with valid depth (``w_sdf``: SDF = depth - t within ``truncation`` of the surface; ``w_free_space``:
     SDF = ``truncation`` in front of it, both in units of the truncation), and a finite-difference
     eikonal term (``w_eikonal``) on samples near the surface.
@@ -107,6 +107,17 @@ class MappingConfig:
     w_color: float = 1.0
     w_depth: float = 1.0
     w_semantic: float = 1.0
+    #: ``l2`` (the paper) fits the mean semantic colour seen across views, so a label that a 2D
+    #: segmenter gets wrong in a few views blends into a colour of no class. ``robust`` is the
+    #: Geman-McClure loss ``r^2 / (r^2 + c^2)`` of the colour residual r (c =
+    #: ``semantic_robust_scale``): quadratic near the fit, flat for a colour of another class, so the
+    #: majority of views outvotes the rest (use it for ``inconsistent`` or ``folder:`` labels). It
+    #: starts as L2 for ``semantic_robust_after`` iterations: from an untrained head every label is
+    #: an outlier and the robust loss alone stalls on the most common colour. (Plain L1 is no
+    #: choice: with sigmoid outputs it pushes every channel into saturation and stalls.)
+    semantic_loss: Literal["l2", "robust"] = "l2"
+    semantic_robust_scale: float = 0.25
+    semantic_robust_after: int = 500
     w_sdf: float = 10.0
     w_free_space: float = 1.0
     w_eikonal: float = 0.0
@@ -127,13 +138,15 @@ class MappingConfig:
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ValueError(f"mapping.{name} must be >= 1, got {v}")
+        if self.semantic_loss not in ("l2", "robust"):
+            raise ValueError(f"mapping.semantic_loss must be l2 or robust, got {self.semantic_loss!r}")
         if self.keyframes_per_step < 1:
             raise ValueError(f"mapping.keyframes_per_step must be >= 1, got {self.keyframes_per_step}")
         if not 0.0 <= self.recent_fraction <= 1.0:
             raise ValueError(f"mapping.recent_fraction must be in [0, 1], got {self.recent_fraction}")
         if self.recent_window < 1:
             raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
-        for name in ("band", "near", "truncation", "sharpness", "sharpness_final", "lr", "render_band"):
+        for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr", "render_band"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min"):
@@ -141,6 +154,8 @@ class MappingConfig:
                 raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.lr_decay_factor <= 1.0:
             raise ValueError(f"mapping.lr_decay_factor must be in (0, 1], got {self.lr_decay_factor}")
+        if self.semantic_robust_after < 0:
+            raise ValueError(f"mapping.semantic_robust_after must be >= 0, got {self.semantic_robust_after}")
         if self.lr_warmup_iters < 0 or self.lr_decay_iters < 1 or self.sharpness_iters < 1:
             raise ValueError("mapping.lr_warmup_iters must be >= 0 and lr_decay_iters, sharpness_iters >= 1")
         if self.render_coarse_samples < 2 or self.render_fine_samples < 2 or self.render_chunk < 1:

@@ -289,7 +289,7 @@ class Mapper:
 
     def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Loss terms (0-d tensors, already weighted) and their sum under ``total``."""
-        return compute_losses(self.field, self.sharpness(), batch, self.cfg)
+        return compute_losses(self.field, self.sharpness(), batch, self.cfg, robust_semantics=self._iterations >= self.cfg.semantic_robust_after)
 
     def step(self, n: int = 1) -> StepStats:
         """Run ``n`` optimisation iterations; needs at least one keyframe."""
@@ -396,9 +396,16 @@ class Mapper:
 
 
 def compute_losses(
-    field: SemanticSDFField, s: torch.Tensor, batch: Dict[str, torch.Tensor], cfg: MappingConfig
+    field: SemanticSDFField,
+    s: torch.Tensor,
+    batch: Dict[str, torch.Tensor],
+    cfg: MappingConfig,
+    robust_semantics: bool = True,
 ) -> Dict[str, torch.Tensor]:
-    """Weighted loss terms of one batch (see ``MappingConfig``) and their sum ``total``."""
+    """Weighted loss terms of one batch (see ``MappingConfig``) and their sum ``total``.
+
+    ``robust_semantics`` False keeps the semantic term L2 even when ``cfg.semantic_loss`` is
+    ``robust`` (the mapper's warm start, before ``semantic_robust_after`` iterations)."""
     has_sem = bool(cfg.w_semantic > 0) and batch["sem_mask"].numel() > 0
     r = render_rays(
         field, batch["origins"], batch["dirs"], batch["t"], s,
@@ -415,7 +422,11 @@ def compute_losses(
         terms["depth"] = cfg.w_depth * (((r["depth"] - depth) ** 2) * valid).sum() / n_valid
     if has_sem:
         m = batch["sem_mask"]
-        terms["semantic"] = cfg.w_semantic * (((r["sem"] - batch["sem"]) ** 2).sum(-1) * m).sum() / m.sum().clamp_min(1)
+        err = ((r["sem"] - batch["sem"]) ** 2).sum(-1)
+        if cfg.semantic_loss == "robust" and robust_semantics:
+            c2 = cfg.semantic_robust_scale**2
+            err = err / (err + c2)
+        terms["semantic"] = cfg.w_semantic * (err * m).sum() / m.sum().clamp_min(1)
     if cfg.w_sdf > 0 or cfg.w_free_space > 0:
         tr = cfg.truncation
         t = batch["t"]

@@ -195,3 +195,30 @@ def test_optional_terms_and_several_keyframes_per_step():
     m2.add_keyframe(0, rgb, d, T)
     st2 = m2.step(2)
     assert np.isfinite(st2.loss) and st2.terms.get("semantic", 0.0) == 0.0
+
+
+def test_robust_semantic_loss_outvotes_labels_wrong_in_a_minority_of_views():
+    """Two of six keyframes call the ball green: L2 learns a red-green blend, the robust loss the
+    majority's red (after its L2 warm start)."""
+    torch.set_num_threads(1)
+    a = np.pi / 6
+    T_view = look_at(np.array([0.6 * np.cos(a), 0.0, 0.6 * np.sin(a)]), np.zeros(3))
+    _, _, sem_view = cast(T_view)
+    ball = sem_view[..., 0] == 255
+    median = {}
+    for loss in ("l2", "robust"):
+        m = Mapper(small_cfg(semantic_loss=loss, semantic_robust_after=200), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+        for i, T in enumerate(poses(6)):
+            rgb, d, s = cast(T)
+            if i in (1, 4):
+                s = s.copy()
+                s[s[..., 0] == 255] = (0, 255, 0)
+            m.add_keyframe(i, rgb, d, T, s)
+        m.step(350)
+        out = m.render(T_view)["semantic_rgb"][ball].astype(np.float64) / 255.0
+        median[loss] = np.median(out, axis=0)
+    assert median["robust"][0] > 0.9 and median["robust"][1] < 0.05, median
+    assert median["l2"][1] > 0.15, median  # the blend: a third of the views said green
+    for bad in (dict(semantic_loss="l1"), dict(semantic_robust_scale=0.0), dict(semantic_robust_after=-1)):
+        with pytest.raises(ValueError, match="semantic_robust|semantic_loss"):
+            MappingConfig(**bad)

@@ -86,6 +86,13 @@ class MappingConfig:
     keyframes_per_step: int = 1
     recent_window: int = 5
     recent_fraction: float = 0.5
+    #: fraction of each keyframe's rays drawn from its depth-edge pixels (valid pixels whose
+    #: ``2 edge_radius_px + 1`` square spans more than ``edge_depth_jump`` m), the rest uniformly;
+    #: real depth (7-Scenes, ScanNet) has most of its held-out depth error at silhouettes and thin
+    #: gaps, a few percent of the pixels that uniform sampling rarely draws. 0: uniform only.
+    edge_ray_fraction: float = 0.0
+    edge_depth_jump: float = 0.1
+    edge_radius_px: int = 3
 
     # --- rendering ------------------------------------------------------------------------------
     #: NeuS sharpness s: learnable (init ``sharpness``) or scheduled geometrically to ``sharpness_final``
@@ -144,6 +151,10 @@ class MappingConfig:
             raise ValueError(f"mapping.keyframes_per_step must be >= 1, got {self.keyframes_per_step}")
         if not 0.0 <= self.recent_fraction <= 1.0:
             raise ValueError(f"mapping.recent_fraction must be in [0, 1], got {self.recent_fraction}")
+        if not 0.0 <= self.edge_ray_fraction < 1.0:
+            raise ValueError(f"mapping.edge_ray_fraction must be in [0, 1), got {self.edge_ray_fraction}")
+        if self.edge_depth_jump <= 0 or self.edge_radius_px < 1:
+            raise ValueError("mapping.edge_depth_jump must be > 0 and edge_radius_px >= 1")
         if self.recent_window < 1:
             raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
         for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr", "render_band"):

@@ -85,6 +85,21 @@ class _Keyframe:
     sem: Optional[torch.Tensor]  # (H*W, 3) uint8 or None
     T_world_cam: np.ndarray  # (4, 4) float64
     T_local_cam: torch.Tensor  # (4, 4) float32 on device
+    edges: Optional[torch.Tensor] = None  # (K,) int64 flat indices of depth-edge pixels, or None
+
+
+def depth_edge_pixels(depth: np.ndarray, jump: float, radius: int) -> np.ndarray:
+    """Flat indices ``(K,) int64`` of the valid pixels of ``depth: (H, W)`` (metres, 0 invalid) whose
+    ``(2 radius + 1)^2`` neighbourhood of valid depths spans more than ``jump`` metres: silhouettes
+    and thin gaps, where a field fitted to uniformly drawn pixels stays blurred longest."""
+    import cv2
+
+    d = np.asarray(depth, dtype=np.float32)
+    valid = d > 0
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    hi = cv2.dilate(np.where(valid, d, 0.0).astype(np.float32), kernel)
+    lo = -cv2.dilate(np.where(valid, -d, -1e6).astype(np.float32), kernel)
+    return np.flatnonzero(valid & (hi - lo > jump)).astype(np.int64)
 
 
 def lr_at(cfg: MappingConfig, it: int) -> float:
@@ -212,7 +227,14 @@ class Mapper:
             sem=None if semantic_rgb is None else torch.from_numpy(np.ascontiguousarray(semantic_rgb).reshape(-1, 3)).to(dev),
             T_world_cam=T.copy(),
             T_local_cam=self._local_pose(T),
+            edges=self._edges(d),
         )
+
+    def _edges(self, depth: np.ndarray) -> Optional[torch.Tensor]:
+        if self.cfg.edge_ray_fraction <= 0:
+            return None
+        idx = depth_edge_pixels(depth, self.cfg.edge_depth_jump, self.cfg.edge_radius_px)
+        return torch.from_numpy(idx).to(self.device) if len(idx) else None
 
     def update_pose(self, kf_id: int, T_world_cam: np.ndarray) -> None:
         """Replace the pose of keyframe ``kf_id`` (after bundle adjustment or a loop closure)."""
@@ -262,6 +284,11 @@ class Mapper:
         o_l, d_l, rgb_l, dep_l, sem_l, msk_l = [], [], [], [], [], []
         for kf, m in zip(kfs, per):
             idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
+            if kf.edges is not None:
+                # the first part of the rays comes from the keyframe's depth-edge pixels
+                m_edge = int(round(m * cfg.edge_ray_fraction))
+                pick = torch.randint(0, kf.edges.shape[0], (m_edge,), device=self.device, generator=self._gen)
+                idx[:m_edge] = kf.edges.index_select(0, pick)
             o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), kf.T_local_cam)
             o_l.append(o)
             d_l.append(d)

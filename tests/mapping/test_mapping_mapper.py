@@ -9,7 +9,7 @@ import torch
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics, make_T
 from semslam.mapping.config import MappingConfig
-from semslam.mapping.mapper import Mapper, MapperError, keyframe_weights, lr_at
+from semslam.mapping.mapper import Mapper, MapperError, depth_edge_pixels, keyframe_weights, lr_at
 
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
 
@@ -222,3 +222,24 @@ def test_robust_semantic_loss_outvotes_labels_wrong_in_a_minority_of_views():
     for bad in (dict(semantic_loss="l1"), dict(semantic_robust_scale=0.0), dict(semantic_robust_after=-1)):
         with pytest.raises(ValueError, match="semantic_robust|semantic_loss"):
             MappingConfig(**bad)
+
+
+def test_depth_edge_pixels_and_edge_weighted_ray_sampling():
+    """A depth step at column 32: its edge pixels are the columns within the radius of it, and
+    ``edge_ray_fraction`` of the rays come from them."""
+    h, w = INTR.height, INTR.width
+    depth = np.where(np.arange(w)[None, :] < 32, 1.0, 2.0).astype(np.float32).repeat(h, 0)
+    depth[:, 5] = 0.0  # an invalid column is no edge
+    cols = np.unique(depth_edge_pixels(depth, jump=0.1, radius=3) % w)
+    np.testing.assert_array_equal(cols, np.arange(29, 35))
+    assert len(depth_edge_pixels(np.ones((h, w), np.float32), 0.1, 3)) == 0
+    share = {}
+    for frac in (0.0, 0.5):
+        m = Mapper(small_cfg(edge_ray_fraction=frac, rays_per_step=2000), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+        m.add_keyframe(0, np.full((h, w, 3), 128, np.uint8), depth, np.eye(4))
+        d = m.sample_batch()["dirs"].numpy()
+        u = np.rint(INTR.fx * d[:, 0] / d[:, 2] + INTR.cx)
+        share[frac] = float(((u >= 29) & (u <= 34)).mean())
+    assert share[0.0] < 0.15 and share[0.5] > 0.5, share
+    with pytest.raises(ValueError, match="edge_ray_fraction"):
+        MappingConfig(edge_ray_fraction=1.0)

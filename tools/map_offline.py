@@ -33,7 +33,7 @@ from semslam.errors import DatasetError, SemslamError
 from semslam.eval.image import depth_error_cm, lpips, psnr, ssim
 from semslam.eval.mesh import mesh_scores, observed_reference_points
 from semslam.eval.semantic import SemanticAccumulator
-from semslam.mapping.checkpoint import save_checkpoint
+from semslam.mapping.checkpoint import load_checkpoint, load_weights, save_checkpoint
 from semslam.mapping.config import MappingConfig
 from semslam.mapping.cpu_tuning import configure_cpu
 from semslam.mapping.mapper import Mapper
@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh-voxel", type=float, default=0.02, help="marching-cubes voxel in metres (default 0.02)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--from-checkpoint", default=None, metavar="PATH",
+                   help="skip training: evaluate the map of an earlier run's checkpoint.pt (same dataset and options)")
     return p
 
 
@@ -162,8 +164,17 @@ def run(args) -> Dict:
 
     # --- training (the timed part) ----------------------------------------------------------
     budget = args.minutes * 60.0
+    trained_s = None
+    if args.from_checkpoint:
+        # the earlier run's iterations and training seconds; nothing is trained here
+        load_weights(mapper, args.from_checkpoint)
+        mapper.set_iterations(load_checkpoint(args.from_checkpoint).iterations)
+        prior = Path(args.from_checkpoint).with_name("train.json")
+        trained_s = json.loads(prior.read_text()).get("seconds", 0.0) if prior.is_file() else 0.0
+        budget = 0.0
+        log(f"loaded {args.from_checkpoint} ({mapper.iterations} iterations, {trained_s} s of training)")
     bar = None
-    if not args.no_progress:
+    if not args.no_progress and not args.from_checkpoint:
         from tqdm import tqdm
 
         bar = tqdm(total=round(budget), unit="s", desc="training", file=sys.stderr, dynamic_ncols=True)
@@ -180,7 +191,7 @@ def run(args) -> Dict:
             bar.n = min(round(time.perf_counter() - t0), bar.total)
             bar.set_postfix(it=mapper.iterations, loss=f"{last.loss:.4f}", s=f"{last.sharpness:.0f}", refresh=False)
             bar.refresh()
-    train_seconds = time.perf_counter() - t0
+    train_seconds = time.perf_counter() - t0 if trained_s is None else float(trained_s)
     if bar is not None:
         bar.close()
     log(f"trained {mapper.iterations} iterations in {train_seconds:.0f} s"
@@ -188,6 +199,8 @@ def run(args) -> Dict:
 
     # --- checkpoint -------------------------------------------------------------------------
     info = save_checkpoint(mapper, out_dir / "checkpoint.pt")
+    # what --from-checkpoint reports for this map
+    (out_dir / "train.json").write_text(json.dumps({"iterations": mapper.iterations, "seconds": round(train_seconds, 1)}) + "\n")
 
     # --- held-out evaluation ----------------------------------------------------------------
     depth_sum = depth_px = 0.0
@@ -276,6 +289,7 @@ def run(args) -> Dict:
         "train": {
             "iterations": mapper.iterations, "seconds": round(train_seconds, 1), "keyframes": len(kf_idx),
             "profile": mapper.cfg.profile, "device": str(mapper.device),
+            "from_checkpoint": args.from_checkpoint,
         },
         "run": {
             "dataset": str(args.dataset), "keyframe_every": args.keyframe_every, "eval_every": args.eval_every,

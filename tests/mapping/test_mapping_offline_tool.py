@@ -41,6 +41,25 @@ def test_map_offline_writes_every_output(tmp_path):
     assert m["train"]["iterations"] == 20 and m["train"]["profile"] == "cpu"
     assert m["map"]["parameters"] > 0 and m["map"]["mb_on_disk"] > 0
 
+    # the same map evaluated again from its checkpoint: nothing trained, the same figures
+    again = tmp_path / "again"
+    rc = tool.main([
+        "--dataset", "synthetic/small", "--output", str(again), "--from-checkpoint", str(out / "checkpoint.pt"),
+        "--eval-every", "25", "--grids", "0", "--mesh-voxel", "0.1", "--no-progress", "--labels", "inconsistent",
+    ])
+    assert rc == 0
+    m2 = json.loads((again / "metrics.json").read_text())
+    assert m2["train"]["iterations"] == 20 and m2["train"]["seconds"] == m["train"]["seconds"]
+    assert m2["train"]["from_checkpoint"] == str(out / "checkpoint.pt")
+    assert m2["heldout"]["depth_l1_cm"] == pytest.approx(m["heldout"]["depth_l1_cm"], rel=1e-3)
+    assert m2["heldout"]["semantic"]["miou"] == pytest.approx(m["heldout"]["semantic"]["miou"], abs=0.5)
+    # a checkpoint of another network size is a one-line error
+    rc = tool.main([
+        "--dataset", "synthetic/small", "--output", str(tmp_path / "bad"), "--from-checkpoint", str(out / "checkpoint.pt"),
+        "--mapping", "hash_log2_table_size=10", "--no-progress",
+    ])
+    assert rc == 2
+
 
 def test_map_offline_bad_input_is_one_line(tmp_path, capsys):
     tool = load_tool()

@@ -33,7 +33,7 @@ from semslam.errors import DatasetError, SemslamError
 from semslam.eval.image import depth_error_cm, lpips, psnr, ssim
 from semslam.eval.mesh import mesh_scores, observed_reference_points
 from semslam.eval.semantic import SemanticAccumulator
-from semslam.mapping.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from semslam.mapping.checkpoint import load_weights, save_checkpoint
 from semslam.mapping.config import MappingConfig
 from semslam.mapping.cpu_tuning import configure_cpu
 from semslam.mapping.mapper import Mapper
@@ -167,8 +167,7 @@ def run(args) -> Dict:
     trained_s = None
     if args.from_checkpoint:
         # the earlier run's iterations and training seconds; nothing is trained here
-        load_weights(mapper, args.from_checkpoint)
-        mapper.set_iterations(load_checkpoint(args.from_checkpoint).iterations)
+        mapper.set_iterations(load_weights(mapper, args.from_checkpoint))
         prior = Path(args.from_checkpoint).with_name("train.json")
         trained_s = json.loads(prior.read_text()).get("seconds", 0.0) if prior.is_file() else 0.0
         budget = 0.0

@@ -101,12 +101,14 @@ def _read(path: Path) -> dict:
     return payload
 
 
-def load_weights(mapper: Mapper, path: Union[str, Path]) -> None:
-    """Load the weights of checkpoint ``path`` into ``mapper``; a network of another size or another
-    local frame is a ``CheckpointError`` naming the first mismatch."""
+def load_weights(mapper: Mapper, path: Union[str, Path]) -> int:
+    """Load the weights of checkpoint ``path`` into ``mapper`` and return the iterations they were
+    trained for; a network of another size or another local frame is a ``CheckpointError`` naming
+    the first mismatch."""
     path = Path(path)
     payload = _read(path)
     _load_into(mapper, payload, path)
+    return int(payload["iterations"])
 
 
 def _load_into(mapper: Mapper, payload: dict, path: Path) -> None:

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -92,8 +93,6 @@ def depth_edge_pixels(depth: np.ndarray, jump: float, radius: int) -> np.ndarray
     """Flat indices ``(K,) int64`` of the valid pixels of ``depth: (H, W)`` (metres, 0 invalid) whose
     ``(2 radius + 1)^2`` neighbourhood of valid depths spans more than ``jump`` metres: silhouettes
     and thin gaps, where a field fitted to uniformly drawn pixels stays blurred longest."""
-    import cv2
-
     d = np.asarray(depth, dtype=np.float32)
     valid = d > 0
     kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
@@ -316,7 +315,8 @@ class Mapper:
 
     def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Loss terms (0-d tensors, already weighted) and their sum under ``total``."""
-        return compute_losses(self.field, self.sharpness(), batch, self.cfg, robust_semantics=self._iterations >= self.cfg.semantic_robust_after)
+        robust = self._iterations >= self.cfg.semantic_robust_after  # after the L2 warm start
+        return compute_losses(self.field, self.sharpness(), batch, self.cfg, robust_semantics=robust)
 
     def step(self, n: int = 1) -> StepStats:
         """Run ``n`` optimisation iterations; needs at least one keyframe."""

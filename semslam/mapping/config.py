@@ -51,10 +51,11 @@ class MappingConfig:
     """Neural field mapper settings. ``profile`` picks the size preset (``auto``: paper on CUDA, cpu on CPU).
 
     Losses (every weight here; 0 disables a term): L1 colour, L2 depth (valid depth only), L2 (or,
-    with ``semantic_loss: robust``, Geman-McClure) semantic colour (non-black pixels only), Co-SLAM/ESLAM-style SDF supervision on samples of rays
-    with valid depth (``w_sdf``: SDF = depth - t within ``truncation`` of the surface; ``w_free_space``:
-    SDF = ``truncation`` in front of it, both in units of the truncation), and a finite-difference
-    eikonal term (``w_eikonal``) on samples near the surface.
+    with ``semantic_loss: robust``, Geman-McClure) semantic colour (non-black pixels only),
+    Co-SLAM/ESLAM-style SDF supervision on samples of rays with valid depth (``w_sdf``: SDF = depth - t
+    within ``truncation`` of the surface; ``w_free_space``: SDF = ``truncation`` in front of it, both
+    in units of the truncation), and a finite-difference eikonal term (``w_eikonal``) on samples near
+    the surface.
 
     Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
     newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight

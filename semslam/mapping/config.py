@@ -94,6 +94,13 @@ class MappingConfig:
     edge_ray_fraction: float = 0.0
     edge_depth_jump: float = 0.1
     edge_radius_px: int = 3
+    #: extra samples per ray around the worst free-space violation that a no-grad SDF march of
+    #: ``mining_march`` points over ``[near, depth - truncation]`` finds (the point of smallest SDF,
+    #: when it is below ``truncation / 2``). Depth-guided samples are sparse in front of the surface,
+    #: so a spurious surface there (a thin gap filled in, a silhouette grown) is seldom sampled and
+    #: never corrected, though rendering from a new view finds it. 0: off.
+    mined_samples: int = 0
+    mining_march: int = 32
 
     # --- rendering ------------------------------------------------------------------------------
     #: NeuS sharpness s: learnable (init ``sharpness``) or scheduled geometrically to ``sharpness_final``
@@ -156,6 +163,8 @@ class MappingConfig:
             raise ValueError(f"mapping.edge_ray_fraction must be in [0, 1), got {self.edge_ray_fraction}")
         if self.edge_depth_jump <= 0 or self.edge_radius_px < 1:
             raise ValueError("mapping.edge_depth_jump must be > 0 and edge_radius_px >= 1")
+        if self.mined_samples < 0 or self.mining_march < 2:
+            raise ValueError("mapping.mined_samples must be >= 0 and mining_march >= 2")
         if self.recent_window < 1:
             raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
         for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr", "render_band"):

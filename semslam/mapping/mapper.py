@@ -26,7 +26,7 @@ from semslam.mapping.config import MappingConfig
 from semslam.render.image import RenderSettings, render_image
 from semslam.render.neus import render_rays
 from semslam.render.rays import image_directions, rays_from_pose
-from semslam.render.sampling import depth_guided_samples, ray_box_exit
+from semslam.render.sampling import depth_guided_samples, ray_box_exit, stratified
 
 
 class MapperError(SemslamError):
@@ -306,12 +306,36 @@ class Mapper:
         near = near.clamp_min(cfg.near)
         far = torch.maximum(far, near + 1e-3)
         t = depth_guided_samples(depth, near, far, cfg.n_uniform, cfg.n_band, cfg.band, True, self._gen)
+        if cfg.mined_samples > 0:
+            t = torch.sort(torch.cat([t, self._mined_samples(origins, dirs, depth, near, far)], -1), -1).values
         return {
             "origins": origins, "dirs": dirs, "t": t, "depth": depth,
             "rgb": torch.cat(rgb_l).float() / 255.0,
             "sem": torch.cat(sem_l).float() / 255.0,
             "sem_mask": torch.cat(msk_l),
         }
+
+    def _mined_samples(self, origins, dirs, depth, near, far) -> torch.Tensor:
+        """``cfg.mined_samples`` samples ``(N, m)`` per ray around the smallest SDF of a no-grad march
+        over the free space in front of the measured depth, where it is below ``truncation / 2``;
+        elsewhere (no violation, invalid depth) stratified over the ray's sampled range."""
+        cfg = self.cfg
+        tr = cfg.truncation
+        valid = depth > 0
+        free_hi = torch.where(valid, depth - tr, near)
+        can = valid & (free_hi > near + 1e-3)
+        with torch.no_grad():
+            tm = stratified(near, torch.maximum(free_hi, near + 1e-3), cfg.mining_march, True, self._gen)
+            pts = origins[:, None, :] + tm[..., None] * dirs[:, None, :]
+            sdf = self.field.sdf(pts.reshape(-1, 3)).reshape(tm.shape)
+            smin, imin = sdf.min(-1)
+            t_star = tm.gather(1, imin[:, None])[:, 0]
+        bad = can & (smin < 0.5 * tr)
+        # one march bin either side of the violation, kept in the free space
+        half = (free_hi - near) / cfg.mining_march
+        lo = torch.where(bad, torch.maximum(t_star - half, near), near)
+        hi = torch.where(bad, torch.minimum(t_star + half, free_hi), torch.where(valid, torch.minimum(depth + cfg.band, far), far))
+        return stratified(lo, torch.maximum(hi, lo + 1e-3), cfg.mined_samples, True, self._gen)
 
     def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Loss terms (0-d tensors, already weighted) and their sum under ``total``."""

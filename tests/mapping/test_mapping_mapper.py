@@ -243,3 +243,24 @@ def test_depth_edge_pixels_and_edge_weighted_ray_sampling():
     assert share[0.0] < 0.15 and share[0.5] > 0.5, share
     with pytest.raises(ValueError, match="edge_ray_fraction"):
         MappingConfig(edge_ray_fraction=1.0)
+
+
+def test_mined_samples_go_to_a_surface_in_front_of_the_measured_depth():
+    """A thin spurious slab at z = 1 in front of a wall measured at z = 2: the mined samples of the
+    rays whose (jittered) march comes near it sit within a march bin of it; with no violation they
+    spread over the ray."""
+    h, w = INTR.height, INTR.width
+    depth = np.full((h, w), 2.0, np.float32)
+    counts = {}
+    for name, sdf in {"slab": lambda p: (p[:, 2] - 1.0).abs() - 0.01, "clean": lambda p: 2.0 - p[:, 2]}.items():
+        m = Mapper(small_cfg(mined_samples=6, mining_march=32, rays_per_step=300), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+        m.add_keyframe(0, np.full((h, w, 3), 128, np.uint8), depth, np.eye(4))
+        m.field.sdf = sdf  # an analytic field: the march only queries the SDF
+        t = m.sample_batch()["t"]
+        assert t.shape == (300, 8 + 12 + 6)
+        assert torch.all(t[:, 1:] >= t[:, :-1])  # still sorted
+        counts[name] = ((t > 0.9) & (t < 1.1)).sum(1).float()
+    assert (counts["slab"] >= 6).float().mean() > 0.8, counts["slab"]
+    assert counts["clean"].mean() < 2.0, counts["clean"].mean()
+    with pytest.raises(ValueError, match="mined_samples"):
+        MappingConfig(mined_samples=-1)

@@ -15,6 +15,9 @@ Pace: in realtime mode it never waits for mapping. Otherwise, before handing ove
 waits until the manager acknowledged the previous one (every worker that got it spent its
 iteration budget): lossless backpressure from mapping to tracking.
 
+At the end of the stream the backend's background optimisation is let settle (``Tracker.finish``:
+ORB-SLAM3 often closes the loop in the last frames) and what it changed is sent like any frame's.
+
 Run-folder files: ``trajectory_online.txt`` grows by one line per tracked frame and ``frames.txt``
 by one line per frame (index, timestamp, map, state, keyframe flag), both flushed so a crash keeps
 them; ``trajectory.txt`` and ``keyframes.txt`` (the backend's final poses) and ``reference.txt``
@@ -185,6 +188,28 @@ class TrackerNode(AppNode):
             self.tracked += 1
             self.online.write(runfolder.tum_line(out.timestamp, out.T_world_cam) + "\n")
         self.recent.add(frame, out.T_world_cam if out.tracked else None)
+        self._emit_changes(out)
+        kf = self._keyframe_source(out)
+        if kf is not None:
+            kf_frame, T_kf = kf
+            if not self.realtime and not self._wait_for_mapping():
+                return
+            ref = self.store.put(out.keyframe_id, kf_frame.rgb, kf_frame.depth, kf_frame.semantic)
+            self.kf_map[out.keyframe_id] = out.map_id
+            images = ref
+            if self.endpoints.inline_arrays:
+                images = {"rgb": kf_frame.rgb, "depth": kf_frame.depth}
+                if kf_frame.semantic is not None:
+                    images["semantic"] = kf_frame.semantic
+            msg = KeyframeMsg(keyframe_id=out.keyframe_id, map_id=out.map_id, timestamp=kf_frame.timestamp,
+                              T_world_cam=T_kf, images=images, intrinsics=self.intrinsics.to_dict())
+            if not self.realtime:
+                self.pending_acks.add(out.keyframe_id)
+            self.send(self.to_manager, msg, timeout_s=float("inf"))
+        self._publish_frame(frame, out)
+
+    def _emit_changes(self, out) -> None:
+        """Send ``out``'s map events, removed keyframes and pose updates (in that order)."""
         for ev in out.events:
             if ev.kind is MapEventKind.LOOP_CLOSURE:
                 self.loop_closures += 1
@@ -212,24 +237,6 @@ class TrackerNode(AppNode):
                 self.send(self.to_manager, msg, timeout_s=float("inf"))
                 if self.viewer is not None:
                     self.publish(self.viewer, PoseUpdatesMsg(map_id=m, poses=poses))
-        kf = self._keyframe_source(out)
-        if kf is not None:
-            kf_frame, T_kf = kf
-            if not self.realtime and not self._wait_for_mapping():
-                return
-            ref = self.store.put(out.keyframe_id, kf_frame.rgb, kf_frame.depth, kf_frame.semantic)
-            self.kf_map[out.keyframe_id] = out.map_id
-            images = ref
-            if self.endpoints.inline_arrays:
-                images = {"rgb": kf_frame.rgb, "depth": kf_frame.depth}
-                if kf_frame.semantic is not None:
-                    images["semantic"] = kf_frame.semantic
-            msg = KeyframeMsg(keyframe_id=out.keyframe_id, map_id=out.map_id, timestamp=kf_frame.timestamp,
-                              T_world_cam=T_kf, images=images, intrinsics=self.intrinsics.to_dict())
-            if not self.realtime:
-                self.pending_acks.add(out.keyframe_id)
-            self.send(self.to_manager, msg, timeout_s=float("inf"))
-        self._publish_frame(frame, out)
 
     def _keyframe_source(self, out) -> Optional[Tuple[RGBDFrame, np.ndarray]]:
         """The images and pose of the keyframe ``out`` reports (see ``RecentFrames``)."""
@@ -265,6 +272,10 @@ class TrackerNode(AppNode):
         if isinstance(msg, EndOfStreamMsg):
             if not self.realtime:
                 self._wait_for_mapping()
+            # a loop closed (or a global BA run) after the last frame still reaches the map and the trajectory
+            settled = self.tracker.finish()
+            if settled is not None:
+                self._emit_changes(settled)
             self._write_final()
             self.send(self.to_manager, EndOfStreamMsg(role=self.role, frames=self.frames,
                                                       failed_frames=msg.failed_frames), timeout_s=float("inf"))

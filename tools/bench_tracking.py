@@ -81,6 +81,9 @@ def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocu
             maps.add(out.map_id)
             loops += [e.detail for e in out.events if e.kind == MapEventKind.LOOP_CLOSURE]
         trk._system = system
+        settled = trk.finish()  # a loop closed in the last frames lands after them
+        if settled is not None:
+            loops += [e.detail for e in settled.events if e.kind == MapEventKind.LOOP_CLOSURE]
         traj = trk.trajectory()
         trk.close()
     res: Dict[str, Any] = {

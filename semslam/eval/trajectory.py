@@ -23,7 +23,7 @@ from typing import Literal, Optional, Sequence, Tuple
 import numpy as np
 
 from semslam.errors import DatasetError
-from semslam.geometry import T_from_tum, tum_from_T
+from semslam.geometry import T_from_tum, rotation_angle_deg, tum_from_T
 
 Align = Literal["se3", "sim3", "none"]
 
@@ -230,12 +230,6 @@ def ate(ref: Trajectory, est: Trajectory, align: Align = "se3", max_diff: float 
     aligned = al.apply(e.poses)
     err = np.linalg.norm(aligned[:, :3, 3] - r.positions, axis=1)
     return AteResult(ErrorStats.of(err), align, al, err, e.timestamps, aligned, r.poses, len(est), len(ref))
-
-
-def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Angles in degrees of rotations ``R: (..., 3, 3)``."""
-    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def rpe(ref: Trajectory, est: Trajectory, delta: int = 1, max_diff: float = 0.01, align: Align = "none") -> RpeResult:

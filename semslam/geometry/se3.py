@@ -60,6 +60,17 @@ def check_rigid(T: np.ndarray, what: str, tol: float = 1e-3) -> np.ndarray:
     return T
 
 
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Angles in degrees of rotations ``R: (..., 3, 3)`` (a 0-d array for one rotation), by atan2 of
+    the skew and trace parts: arccos of the trace alone is ill-conditioned near 0 (a float32
+    rotation times its transpose reads as 0.03 deg)."""
+    R = np.asarray(R, dtype=np.float64)
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = 0.5 * np.linalg.norm(w, axis=-1)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.degrees(np.arctan2(s, c))
+
+
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
     """Rotation matrix ``(3, 3)`` from a quaternion ``(qx, qy, qz, qw)`` (normalised here)."""
     x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)

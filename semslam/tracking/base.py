@@ -87,6 +87,13 @@ class Tracker(Protocol):
         """Track one frame and report keyframes, pose updates and map events."""
         ...
 
+    def finish(self) -> Optional[TrackingOutput]:
+        """After the last frame: let the backend's background optimisation (loop closing, global BA)
+        settle, and return what it changed as an output for the last frame with no pose and no new
+        keyframe (pose updates, loop events), or None when nothing changed. Call before the final
+        ``trajectory()``."""
+        ...
+
     def trajectory(self) -> List[Tuple[float, np.ndarray, int]]:
         """Final ``(timestamp, T_world_cam, map_id)`` of every tracked frame, after BA and loop closing."""
         ...

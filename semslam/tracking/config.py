@@ -70,6 +70,11 @@ class OrbSlam3Config:
       moved by more than ``loop_min_translation`` (m) at once make a loop closure when
       ``loop_signal`` is ``poses``; with ``log`` (default) ORB-SLAM3's own "Loop detected" output
       (read from the process's stdout, passed through unchanged) says when a loop closed.
+    - End of stream: ORB-SLAM3 closes a loop and runs its global BA in background threads, often
+      after the last frame (synthetic/room0 announces its loop in the last few frames; the
+      correction lands a second or two later). ``finish`` polls the keyframe poses until none moved
+      for ``settle_s`` seconds (at most ``finish_timeout_s``), so the final trajectory and the map
+      get the correction.
     """
 
     vocabulary: Optional[str] = None
@@ -87,9 +92,11 @@ class OrbSlam3Config:
     loop_min_keyframes: int = 5
     loop_min_translation: float = 0.02
     loop_signal: Literal["log", "poses"] = "log"
+    settle_s: float = 2.0
+    finish_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("baseline", "depth_threshold", "loop_min_translation"):
+        for name in ("baseline", "depth_threshold", "loop_min_translation", "settle_s", "finish_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"tracking.orbslam3.{name} must be > 0, got {getattr(self, name)}")
         for name in ("pose_update_translation", "pose_update_rotation_deg"):

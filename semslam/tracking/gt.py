@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from semslam.data.frame import RGBDFrame
 from semslam.errors import DatasetError
-from semslam.geometry import check_rigid, invert_T, make_T
+from semslam.geometry import check_rigid, invert_T, make_T, rotation_angle_deg
 from semslam.tracking.base import MapEvent, MapEventKind, TrackingOutput, TrackState
 from semslam.tracking.config import GtTrackerConfig
 
@@ -59,12 +59,6 @@ def _random_rigid(rng: np.random.Generator, sigma_t: float, sigma_r_deg: float) 
     t = rng.normal(0.0, sigma_t, 3) if sigma_t > 0 else np.zeros(3)
     r = rng.normal(0.0, np.deg2rad(sigma_r_deg), 3) if sigma_r_deg > 0 else np.zeros(3)
     return make_T(Rotation.from_rotvec(r).as_matrix(), t)
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle in degrees of the rotation ``R: (3, 3)``."""
-    c = (np.trace(R) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 class GtTracker:
@@ -150,6 +144,10 @@ class GtTracker:
             T_world_cam=T_est, keyframe_id=keyframe_id, pose_updates=pose_updates, events=events,
         )
 
+    def finish(self) -> Optional[TrackingOutput]:
+        """Nothing runs in the background: nothing to settle."""
+        return None
+
     def trajectory(self) -> List[Tuple[float, np.ndarray, int]]:
         """Final ``(timestamp, T_world_cam, map_id)`` of every tracked frame, in frame order."""
         out = []
@@ -180,7 +178,7 @@ class GtTracker:
         T_kf_cam = invert_T(self._keyframes[self._last_kf].T_map_cam) @ T_est
         if cfg.keyframe_translation > 0 and np.linalg.norm(T_kf_cam[:3, 3]) > cfg.keyframe_translation:
             return True
-        return cfg.keyframe_rotation_deg > 0 and rotation_angle_deg(T_kf_cam[:3, :3]) > cfg.keyframe_rotation_deg
+        return cfg.keyframe_rotation_deg > 0 and float(rotation_angle_deg(T_kf_cam[:3, :3])) > cfg.keyframe_rotation_deg
 
     def _close_loop(self) -> Dict[int, np.ndarray]:
         """Snap every keyframe of the active map to its reference pose; returns the updates."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
@@ -237,16 +238,50 @@ class OrbSlam3Tracker:
             result = self._system.process_rgbd_enhanced(rgb, depth, float(frame.timestamp))
         state = self._states.get(result.state, TrackState.NOT_INITIALIZED)
         T_cw = self._system.get_frame_pose() if state == TrackState.OK else None
-        keyframes = [
-            (float(t), make_T(np.asarray(R, dtype=np.float64), np.asarray(tv, dtype=np.float64).reshape(3)))
-            for t, R, tv in self._system.get_keyframe_points()
-        ]
+        keyframes = self._keyframe_snapshot()
         step = BindingStep(frame.index, float(frame.timestamp), state,
                            None if T_cw is None else np.asarray(T_cw, dtype=np.float64), keyframes,
                            None if self._tap is None else self._tap.take())
         if self.steps is not None:
             self.steps.append(step)
         return self._core.step(step)
+
+    def finish(self) -> Optional[TrackingOutput]:
+        """Poll the keyframe poses until ORB-SLAM3's loop closing and global BA have settled (no pose
+        moved for ``settle_s``, at most ``finish_timeout_s``); their changes, merged into one output."""
+        if self._closed:
+            return None
+        cfg = self.config
+        outs: List[TrackingOutput] = []
+        start = quiet_since = time.monotonic()
+        while True:
+            time.sleep(0.1)
+            keyframes = self._keyframe_snapshot()
+            signals = None if self._tap is None else self._tap.take()
+            out = self._core.refresh(keyframes, signals)
+            if out is None:
+                return None
+            now = time.monotonic()
+            if out.pose_updates or out.events or out.removed_keyframes or signals:
+                quiet_since = now
+            outs.append(out)
+            if now - quiet_since >= cfg.settle_s or now - start >= cfg.finish_timeout_s:
+                outs.append(self._core.refresh(keyframes, None if self._tap is None else 0, final=True))  # reports an announced loop
+                break
+        merged = outs[0]
+        for o in outs[1:]:
+            merged.pose_updates.update(o.pose_updates)
+            merged.removed_keyframes.extend(o.removed_keyframes)
+            merged.events.extend(o.events)
+        changed = merged.pose_updates or merged.events or merged.removed_keyframes
+        return merged if changed else None
+
+    def _keyframe_snapshot(self) -> List[Tuple[float, np.ndarray]]:
+        """The active map's keyframes now: ``[(timestamp, T_world_kf (4, 4) float64), ...]``."""
+        return [
+            (float(t), make_T(np.asarray(R, dtype=np.float64), np.asarray(tv, dtype=np.float64).reshape(3)))
+            for t, R, tv in self._system.get_keyframe_points()
+        ]
 
     def trajectory(self) -> List[Tuple[float, np.ndarray, int]]:
         """Final ``(timestamp, T_world_cam, map_id)`` of every tracked frame (see OrbSlam3Core)."""

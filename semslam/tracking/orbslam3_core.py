@@ -15,7 +15,8 @@ snapshots (``BindingStep``) into the tracker interface's outputs, so it can be t
   the number of "*Loop detected" / "*Merge detected" lines its loop-closing thread printed since the
   last frame; ``None`` when not listened to). After a signal, the first batch that moves at least
   ``loop_min_keyframes`` keyframes (the correction landing), or the batch ``loop_cooldown_frames``
-  later at the latest, carries the LOOP_CLOSURE event. Without signals, a batch is a loop closure when
+  later at the latest, carries the LOOP_CLOSURE event; a signal within ``loop_cooldown_frames`` of a
+  reported loop is the same revisit matched again from a later keyframe, not a new loop. Without signals, a batch is a loop closure when
   at least ``loop_min_keyframes`` keyframes moved by more than ``loop_min_translation`` each at once
   (local BA usually moves a window by millimetres; a loop correction moves the drifted part of the
   map by the drift) -- a guess that a bad local BA can fool. The event's ``detail`` says how many
@@ -43,16 +44,8 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from semslam.geometry import invert_T
+from semslam.geometry import invert_T, rotation_angle_deg
 from semslam.tracking.base import MapEvent, MapEventKind, TrackingOutput, TrackState
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle in degrees of ``R: (3, 3)``, by atan2 of its skew and trace parts (arccos of the trace
-    alone is ill-conditioned near 0: a float32 rotation times its transpose reads as 0.03 deg)."""
-    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    c = 0.5 * (np.trace(R) - 1.0)
-    return float(np.degrees(np.arctan2(s, c)))
 
 
 @dataclass
@@ -112,6 +105,7 @@ class OrbSlam3Core:
         self._frames: List[_Frame] = []
         self._last_loop_frame: Optional[int] = None
         self._pending_loop: Optional[int] = None  # frame of an announced loop not yet seen in the poses
+        self._last_state = TrackState.NOT_INITIALIZED
         self.loop_closures = 0
 
     # --- matching -----------------------------------------------------------------------------
@@ -122,10 +116,12 @@ class OrbSlam3Core:
             return self._indices[i]
         return None
 
-    def _moved(self, A: np.ndarray, B: np.ndarray) -> Tuple[bool, float]:
-        dt = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
-        dr = rotation_angle_deg(A[:3, :3].T @ B[:3, :3])
-        return (dt > self.params.pose_update_translation or dr > self.params.pose_update_rotation_deg), dt
+    def _moved(self, A: np.ndarray, B: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """``moved: (K,) bool`` and translation ``dt: (K,)`` of poses ``A, B: (K, 4, 4)`` (one batch:
+        ORB-SLAM3 lists every keyframe of the map after every frame)."""
+        dt = np.linalg.norm(A[:, :3, 3] - B[:, :3, 3], axis=1)
+        dr = rotation_angle_deg(np.einsum("kji,kjl->kil", A[:, :3, :3], B[:, :3, :3]))
+        return (dt > self.params.pose_update_translation) | (dr > self.params.pose_update_rotation_deg), dt
 
     # --- one frame ----------------------------------------------------------------------------
     def step(self, s: BindingStep) -> TrackingOutput:
@@ -135,6 +131,22 @@ class OrbSlam3Core:
         self._times.append(float(s.timestamp))
         self._indices.append(int(s.frame_index))
         self._time_of[int(s.frame_index)] = float(s.timestamp)
+        self._last_state = s.state
+        return self._account(s, is_frame=True)
+
+    def refresh(self, keyframes: List[Tuple[float, np.ndarray]], loop_signals: Optional[int] = None,
+                final: bool = False) -> Optional[TrackingOutput]:
+        """Account for a snapshot of the keyframe list taken after the last frame (ORB-SLAM3's
+        loop closing and global BA go on after the stream ends). Returns an output for the last
+        frame with no pose and no new keyframe, holding the pose updates and events of the
+        snapshot (None before any frame). ``final``: a loop ORB-SLAM3 announced whose correction
+        has not (visibly) landed is reported now rather than never."""
+        if not self._times:
+            return None
+        last = BindingStep(self._indices[-1], self._times[-1], self._last_state, None, keyframes, loop_signals)
+        return self._account(last, is_frame=False, final=final)
+
+    def _account(self, s: BindingStep, is_frame: bool, final: bool = False) -> TrackingOutput:
         events: List[MapEvent] = []
         removed: List[int] = []
         updates: Dict[int, np.ndarray] = {}
@@ -177,33 +189,37 @@ class OrbSlam3Core:
             # at most one keyframe is born per output: the newest unknown one (an older unknown one,
             # rare, is taken at the next frame, where it is still listed)
             unknown = [k for k in listed if k not in self._kf_pose]
-            new_kf = max(unknown) if unknown else None
-            for k, T in listed.items():
-                if k not in self._kf_pose:
-                    if k == new_kf:
-                        self._kf_pose[k] = T
-                        self._kf_reported[k] = T
-                        self._kf_time[k] = self._time_of[k]
-                        self._kf_map[k] = self.map_id
-                    continue
-                moved, dt = self._moved(self._kf_reported[k], T)
-                self._kf_pose[k] = T
-                if moved:
-                    updates[k] = T
-                    self._kf_reported[k] = T
-                    if dt > self.params.loop_min_translation:
-                        moved_big += 1
+            new_kf = max(unknown) if unknown and is_frame else None
+            known = [k for k in listed if k in self._kf_pose]
+            if known:
+                moved, dt = self._moved(np.stack([self._kf_reported[k] for k in known]),
+                                        np.stack([listed[k] for k in known]))
+                for k, m, d in zip(known, moved, dt):
+                    self._kf_pose[k] = listed[k]
+                    if m:
+                        updates[k] = listed[k]
+                        self._kf_reported[k] = listed[k]
+                        moved_big += int(d > self.params.loop_min_translation)
+            if new_kf is not None:
+                T = listed[new_kf]
+                self._kf_pose[new_kf] = self._kf_reported[new_kf] = T
+                self._kf_time[new_kf] = self._time_of[new_kf]
+                self._kf_map[new_kf] = self.map_id
             self._active = [k for k in listed if k in self._kf_pose]
 
         loop_now = False
         if s.loop_signals is not None:
-            if s.loop_signals > 0 and self._pending_loop is None:
+            # ORB-SLAM3 may detect the same revisit again a few keyframes later: one loop closure
+            again = self._last_loop_frame is not None and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
+            if s.loop_signals > 0 and self._pending_loop is None and not again:
                 self._pending_loop = s.frame_index
             if self._pending_loop is not None and (
                 len(updates) >= self.params.loop_min_keyframes
                 or s.frame_index - self._pending_loop >= self.params.loop_cooldown_frames
+                or final
             ):
                 loop_now, self._pending_loop = True, None
+                self._last_loop_frame = s.frame_index
         elif moved_big >= self.params.loop_min_keyframes:
             cool = self._last_loop_frame is not None and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
             loop_now = not cool
@@ -215,7 +231,7 @@ class OrbSlam3Core:
                                    f"{self.params.loop_min_translation * 100:.0f} cm)"))
 
         T_world_cam: Optional[np.ndarray] = None
-        if s.state == TrackState.OK and s.T_cam_world is not None:
+        if is_frame and s.state == TrackState.OK and s.T_cam_world is not None:
             T_cw = np.asarray(s.T_cam_world, dtype=np.float64)
             if np.all(np.isfinite(T_cw)) and abs(np.linalg.det(T_cw[:3, :3]) - 1.0) < 1e-2:
                 T_world_cam = invert_T(T_cw)

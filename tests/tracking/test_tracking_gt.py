@@ -12,7 +12,8 @@ from semslam.errors import ConfigError, DatasetError
 from semslam.geometry import invert_T, is_rigid, make_T
 from semslam.tracking.base import MapEventKind, TrackState
 from semslam.tracking.config import GtTrackerConfig, TrackingConfig
-from semslam.tracking.gt import GtTracker, rotation_angle_deg
+from semslam.geometry import rotation_angle_deg
+from semslam.tracking.gt import GtTracker
 
 
 def _frames(n: int, step: float = 0.02, yaw_deg: float = 0.0):

@@ -7,6 +7,7 @@ without it.
 from __future__ import annotations
 
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -103,6 +104,12 @@ def _track_all(intr, frames, tmp_path):
     with OrbSlam3Tracker(intr, OrbSlam3Config(), work_dir=tmp_path) as trk:
         assert (tmp_path / "orbslam3_settings.yaml").is_file()
         outs = [trk.track(f) for f in frames]
+        t0 = time.monotonic()
+        settled = trk.finish()  # waits until ORB-SLAM3's poses stop moving (settle_s of quiet)
+        assert 2.0 <= time.monotonic() - t0 < 30.0
+        if settled is not None:  # a last local BA may land: pose updates, never a keyframe or a pose
+            assert settled.T_world_cam is None and not settled.is_keyframe and not settled.events
+            outs.append(settled)
         return outs, trk.trajectory(), trk.keyframe_poses()
 
 

@@ -192,3 +192,52 @@ def test_signal_without_correction_still_reported(steps):
     expected = next((o.frame_index for o in outs[20:] if len(o.pose_updates) >= 5), None)
     expected = 50 if expected is None or expected > 50 else expected
     assert [o.frame_index for o in outs for e in o.events if e.kind == MapEventKind.LOOP_CLOSURE] == [expected]
+
+
+def test_refresh_after_the_last_frame_lands_a_late_loop_correction(steps):
+    """ORB-SLAM3 often closes the loop in the last frames: the correction arrives after the stream."""
+    head = copy.deepcopy(steps[:120])
+    for s in head:
+        s.loop_signals = 0
+    head[-1].loop_signals = 1  # announced at the last frame, nothing moved yet
+    core, outs = _run(head)
+    assert core.loop_closures == 0
+    traj_before = {t: T for t, T, _ in core.trajectory()}
+    C = make_T(np.eye(3), np.array([0.04, 0.0, 0.02]))
+    last_kfs = [(t, C @ T if t > 1.0 else T) for t, T in head[-1].keyframes]
+    moved_ids = {round(t * 30) for t, _ in head[-1].keyframes if t > 1.0}
+    # a snapshot with no change says nothing; the corrected one carries the updates and the loop
+    assert core.refresh(head[-1].keyframes, 0).pose_updates == {}
+    out = core.refresh(last_kfs, 0)
+    assert out.frame_index == head[-1].frame_index and out.T_world_cam is None and not out.is_keyframe
+    assert set(out.pose_updates) == moved_ids and len(moved_ids) >= 5
+    assert [e.kind for e in out.events] == [MapEventKind.LOOP_CLOSURE] and core.loop_closures == 1
+    # the frames after the first corrected keyframe follow the correction; none was added
+    traj_after = core.trajectory()
+    assert len(traj_after) == len(traj_before)
+    late = [(T, traj_before[t]) for t, T, _ in traj_after if t > 2.0]
+    assert late and all(np.allclose(T[:3, 3] - B[:3, 3], C[:3, 3], atol=1e-6) for T, B in late)
+
+
+def test_final_refresh_reports_an_announced_loop_whose_correction_never_showed(steps):
+    head = copy.deepcopy(steps[:120])
+    for s in head:
+        s.loop_signals = 0
+    core, _ = _run(head)
+    assert core.refresh(head[-1].keyframes, 1).events == []  # announced: waits for the correction
+    out = core.refresh(head[-1].keyframes, 0, final=True)
+    assert [e.kind for e in out.events] == [MapEventKind.LOOP_CLOSURE]
+    assert OrbSlam3Core().refresh([], 0) is None  # before any frame
+
+
+def test_a_revisit_announced_twice_is_one_loop_closure(steps):
+    corrected = _with_correction(steps, 100, np.array([0.05, 0.0, -0.03]), first_kf_time=1.0)
+    for s in corrected:
+        s.loop_signals = 0
+    corrected[97].loop_signals = 1
+    corrected[110].loop_signals = 1  # ORB-SLAM3 matched the same place again from a later keyframe
+    core, outs = _run(corrected[:150], CoreParams(loop_cooldown_frames=30))
+    assert core.loop_closures == 1
+    corrected[140].loop_signals = 1  # past the cooldown: a new loop, reported 30 frames later at the latest
+    core, outs = _run(corrected[:175], CoreParams(loop_cooldown_frames=30))
+    assert core.loop_closures == 2

@@ -23,6 +23,8 @@ class ProcessSpec:
     map_id: Optional[int] = None
     subspace: Optional[str] = None
     extra: Dict[str, Any] = field(default_factory=dict)
+    #: added to the child's niceness before anything else runs (mapper workers: runtime.worker_nice)
+    nice: int = 0
 
 
 def load_spec_config(spec: ProcessSpec):
@@ -55,6 +57,13 @@ def child_main(spec: ProcessSpec) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # before any import that could take long
+    if spec.nice:
+        # first, so that the imports (seconds of CPU for torch) and every thread started later
+        # (Linux niceness is per thread and inherited) yield to the tracker
+        try:
+            os.nice(spec.nice)
+        except OSError:
+            pass
     # children never write to the terminal's stdout (the orchestrator's summary lives there)
     sys.stdout = sys.stderr
     from semslam.ipc.node import run_node

@@ -67,10 +67,6 @@ class MapperNode(AppNode):
 
         from semslam.mapping.mapper import Mapper
         torch.set_num_threads(1)  # measured: more threads on a small CPU cost more than they give
-        try:
-            os.nice(self.cfg.runtime.worker_nice)
-        except OSError:
-            pass
         rt = self.cfg.runtime
         self.map_id = int(self.spec.map_id)
         self.subspace = str(self.spec.subspace)
@@ -123,7 +119,8 @@ class MapperNode(AppNode):
         m = self.mapper
         if isinstance(msg, KeyframeMsg):
             k = msg.keyframe_id
-            if k in m.keyframe_ids:
+            added = k not in m.keyframe_ids
+            if not added:
                 m.update_pose(k, msg.T_world_cam)
             else:
                 arrays = keyframe_arrays(msg.images)
@@ -133,7 +130,7 @@ class MapperNode(AppNode):
             self.latest_pose = msg.T_world_cam
             is_new = k not in self.trained
             self.trained.add(k)
-            self._ack(self.sched.on_keyframe(k, is_new))
+            self._ack(self.sched.on_keyframe(k, is_new, added))
         elif isinstance(msg, PoseUpdatesMsg):
             for k, T in msg.poses.items():
                 if k in m.keyframe_ids:
@@ -195,8 +192,16 @@ class MapperNode(AppNode):
 
         t0 = time.monotonic()
         m = self.mapper
-        mesh = extract_mesh(m.sdf, self.bounds_min, self.bounds_max, voxel)
-        self.heartbeat()
+
+        def beating(fn):
+            # a final mesh over a 5 m cube is tens of millions of queries, slow on a shared CPU:
+            # stay alive for the supervisor between chunks
+            def call(points):
+                self.heartbeat()
+                return fn(points)
+            return call
+
+        mesh = extract_mesh(beating(m.sdf), self.bounds_min, self.bounds_max, voxel)
         ids = [k for k in m.keyframe_ids if k in self.cull_depths]
         if len(mesh.faces) and ids:
             # keep faces some keyframe saw: in its frustum and not behind its measured depth (the
@@ -208,8 +213,8 @@ class MapperNode(AppNode):
         if len(mesh.faces) == 0:
             self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
             return None, None
-        mesh = color_vertices(mesh, m.color)
-        sem = semantic_mesh(mesh, m.semantic_color, self.palette) if final else None
+        mesh = color_vertices(mesh, beating(m.color))
+        sem = semantic_mesh(mesh, beating(m.semantic_color), self.palette) if final else None
         self.heartbeat()
         self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
         if self.viewer is not None:

@@ -92,7 +92,8 @@ class Orchestrator:
         extra.update(self.worker_info.get(role, {}))
         return ProcessSpec(role=role, config=self._cfg_dict, endpoints=self.endpoints.to_dict(),
                            run_dir=str(self.run_dir), tracker_acks=self.tracker_acks, map_id=map_id,
-                           subspace=subspace, extra=extra)
+                           subspace=subspace, extra=extra,
+                           nice=self.cfg.runtime.worker_nice if role_kind(role) == "mapper" else 0)
 
     def start(self, role: str, map_id: Optional[int] = None, subspace: Optional[str] = None) -> None:
         spec = self._spec(role, map_id, subspace)

@@ -49,9 +49,11 @@ class WorkerSchedule:
                        "mesh": self.mesh_every_s}
 
     # --- inputs ----------------------------------------------------------------------------------
-    def on_keyframe(self, kf_id: int, is_new: bool) -> List[int]:
-        """A keyframe arrived (``is_new``: the worker did not hold it). Returns ids to ack now."""
-        if is_new:
+    def on_keyframe(self, kf_id: int, is_new: bool, added: bool) -> List[int]:
+        """A keyframe arrived: ``is_new``, never trained on (it owes a budget); ``added``, the mapper
+        did not hold it (a restarted worker gets its trained keyframes again: added, not new).
+        Returns ids to ack now."""
+        if added:
             self.num_keyframes += 1
         if self.realtime or not is_new or self.parked or self.iterations_per_keyframe == 0:
             return [int(kf_id)]

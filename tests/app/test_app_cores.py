@@ -61,13 +61,13 @@ def _sched(realtime=False, budget=10):
 def test_worker_schedule_lossless_budget_and_acks():
     s = _sched()
     assert s.iterations_allowed(4) == 0  # no keyframe yet
-    assert s.on_keyframe(7, is_new=True) == []
+    assert s.on_keyframe(7, is_new=True, added=True) == []
     assert s.iterations_allowed(4) == 4
     assert s.ran(4) == []
     assert s.ran(6) == [7]
     assert s.iterations_allowed(4) == 0  # budget spent: lossless mode waits for the next keyframe
-    assert s.on_keyframe(7, is_new=False) == [7]  # sent again after a restart: ack at once
-    s.on_keyframe(8, is_new=True)
+    assert s.on_keyframe(7, is_new=False, added=False) == [7]  # sent again: ack at once
+    s.on_keyframe(8, is_new=True, added=True)
     assert s.park() == [8]
     assert s.iterations_allowed(4) == 0
     s.finish(5)
@@ -77,9 +77,22 @@ def test_worker_schedule_lossless_budget_and_acks():
     assert s.finished and s.iterations == 15
 
 
+def test_restarted_worker_in_the_final_phase_trains_its_resent_keyframes():
+    # killed during its final refinement, restarted from a checkpoint: the manager sends its
+    # (already trained) keyframes again and repeats the finish command; it must train and finish
+    s = _sched()
+    assert s.on_keyframe(3, is_new=False, added=True) == [3]
+    assert s.on_keyframe(4, is_new=False, added=True) == [4]
+    s.park()
+    s.finish(6)
+    assert s.iterations_allowed(10) == 6
+    s.ran(6)
+    assert s.finished
+
+
 def test_worker_schedule_realtime_and_due():
     s = _sched(realtime=True)
-    assert s.on_keyframe(1, is_new=True) == [1]
+    assert s.on_keyframe(1, is_new=True, added=True) == [1]
     assert s.iterations_allowed(8) == 8
     assert s.due(10.0) == set()  # nothing trained yet
     s.ran(8)
@@ -241,7 +254,7 @@ def test_merge_clips_to_shifted_cubes():
 
 def test_slow_outputs_are_spaced_to_their_share_of_the_time():
     s = _sched(realtime=True)
-    s.on_keyframe(1, is_new=True)
+    s.on_keyframe(1, is_new=True, added=True)
     s.ran(1)
     assert "preview" in s.due(2.0)
     s.did("preview", 2.0, cost_s=3.0)  # a 3 s render: at most output_share of the time

@@ -16,10 +16,10 @@ snapshots (``BindingStep``) into the tracker interface's outputs, so it can be t
   last frame; ``None`` when not listened to). After a signal, the first batch that moves at least
   ``loop_min_keyframes`` keyframes (the correction landing), or the batch ``loop_cooldown_frames``
   later at the latest, carries the LOOP_CLOSURE event; a signal within ``loop_cooldown_frames`` of a
-  reported loop is the same revisit matched again from a later keyframe, not a new loop. Without signals, a batch is a loop closure when
-  at least ``loop_min_keyframes`` keyframes moved by more than ``loop_min_translation`` each at once
-  (local BA usually moves a window by millimetres; a loop correction moves the drifted part of the
-  map by the drift) -- a guess that a bad local BA can fool. The event's ``detail`` says how many
+  reported loop is the same revisit matched again from a later keyframe, not a new loop. Without
+  signals, a batch is a loop closure when at least ``loop_min_keyframes`` keyframes moved by more
+  than ``loop_min_translation`` each at once (local BA usually moves a window by millimetres; a loop
+  correction moves the drifted part of the map by the drift) -- a guess that a bad local BA can fool. The event's ``detail`` says how many
   keyframes it moved. A global BA after a loop closure within ``loop_cooldown_frames`` is not
   counted as a second loop.
 - Culled keyframes: a keyframe that leaves the active map's list while the map stays is reported in

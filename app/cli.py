@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun-url", default=None, help="gRPC URL of a running rerun viewer for --viewer connect")
     p.add_argument("--realtime", action="store_true", default=None,
                    help="play the dataset at its frame rate; tracking never waits for mapping (default: lossless, mapping gets an iteration budget per keyframe)")
+    p.add_argument("--preload", action="store_true", default=None,
+                   help="read and decode every frame before playing the first (as a camera hands over decoded frames)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a config value (repeatable)")
     return p
 
@@ -69,8 +71,13 @@ def _cli_extra(args: argparse.Namespace) -> dict:
         viewer["url"] = args.rerun_url
     if viewer:
         extra["viewer"] = viewer
+    runtime = {}
     if getattr(args, "realtime", None):
-        extra["runtime"] = {"realtime": True}
+        runtime["realtime"] = True
+    if getattr(args, "preload", None):
+        runtime["preload"] = True
+    if runtime:
+        extra["runtime"] = runtime
     return extra
 
 

@@ -25,6 +25,8 @@ class ProcessSpec:
     extra: Dict[str, Any] = field(default_factory=dict)
     #: added to the child's niceness before anything else runs (mapper workers: runtime.worker_nice)
     nice: int = 0
+    #: run the child under the SCHED_IDLE policy (mapper workers: runtime.worker_sched_idle)
+    sched_idle: bool = False
 
 
 def load_spec_config(spec: ProcessSpec):
@@ -63,6 +65,12 @@ def child_main(spec: ProcessSpec) -> None:
         try:
             os.nice(spec.nice)
         except OSError:
+            pass
+    if spec.sched_idle and hasattr(os, "sched_setscheduler"):
+        # pid 0 = this thread; threads started later (torch, zmq) inherit the policy
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (OSError, AttributeError):
             pass
     # children never write to the terminal's stdout (the orchestrator's summary lives there)
     sys.stdout = sys.stderr

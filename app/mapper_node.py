@@ -19,11 +19,12 @@ from typing import List, Optional, Set
 
 import numpy as np
 
+from semslam.ipc.errors import KeyframeMissingError, TransportError
 from semslam.ipc.keyframe_store import keyframe_arrays
 from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MeshMsg, PoseUpdatesMsg,
                                   PreviewMsg, StatsMsg)
 from semslam.keyframes.subspace import parse_key_id
-from semslam.mapping.worker_core import WorkerSchedule
+from semslam.mapping.worker_core import StreamGate, WorkerSchedule
 from semslam_app import runfolder
 from semslam_app.appnode import AppNode
 from semslam_app.labels import semantic_rgb
@@ -107,6 +108,9 @@ class MapperNode(AppNode):
         self.done_sent = False
         self.last_loss = float("nan")
         self.latest_pose: Optional[np.ndarray] = None
+        yielding = rt.realtime and rt.realtime_mapping == "yield" and not self.endpoints.inline_arrays
+        self.gate = StreamGate(rt.yield_idle_s) if yielding else None
+        self.ring = None  # the source's frame ring, read for its count of written frames (yield)
         self.send(self.out, WorkerHelloMsg(role=self.role, map_id=self.map_id, subspace=self.subspace,
                                            keyframe_ids=self.mapper.keyframe_ids), timeout_s=float("inf"))
 
@@ -123,7 +127,14 @@ class MapperNode(AppNode):
             if not added:
                 m.update_pose(k, msg.T_world_cam)
             else:
-                arrays = keyframe_arrays(msg.images)
+                try:
+                    arrays = keyframe_arrays(msg.images)
+                except KeyframeMissingError:
+                    # the tracker culled it (ORB-SLAM3 merges redundant keyframes) after sending it;
+                    # the removal message follows. Ack it: a lossless tracker waits for nothing else.
+                    self.say(f"keyframe {k} was removed before it could be read: skipped")
+                    self._ack([k])
+                    return
                 m.add_keyframe(k, arrays["rgb"], arrays["depth"], msg.T_world_cam,
                                semantic_rgb(self.palette, arrays.get("semantic")))
                 self.cull_depths[k] = _subsample(arrays["depth"], CULL_STRIDE)
@@ -252,6 +263,9 @@ class MapperNode(AppNode):
         if self.stopping:
             return True
         n = self.sched.iterations_allowed(self.chunk)
+        if n and self.mapper.keyframe_ids and not self._stream_allows_training():
+            self.wait(0.05)
+            n = 0
         if n and self.mapper.keyframe_ids:
             stats = self.mapper.step(n)
             self.last_loss = stats.loss
@@ -278,12 +292,29 @@ class MapperNode(AppNode):
                 return False  # a non-active map's worker exits once its state is saved
         return True
 
+    def _stream_allows_training(self) -> bool:
+        """``runtime.realtime_mapping: yield``: no frame arrived for ``yield_idle_s`` (see ``StreamGate``)."""
+        if self.gate is None:
+            return True
+        written = None
+        try:
+            if self.ring is None:
+                from semslam.ipc.shm import FrameRing
+
+                self.ring = FrameRing.attach(self.endpoints.ring_name())
+            written = self.ring.written
+        except TransportError:
+            pass  # no ring (yet, or any more): nothing to yield to
+        return self.gate.may_train(time.monotonic(), written)
+
     def summary(self) -> dict:
         m = getattr(self, "mapper", None)
         return {"iterations": int(m.iterations) if m else 0, "keyframes": len(m.keyframe_ids) if m else 0,
                 "map_id": self.map_id if m else -1, "subspace": getattr(self, "subspace", "")}
 
     def teardown(self) -> None:
+        if getattr(self, "ring", None) is not None:
+            self.ring.close()
         if getattr(self, "mapper", None) is not None and self.mapper.iterations > 0:
             try:
                 self._checkpoint()

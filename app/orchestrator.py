@@ -90,10 +90,11 @@ class Orchestrator:
     def _spec(self, role: str, map_id: Optional[int] = None, subspace: Optional[str] = None) -> ProcessSpec:
         extra = dict(self.dataset_info)
         extra.update(self.worker_info.get(role, {}))
+        worker = role_kind(role) == "mapper"
         return ProcessSpec(role=role, config=self._cfg_dict, endpoints=self.endpoints.to_dict(),
                            run_dir=str(self.run_dir), tracker_acks=self.tracker_acks, map_id=map_id,
-                           subspace=subspace, extra=extra,
-                           nice=self.cfg.runtime.worker_nice if role_kind(role) == "mapper" else 0)
+                           subspace=subspace, extra=extra, nice=self.cfg.runtime.worker_nice if worker else 0,
+                           sched_idle=worker and self.cfg.runtime.worker_sched_idle)
 
     def start(self, role: str, map_id: Optional[int] = None, subspace: Optional[str] = None) -> None:
         spec = self._spec(role, map_id, subspace)

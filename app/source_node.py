@@ -3,18 +3,19 @@
 ``--realtime``: frames are released at the dataset's frame rate and the ring overwrites the
 oldest unread slot (a slow tracker misses frames). Otherwise the ring waits for the tracker's
 ack before reusing a slot (lossless backpressure: nothing is dropped). A frame that fails to load
-is reported and skipped. After the last frame an end-of-stream message follows the frames; the
+is reported and skipped. ``runtime.preload`` reads every frame before the first is sent (see
+``RuntimeConfig``). After the last frame an end-of-stream message follows the frames; the
 process then idles, keeping the ring alive, until the orchestrator stops it.
 """
 
 from __future__ import annotations
 
 import time
-from typing import List, Optional
+from typing import Dict, List, Optional
 
 import zmq
 
-from semslam.errors import DatasetError
+from semslam.errors import DatasetError, SemslamError
 from semslam.ipc.messages import FrameMsg
 from semslam.ipc.shm import FrameRing
 from semslam_app.appnode import AppNode
@@ -42,6 +43,31 @@ class SourceNode(AppNode):
         self.t0: Optional[float] = None
         self.ts0: Optional[float] = None
         self.ended = False
+        self.preloaded: Optional[Dict[int, object]] = self._preload() if self.cfg.runtime.preload else None
+
+    def _preload(self) -> Dict[int, object]:
+        """Every frame that loads, by index (the failures are recorded and reported as they would be
+        when played); refuses a sequence that needs more than half of the available memory."""
+        frames: Dict[int, object] = {}
+        n = len(self.seq)
+        for i in range(n):
+            self.heartbeat()
+            if self.check_stop():
+                break
+            try:
+                frames[i] = self.seq[i]
+            except DatasetError as e:
+                self.failed.append(i)
+                self.say(f"frame {i} skipped: {e}")
+                continue
+            if len(frames) == 1:
+                need = n * _frame_bytes(frames[i])
+                avail = _available_bytes()
+                if avail is not None and need > avail / 2:
+                    raise SemslamError(f"runtime.preload: {n} frames need {need / 2**30:.1f} GiB, more than half of "
+                                       f"the {avail / 2**30:.1f} GiB available; run without preload")
+        self.say(f"{len(frames)} frames preloaded")
+        return frames
 
     def _waiting(self) -> bool:
         # called while the ring waits for the tracker: a long wait (mapping backpressure) is not a hang
@@ -74,12 +100,17 @@ class SourceNode(AppNode):
             return True
         i = self.next_index
         self.next_index += 1
-        try:
-            frame = self.seq[i]
-        except DatasetError as e:
-            self.failed.append(i)
-            self.say(f"frame {i} skipped: {e}")
-            return True
+        if self.preloaded is not None:
+            frame = self.preloaded.pop(i, None)
+            if frame is None:
+                return True  # failed to load: already reported
+        else:
+            try:
+                frame = self.seq[i]
+            except DatasetError as e:
+                self.failed.append(i)
+                self.say(f"frame {i} skipped: {e}")
+                return True
         if self.realtime:
             if self.t0 is None:
                 self.t0, self.ts0 = time.monotonic(), frame.timestamp
@@ -100,3 +131,20 @@ class SourceNode(AppNode):
         if getattr(self, "ring", None) is not None:
             self.ring.close()
             self.ring.unlink()
+
+
+def _frame_bytes(frame) -> int:
+    """Bytes of a frame's arrays."""
+    return sum(int(getattr(a, "nbytes", 0)) for a in (frame.rgb, frame.depth, frame.semantic, frame.instance) if a is not None)
+
+
+def _available_bytes() -> Optional[int]:
+    """MemAvailable from /proc/meminfo (None where there is none)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None

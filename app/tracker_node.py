@@ -226,6 +226,7 @@ class TrackerNode(AppNode):
             for k in out.removed_keyframes:
                 self.store.remove(k)
                 self.kf_map.pop(k, None)
+                self.pending_acks.discard(k)  # a culled keyframe owes no mapping budget
             self.send(self.to_manager, KeyframeRemovedMsg(keyframe_ids=list(out.removed_keyframes)),
                       timeout_s=float("inf"))
         if out.pose_updates:

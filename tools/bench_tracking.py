@@ -3,14 +3,18 @@
 
   python tools/bench_tracking.py [--dataset ../shared/data/7scenes-redkitchen --format 7scenes]
                                  [--vocabulary PATH] [--json PATH] [--no-app] [--repeat N]
+                                 [--no-preload] [--app-set SECTION.KEY=VALUE ...]
 
 Bare: every frame is loaded into memory first, then ``OrbSlam3Tracker.track`` runs on each (the
 binding call plus semslam's bookkeeping; the binding call alone is reported as
 ``binding_ms_per_frame``); ATE of the final trajectory against the reference (SE3, or Sim3 with
-``--monocular``). App: ``semslam-app --realtime --tracker orbslam3`` on the same frames, mapping on
-with its default budget; its run folder's metrics.json gives the tracker's time per frame and the
-frames it dropped (``run.track_ms_per_frame``, ``run.dropped_frames``). JSON keys: ``bare_ms_per_frame``, ``app_ms_per_frame``, ``ratio`` (bare / app),
-``app_dropped_frames``, plus the ATEs and frame counts.
+``--monocular``). App: ``semslam-app --realtime --preload --tracker orbslam3`` on the same frames,
+mapping on with its default budget. ``--preload`` decodes the frames before playback, as the bare
+run does and as a camera hands them over (``--no-preload`` plays them from disk); ``--app-set``
+passes config overrides, e.g. ``runtime.realtime_mapping=yield``. The run folder's metrics.json
+gives the tracker's time per frame and the frames it dropped (``run.track_ms_per_frame``,
+``run.dropped_frames``). JSON keys: ``bare_ms_per_frame``, ``app_ms_per_frame``, ``ratio``
+(bare / app), ``app_dropped_frames``, plus the ATEs and frame counts.
 """
 
 from __future__ import annotations
@@ -101,10 +105,12 @@ def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocu
 
 
 def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_frames: Optional[int], out: Path,
-            timeout_s: float = 900.0) -> Dict[str, Any]:
-    """Run ``semslam-app --realtime --tracker orbslam3`` and read its metrics.json."""
+            timeout_s: float = 900.0, preload: bool = True, overrides: Optional[list] = None) -> Dict[str, Any]:
+    """Run ``semslam-app --realtime [--preload] --tracker orbslam3`` and read its metrics.json."""
     cmd = [sys.executable, "-m", "semslam_app", "--dataset", dataset, "--tracker", "orbslam3", "--realtime",
-           "--viewer", "none", "--output", str(out)]
+           "--viewer", "none", "--output", str(out)] + (["--preload"] if preload else [])
+    for o in overrides or []:
+        cmd += ["--set", o]
     if fmt:
         cmd += ["--format", fmt]
     if max_frames:
@@ -145,6 +151,9 @@ def main(argv=None) -> int:
     ap.add_argument("--depth-sparsity", type=float, default=0.0)
     ap.add_argument("--repeat", type=int, default=1, help="bare runs (ORB-SLAM3 is multi-threaded: results vary)")
     ap.add_argument("--no-app", action="store_true", help="bare tracker only")
+    ap.add_argument("--app-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config override for the app run, e.g. runtime.realtime_mapping=yield (repeatable)")
+    ap.add_argument("--no-preload", action="store_true", help="the app reads and decodes each frame as it plays it")
     ap.add_argument("--app-timeout", type=float, default=900.0, help="seconds the app may take (default 900)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -167,7 +176,9 @@ def main(argv=None) -> int:
         res["app_dropped_frames"] = None
         if not args.no_app:
             with tempfile.TemporaryDirectory() as tmp:
-                res.update(app_run(args.dataset, fmt, args.vocabulary, args.max_frames, Path(tmp) / "run", args.app_timeout))
+                res.update(app_run(args.dataset, fmt, args.vocabulary, args.max_frames, Path(tmp) / "run", args.app_timeout,
+                                   preload=not args.no_preload, overrides=args.app_set))
+                res["app_preload"] = not args.no_preload
             if res.get("app_ms_per_frame"):
                 res["ratio"] = res["bare_ms_per_frame"] / float(res["app_ms_per_frame"])
     except SemslamError as e:

@@ -17,7 +17,18 @@ class RuntimeConfig:
 
     Workers: at most ``max_training_workers`` train at once (the most recently fed ones); the others
     are parked (checkpointed, idle until they get keyframes again). Workers run at ``worker_nice``
-    (added to their OS niceness) so the tracker keeps its pace on a small CPU.
+    (added to their OS niceness) and, with ``worker_sched_idle`` (Linux), under the SCHED_IDLE
+    policy, so the tracker keeps its pace on a small CPU: a niced thread still holds a core until
+    the scheduler's next tick when a tracker thread wakes up, an idle-policy thread gives it up at
+    once and only runs on what no other process wants.
+
+    ``realtime_mapping``: ``concurrent`` trains while frames arrive; ``yield`` trains only once no
+    frame arrived for ``yield_idle_s`` (a pause, the end of the sequence): tracking then keeps a
+    small CPU to itself, and the map lags behind.
+
+    Source: ``preload`` reads and decodes every frame before the first is played, as a camera
+    would hand over decoded frames (decoding a 640x480 PNG pair costs ~40 % of a core at 30 fps
+    here); it refuses a sequence that needs more than half of the available memory.
 
     Supervision: a process silent for ``transport.heartbeat_timeout_s`` (a mapper worker:
     ``worker_heartbeat_timeout_s``; before its first heartbeat: ``startup_grace_s``) counts as dead
@@ -33,6 +44,10 @@ class RuntimeConfig:
     final_iterations: int = 100
     max_training_workers: int = 2
     worker_nice: int = 10
+    worker_sched_idle: bool = True
+    realtime_mapping: Literal["concurrent", "yield"] = "concurrent"
+    yield_idle_s: float = 0.3
+    preload: bool = False
     # mapper worker schedule (seconds of wall time)
     checkpoint_every_s: float = 30.0
     preview_every_s: float = 10.0
@@ -64,7 +79,7 @@ class RuntimeConfig:
                 raise ValueError(f"runtime.{name} must be >= 1, got {getattr(self, name)}")
         if self.heldout_max_frames < 0:
             raise ValueError(f"runtime.heldout_max_frames must be >= 0, got {self.heldout_max_frames}")
-        for name in ("checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s", "worker_heartbeat_timeout_s", "startup_grace_s",
+        for name in ("yield_idle_s", "checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s", "worker_heartbeat_timeout_s", "startup_grace_s",
                      "live_mesh_voxel", "mesh_voxel"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"runtime.{name} must be > 0, got {getattr(self, name)}")

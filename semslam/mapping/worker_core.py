@@ -5,6 +5,7 @@
   in lossless mode), when a checkpoint, a preview and a mesh are due, and the final refinement.
 - ``TrainingCap``: which workers may train at once (the most recently fed ones), and the order in
   which parked workers run their final refinement.
+- ``StreamGate``: the realtime ``yield`` policy (train only while no frames arrive).
 """
 
 from __future__ import annotations
@@ -12,6 +13,31 @@ from __future__ import annotations
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Deque, Dict, Iterable, List, Optional, Set, Tuple
+
+
+@dataclass
+class StreamGate:
+    """Realtime ``yield`` policy of a worker: train only once the frame stream has been still for
+    ``idle_s`` seconds (the source's count of written frames did not change).
+
+    On a small CPU, CPU training slows tracking through the shared caches whatever its scheduling
+    priority; under this policy tracking keeps the machine while frames arrive and mapping catches
+    up when the camera pauses or the sequence ends.
+    """
+
+    idle_s: float
+    _count: Optional[int] = None
+    _changed_at: float = float("-inf")
+
+    def may_train(self, now: float, written: Optional[int]) -> bool:
+        """``written``: frames the source wrote so far, observed at ``now`` (monotonic seconds);
+        None when it cannot be seen (no shared ring): training is then never held back."""
+        if written is None:
+            return True
+        if written != self._count:
+            self._count = written
+            self._changed_at = now
+        return now - self._changed_at >= self.idle_s
 
 
 @dataclass

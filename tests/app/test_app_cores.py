@@ -11,7 +11,7 @@ import trimesh
 
 from semslam.eval.trajectory import read_tum
 from semslam.geometry import T_from_tum
-from semslam.mapping.worker_core import TrainingCap, WorkerSchedule
+from semslam.mapping.worker_core import StreamGate, TrainingCap, WorkerSchedule
 from semslam_app import runfolder
 from semslam_app.heldout import clip_to_cube, composite_nearest, heldout_indices
 from semslam_app.meshes import global_submesh, merge_meshes, to_local
@@ -103,6 +103,16 @@ def test_worker_schedule_realtime_and_due():
     assert "checkpoint" not in s.due(7.0)
     s.park()
     assert s.iterations_allowed(8) == 0
+
+
+def test_stream_gate_holds_training_while_frames_arrive():
+    g = StreamGate(idle_s=0.3)
+    assert not g.may_train(0.0, 0)  # first sight of the stream: wait for it to be still
+    assert not g.may_train(0.2, 0)
+    assert g.may_train(0.31, 0)  # no frame for 0.3 s: train
+    assert not g.may_train(0.35, 1)  # a new frame: hold again
+    assert not g.may_train(0.6, 1) and g.may_train(0.66, 1)
+    assert g.may_train(0.7, None)  # no ring to watch: never held back
 
 
 def test_training_cap_keeps_most_recent():

@@ -5,7 +5,7 @@ seed: 0
 dataset:
   spec: synthetic/room0
 tracking:
-  backend: gt
+  backend: orbslam3
 mapping:
   profile: auto
 viewer:

@@ -112,6 +112,6 @@ class OrbSlam3Config:
 class TrackingConfig:
     """Which tracker backend runs, and its settings."""
 
-    backend: Literal["gt", "orbslam3"] = "gt"
+    backend: Literal["gt", "orbslam3"] = "orbslam3"
     gt: GtTrackerConfig = field(default_factory=GtTrackerConfig)
     orbslam3: OrbSlam3Config = field(default_factory=OrbSlam3Config)

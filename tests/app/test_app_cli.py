@@ -22,7 +22,7 @@ def test_runtime_options_map_onto_config_keys():
 
 def test_defaults_are_the_headless_lossless_run():
     cfg = _cfg()
-    assert cfg.tracking.backend == "gt" and cfg.viewer.mode == "save" and cfg.runtime.realtime is False
+    assert cfg.tracking.backend == "orbslam3" and cfg.viewer.mode == "save" and cfg.runtime.realtime is False
     assert cfg.dataset.spec == "synthetic/room0"
 
 

@@ -31,6 +31,7 @@ import trimesh
 # Small budgets: a few iterations per keyframe, few rays, coarse meshes, two held-out frames.
 BUDGET = [
     "--device", "cpu",
+    "--tracker", "gt",  # scripted losses, loops and keyframes (tracking.gt.*)
     "--set", "runtime.iterations_per_keyframe=10",
     "--set", "runtime.final_iterations=40",
     "--set", "runtime.worker_nice=0",
@@ -151,13 +152,18 @@ def main_run(tmp_path_factory):
 
     victim = _wait_for(checkpointed_worker, proc)
     before = {}
+    policy = None
     if victim is not None:
         before = _worker_state(out / "maps" / victim[0][len("mapper/"):])
+        try:
+            policy = os.sched_getscheduler(victim[1])
+        except OSError:
+            pass
         os.kill(victim[1], signal.SIGKILL)
     rc, stdout, stderr = _finish(proc)
     seen_pids.update(_processes(out).values())
     return {"out": out, "rc": rc, "stdout": stdout, "stderr": stderr, "victim": victim, "before": before,
-            "pids": seen_pids}
+            "pids": seen_pids, "victim_policy": policy}
 
 
 def test_main_run_succeeds_and_writes_the_run_folder(main_run):
@@ -237,6 +243,13 @@ def test_killed_worker_is_restarted_and_loses_nothing(main_run):
     assert kf_ids <= trained
 
 
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux-only")
+def test_mapper_workers_run_under_the_idle_policy(main_run):
+    # runtime.worker_sched_idle (default): workers only take CPU that the tracker does not want
+    assert main_run["victim"] is not None
+    assert main_run["victim_policy"] == os.SCHED_IDLE
+
+
 def test_recording_has_the_expected_entities(main_run):
     import rerun as rr
 
@@ -275,7 +288,7 @@ def atlas_run(tmp_path_factory):
     out = base / "run"
     env = _env(tmp_path_factory)
     data = _copy_with_broken_frame(env, base / "small-replica", broken=33)
-    args = ["--dataset", str(data), "--format", "replica", "--max-frames", "50", "--viewer", "save", *FAST,
+    args = ["--dataset", str(data), "--format", "replica", "--max-frames", "50", "--viewer", "save", "--preload", *FAST,
             "--set", "tracking.gt.lose_tracking=[[15, 20]]", "--set", "tracking.gt.loop_closures=[45]",
             "--set", "tracking.gt.drift_translation=0.004", "--set", "tracking.gt.seed=3"]
     proc = _start(args, out, env)
@@ -320,6 +333,7 @@ def test_loop_closure_changes_the_workers_keyframe_poses(atlas_run):
 def test_unreadable_frame_is_reported_and_skipped(atlas_run):
     out = atlas_run["out"]
     assert "[source] frame 33 skipped" in atlas_run["stderr"] and "frame000033" in atlas_run["stderr"]
+    assert "[source] 49 frames preloaded" in atlas_run["stderr"]  # --preload: read before playback
     indices = [int(line.split()[0]) for line in (out / "frames.txt").read_text().splitlines()
                if line and not line.startswith("#")]
     assert 33 not in indices and len(indices) == 49

@@ -23,6 +23,7 @@ from semslam.ipc.errors import KeyframeMissingError, TransportError
 from semslam.ipc.keyframe_store import keyframe_arrays
 from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MeshMsg, PoseUpdatesMsg,
                                   PreviewMsg, StatsMsg)
+from semslam.ipc.shm import FrameRing
 from semslam.keyframes.subspace import parse_key_id
 from semslam.mapping.worker_core import StreamGate, WorkerSchedule
 from semslam_app import runfolder
@@ -263,7 +264,8 @@ class MapperNode(AppNode):
         if self.stopping:
             return True
         n = self.sched.iterations_allowed(self.chunk)
-        if n and self.mapper.keyframe_ids and not self._stream_allows_training():
+        held = bool(n and self.mapper.keyframe_ids) and not self._stream_allows_training()
+        if held:
             self.wait(0.05)
             n = 0
         if n and self.mapper.keyframe_ids:
@@ -281,7 +283,9 @@ class MapperNode(AppNode):
         due = self.sched.due(now)
         if "checkpoint" in due:
             self._checkpoint()
-        if not self.sched.finishing:
+        # while yielding to the tracker nothing new was trained: a preview or live mesh would only
+        # take the CPU it yields (checkpoints stay on time: they guard what was trained in a pause)
+        if not self.sched.finishing and not held:
             if "preview" in due:
                 self._preview()
             if "mesh" in due:
@@ -299,8 +303,6 @@ class MapperNode(AppNode):
         written = None
         try:
             if self.ring is None:
-                from semslam.ipc.shm import FrameRing
-
                 self.ring = FrameRing.attach(self.endpoints.ring_name())
             written = self.ring.written
         except TransportError:

@@ -27,6 +27,8 @@ class ProcessSpec:
     nice: int = 0
     #: run the child under the SCHED_IDLE policy (mapper workers: runtime.worker_sched_idle)
     sched_idle: bool = False
+    #: ATEN_CPU_CAPABILITY of the child's torch kernels (mapper workers: runtime.worker_cpu_capability)
+    cpu_capability: Optional[str] = None
 
 
 def load_spec_config(spec: ProcessSpec):
@@ -59,6 +61,9 @@ def child_main(spec: ProcessSpec) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # before any import that could take long
+    if spec.cpu_capability:
+        # torch picks its kernels at the first operation, so this holds as long as none ran yet
+        os.environ["ATEN_CPU_CAPABILITY"] = spec.cpu_capability
     if spec.nice:
         # first, so that the imports (seconds of CPU for torch) and every thread started later
         # (Linux niceness is per thread and inherited) yield to the tracker

@@ -67,7 +67,7 @@ class MapperNode(AppNode):
     def setup(self) -> None:
         import torch
 
-        from semslam.mapping.mapper import Mapper
+        from semslam.mapping.mapper import Mapper, resolve_device
         torch.set_num_threads(1)  # measured: more threads on a small CPU cost more than they give
         rt = self.cfg.runtime
         self.map_id = int(self.spec.map_id)
@@ -87,6 +87,8 @@ class MapperNode(AppNode):
         self.ckpt = self.dir / runfolder.CHECKPOINT
         self.trained: Set[int] = set()
         device = self.cfg.device
+        if resolve_device(device).type == "cpu":
+            self.say(f"torch CPU kernels: {torch.backends.cpu.get_cpu_capability()}")
         if self.ckpt.is_file():
             self.mapper = load_mapper(self.ckpt, device)
             state = self.dir / STATE_FILE

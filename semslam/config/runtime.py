@@ -20,7 +20,11 @@ class RuntimeConfig:
     (added to their OS niceness) and, with ``worker_sched_idle`` (Linux), under the SCHED_IDLE
     policy, so the tracker keeps its pace on a small CPU: a niced thread still holds a core until
     the scheduler's next tick when a tracker thread wakes up, an idle-policy thread gives it up at
-    once and only runs on what no other process wants.
+    once and only runs on what no other process wants. ``worker_cpu_capability`` caps the vector
+    instructions of the workers' torch CPU kernels (``ATEN_CPU_CAPABILITY``: ``avx2``, ``avx512``,
+    ``default``; ``native`` = what the CPU has): AVX-512 code in a worker slowed the tracker beside it
+    (7-Scenes, 2 cores: the app's tracker at 33-48 ms/frame, 34-100 frames dropped, against
+    34.4-34.8 ms and 34-36 dropped with ``avx2``), for 0-14 % less training throughput.
 
     ``realtime_mapping``: ``concurrent`` trains while frames arrive; ``yield`` trains only once no
     frame arrived for ``yield_idle_s`` (a pause, the end of the sequence): tracking then keeps a
@@ -45,6 +49,7 @@ class RuntimeConfig:
     max_training_workers: int = 2
     worker_nice: int = 10
     worker_sched_idle: bool = True
+    worker_cpu_capability: Literal["native", "default", "avx2", "avx512"] = "avx2"
     realtime_mapping: Literal["concurrent", "yield"] = "concurrent"
     yield_idle_s: float = 0.3
     preload: bool = False

@@ -91,12 +91,11 @@ class Orchestrator:
         extra = dict(self.dataset_info)
         extra.update(self.worker_info.get(role, {}))
         worker = role_kind(role) == "mapper"
-        cap = self.cfg.runtime.worker_cpu_capability
         return ProcessSpec(role=role, config=self._cfg_dict, endpoints=self.endpoints.to_dict(),
                            run_dir=str(self.run_dir), tracker_acks=self.tracker_acks, map_id=map_id,
                            subspace=subspace, extra=extra, nice=self.cfg.runtime.worker_nice if worker else 0,
                            sched_idle=worker and self.cfg.runtime.worker_sched_idle,
-                           cpu_capability=cap if worker and cap != "native" else None)
+                           cpu_capability=self.cfg.runtime.worker_kernels() if worker else None)
 
     def start(self, role: str, map_id: Optional[int] = None, subspace: Optional[str] = None) -> None:
         spec = self._spec(role, map_id, subspace)

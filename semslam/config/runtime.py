@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Optional
 
 
 @dataclass
@@ -22,9 +22,12 @@ class RuntimeConfig:
     the scheduler's next tick when a tracker thread wakes up, an idle-policy thread gives it up at
     once and only runs on what no other process wants. ``worker_cpu_capability`` caps the vector
     instructions of the workers' torch CPU kernels (``ATEN_CPU_CAPABILITY``: ``avx2``, ``avx512``,
-    ``default``; ``native`` = what the CPU has): AVX-512 code in a worker slowed the tracker beside it
-    (7-Scenes, 2 cores: the app's tracker at 33-48 ms/frame, 34-100 frames dropped, against
-    34.4-34.8 ms and 34-36 dropped with ``avx2``), for 0-14 % less training throughput.
+    ``default``; ``native`` = what the CPU has) in ``realtime`` runs, where the tracker must keep its
+    pace (a lossless run waits for training, which then keeps every instruction): AVX-512 code in a
+    worker slowed the tracker beside it
+    (7-Scenes, 2 cores: the app's tracker at a mean 42.4 ms/frame and 75 frames dropped over 7
+    runs, against 36.9 ms and 47 dropped over 9 runs with ``avx2``), for 0-14 % less training
+    throughput.
 
     ``realtime_mapping``: ``concurrent`` trains while frames arrive; ``yield`` trains only once no
     frame arrived for ``yield_idle_s`` (a pause, the end of the sequence): tracking then keeps a
@@ -74,6 +77,12 @@ class RuntimeConfig:
     heldout_every: int = 5
     heldout_max_frames: int = 10
     heldout_scale: float = 0.25
+
+    def worker_kernels(self) -> Optional[str]:
+        """``ATEN_CPU_CAPABILITY`` for the mapper workers: the cap in realtime runs, else None (torch's own choice)."""
+        if self.realtime and self.worker_cpu_capability != "native":
+            return self.worker_cpu_capability
+        return None
 
     def __post_init__(self) -> None:
         for name in ("iterations_per_keyframe", "final_iterations", "max_restarts"):

@@ -33,3 +33,11 @@ def test_set_overrides_options_and_runtime_keys_are_checked():
         _cfg("--set", "runtime.max_training_workers=0")
     with pytest.raises(ConfigError, match="runtime.bogus"):
         _cfg("--set", "runtime.bogus=1")
+
+
+def test_worker_kernels_are_capped_in_realtime_runs_only():
+    assert _cfg("--realtime").runtime.worker_kernels() == "avx2"
+    assert _cfg().runtime.worker_kernels() is None  # lossless: training keeps every instruction
+    assert _cfg("--realtime", "--set", "runtime.worker_cpu_capability=native").runtime.worker_kernels() is None
+    with pytest.raises(ConfigError):
+        _cfg("--set", "runtime.worker_cpu_capability=sse9")

@@ -250,15 +250,14 @@ def test_mapper_workers_run_under_the_idle_policy(main_run):
     assert main_run["victim_policy"] == os.SCHED_IDLE
 
 
-def test_mapper_workers_run_avx2_kernels(main_run):
-    # runtime.worker_cpu_capability (default avx2): no AVX-512 code beside the tracker
+def test_mapper_workers_report_their_cpu_kernels(main_run):
+    # a lossless run leaves torch its own kernels (runtime.worker_kernels caps them in realtime runs)
     import torch
 
-    if torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"):
-        pytest.skip("this CPU has no AVX2")
     lines = [ln for ln in main_run["stderr"].splitlines() if ln.startswith("[mapper/") and "torch CPU kernels:" in ln]
     assert lines, "no mapper worker reported its torch CPU kernels"
-    assert all(ln.endswith("torch CPU kernels: AVX2") for ln in lines), lines
+    native = torch.backends.cpu.get_cpu_capability()
+    assert all(ln.endswith(f"torch CPU kernels: {native}") for ln in lines), lines
 
 
 def test_recording_has_the_expected_entities(main_run):

@@ -24,10 +24,9 @@ class RuntimeConfig:
     instructions of the workers' torch CPU kernels (``ATEN_CPU_CAPABILITY``: ``avx2``, ``avx512``,
     ``default``; ``native`` = what the CPU has) in ``realtime`` runs, where the tracker must keep its
     pace (a lossless run waits for training, which then keeps every instruction): AVX-512 code in a
-    worker slowed the tracker beside it
-    (7-Scenes, 2 cores: the app's tracker at a mean 42.4 ms/frame and 75 frames dropped over 7
-    runs, against 36.9 ms and 47 dropped over 9 runs with ``avx2``), for 0-14 % less training
-    throughput.
+    worker slowed the tracker beside it (7-Scenes, 2 cores: the app's tracker at a mean 42.4
+    ms/frame and 75 frames dropped over 7 runs, against 36.9 ms and 47 dropped over 9 runs with
+    ``avx2``), for 0-14 % less training throughput.
 
     ``realtime_mapping``: ``concurrent`` trains while frames arrive; ``yield`` trains only once no
     frame arrived for ``yield_idle_s`` (a pause, the end of the sequence): tracking then keeps a

@@ -54,12 +54,10 @@ class SourceNode(AppNode):
             self.heartbeat()
             if self.check_stop():
                 break
-            try:
-                frames[i] = self.seq[i]
-            except DatasetError as e:
-                self.failed.append(i)
-                self.say(f"frame {i} skipped: {e}")
+            frame = self._load(i)
+            if frame is None:
                 continue
+            frames[i] = frame
             if len(frames) == 1:
                 need = n * _frame_bytes(frames[i])
                 avail = _available_bytes()
@@ -68,6 +66,15 @@ class SourceNode(AppNode):
                                        f"the {avail / 2**30:.1f} GiB available; run without preload")
         self.say(f"{len(frames)} frames preloaded")
         return frames
+
+    def _load(self, i: int):
+        """Frame ``i``, or None when it fails to load (recorded and reported once)."""
+        try:
+            return self.seq[i]
+        except DatasetError as e:
+            self.failed.append(i)
+            self.say(f"frame {i} skipped: {e}")
+            return None
 
     def _waiting(self) -> bool:
         # called while the ring waits for the tracker: a long wait (mapping backpressure) is not a hang
@@ -100,17 +107,9 @@ class SourceNode(AppNode):
             return True
         i = self.next_index
         self.next_index += 1
-        if self.preloaded is not None:
-            frame = self.preloaded.pop(i, None)
-            if frame is None:
-                return True  # failed to load: already reported
-        else:
-            try:
-                frame = self.seq[i]
-            except DatasetError as e:
-                self.failed.append(i)
-                self.say(f"frame {i} skipped: {e}")
-                return True
+        frame = self.preloaded.pop(i, None) if self.preloaded is not None else self._load(i)
+        if frame is None:
+            return True  # failed to load: already reported
         if self.realtime:
             if self.t0 is None:
                 self.t0, self.ts0 = time.monotonic(), frame.timestamp

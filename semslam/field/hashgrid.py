@@ -147,23 +147,29 @@ class _HashLookup(torch.autograd.Function):
             torch.mul(feats[:, 0], w[:, 0], out=o)
             for c in range(1, 8):
                 o.addcmul_(feats[:, c], w[:, c])
-        ctx.save_for_backward(flat, w)
+        ctx.save_for_backward(flat, w, table)
         ctx.table_shape = table.shape
         return out  # (F, L, N)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
-        flat, w = ctx.saved_tensors
-        grad_table = None
+        flat, w, table = ctx.saved_tensors
+        grad_table = grad_w = None
+        # The incoming gradient is a permuted view of the MLP input's gradient: make each
+        # feature plane contiguous once, or every product below strides through memory.
+        grad_out = grad_out.contiguous()
         if ctx.needs_input_grad[0]:
-            # The incoming gradient is a permuted view of the MLP input's gradient: make each
-            # feature plane contiguous once, or every product below strides through memory.
-            grad_out = grad_out.contiguous()
             grad_table = torch.zeros(ctx.table_shape, dtype=grad_out.dtype, device=grad_out.device)
             for f in range(ctx.table_shape[0]):
                 g = (grad_out[f][:, None, :] * w).reshape(-1)  # (L * 8 * N,)
                 grad_table[f].index_add_(0, flat, g)
-        return grad_table, None, None
+        if ctx.needs_input_grad[2]:
+            # d out / d w[l, c, n] = table[f, idx[l, c, n]] (only when the points need a gradient)
+            grad_w = torch.zeros_like(w)
+            for f in range(ctx.table_shape[0]):
+                feats = table[f].index_select(0, flat).view(w.shape)
+                grad_w.addcmul_(feats, grad_out[f][:, None, :])
+        return grad_table, None, grad_w
 
 
 class HashGridEncoding(nn.Module):
@@ -204,6 +210,15 @@ class HashGridEncoding(nn.Module):
             x.clamp(0.0, 1.0), self.res, self.strides, self.n_dense, self.mask, self.offsets
         )
 
+    def trilinear_weights(self, x: torch.Tensor) -> torch.Tensor:
+        """The weights of ``indices_and_weights`` ``(L, 8, N)`` as a differentiable function of ``x: (N, 3)``."""
+        pos = x.clamp(0.0, 1.0).t()[None] * self.res[:, None, None]  # (L, 3, N)
+        lo = torch.minimum(pos.detach().floor(), (self.res - 1)[:, None, None]).clamp_min(0)
+        frac = pos - lo
+        ws = [(1.0 - frac[:, a], frac[:, a]) for a in range(3)]
+        # corner order of corner_indices_and_weights: x outermost, z innermost
+        return torch.stack([ws[0][i] * ws[1][j] * ws[2][k] for i in range(2) for j in range(2) for k in range(2)], 1)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Features ``(N, L * F)`` (level-major: level 0's F features first) of ``x: (N, 3)``."""
         if x.ndim != 2 or x.shape[1] != 3:
@@ -214,5 +229,8 @@ class HashGridEncoding(nn.Module):
             raise ValueError(f"points are on {x.device} but the hash table is on {self.table.device}")
         with torch.no_grad():
             idx, w = self.indices_and_weights(x.detach().to(self.table.dtype))
+        if x.requires_grad and torch.is_grad_enabled():
+            # points that need a gradient (a keyframe pose being refined): differentiable weights
+            w = self.trilinear_weights(x.to(self.table.dtype))
         out = _HashLookup.apply(self.table, idx, w)  # (F, L, N)
         return out.permute(2, 1, 0).reshape(x.shape[0], -1)

@@ -140,6 +140,12 @@ class MappingConfig:
 
     # --- optimiser ------------------------------------------------------------------------------
     lr: float = 1e-2
+    #: Adam rate of a per-keyframe pose correction (rotation vector and translation in the camera
+    #: frame) trained with the map; the first keyframe stays fixed (it holds the gauge). 0 (the
+    #: paper, which keeps ORB-SLAM3's poses): keyframe poses are not changed by the mapper.
+    pose_lr: float = 0.0
+    #: iterations before the pose corrections start to train (an unfitted field would drag them off)
+    pose_after: int = 500
     lr_warmup_iters: int = 200
     #: after warm-up the rate decays exponentially: x ``lr_decay_factor`` every ``lr_decay_iters``
     lr_decay_iters: int = 10000
@@ -170,11 +176,13 @@ class MappingConfig:
         for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr", "render_band"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min"):
+        for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr"):
             if getattr(self, name) < 0:
                 raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.lr_decay_factor <= 1.0:
             raise ValueError(f"mapping.lr_decay_factor must be in (0, 1], got {self.lr_decay_factor}")
+        if self.pose_after < 0:
+            raise ValueError(f"mapping.pose_after must be >= 0, got {self.pose_after}")
         if self.semantic_robust_after < 0:
             raise ValueError(f"mapping.semantic_robust_after must be >= 0, got {self.semantic_robust_after}")
         if self.lr_warmup_iters < 0 or self.lr_decay_iters < 1 or self.sharpness_iters < 1:

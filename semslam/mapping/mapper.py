@@ -87,6 +87,28 @@ class _Keyframe:
     T_world_cam: np.ndarray  # (4, 4) float64
     T_local_cam: torch.Tensor  # (4, 4) float32 on device
     edges: Optional[torch.Tensor] = None  # (K,) int64 flat indices of depth-edge pixels, or None
+    #: learnable pose correction (6,) float32 [rotation vector, translation] in the camera frame and
+    #: its optimiser (``cfg.pose_lr > 0``, every keyframe but the first), or None
+    xi: Optional[torch.Tensor] = None
+    pose_opt: Optional[torch.optim.Optimizer] = None
+
+
+def pose_correction(xi: torch.Tensor) -> torch.Tensor:
+    """``(4, 4)`` rigid transform of ``xi: (6,)`` = [rotation vector, translation] (Rodrigues;
+    differentiable at 0)."""
+    w, tau = xi[:3], xi[3:]
+    theta2 = (w * w).sum()
+    theta = (theta2 + 1e-12).sqrt()
+    zero = torch.zeros((), dtype=xi.dtype, device=xi.device)
+    K = torch.stack([
+        torch.stack([zero, -w[2], w[1]]), torch.stack([w[2], zero, -w[0]]), torch.stack([-w[1], w[0], zero]),
+    ])
+    # series for small angles: (1 - cos t) / t^2 loses every digit in float32 near 0
+    b = torch.where(theta2 < 1e-6, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / (theta2 + 1e-12))
+    R = torch.eye(3, dtype=xi.dtype, device=xi.device) + (torch.sin(theta) / theta) * K + b * (K @ K)
+    top = torch.cat([R, tau[:, None]], 1)
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=xi.dtype, device=xi.device)
+    return torch.cat([top, bottom], 0)
 
 
 def depth_edge_pixels(depth: np.ndarray, jump: float, radius: int) -> np.ndarray:
@@ -157,6 +179,7 @@ class Mapper:
         self._gen.manual_seed(seed)
         self._keyframes: Dict[int, _Keyframe] = {}
         self._dirs_cam = image_directions(intrinsics, self.device)  # (H*W, 3)
+        self._picked: List[_Keyframe] = []  # the last batch's keyframes (their pose corrections step)
         self._iterations = 0
 
     def _make_adam(self, params) -> torch.optim.Optimizer:
@@ -220,6 +243,10 @@ class Mapper:
         T = check_rigid(T_world_cam, f"keyframe {kf_id} pose")
         d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         dev = self.device
+        xi = pose_opt = None
+        if self.cfg.pose_lr > 0 and self._keyframes:
+            xi = torch.zeros(6, device=dev, requires_grad=True)
+            pose_opt = torch.optim.Adam([xi], lr=self.cfg.pose_lr)
         self._keyframes[kf_id] = _Keyframe(
             rgb=torch.from_numpy(np.ascontiguousarray(rgb).reshape(-1, 3)).to(dev),
             depth=torch.from_numpy(d.reshape(-1)).to(dev),
@@ -227,6 +254,8 @@ class Mapper:
             T_world_cam=T.copy(),
             T_local_cam=self._local_pose(T),
             edges=self._edges(d),
+            xi=xi,
+            pose_opt=pose_opt,
         )
 
     def _edges(self, depth: np.ndarray) -> Optional[torch.Tensor]:
@@ -241,6 +270,9 @@ class Mapper:
         T = check_rigid(T_world_cam, f"keyframe {kf_id} pose")
         kf.T_world_cam = T.copy()
         kf.T_local_cam = self._local_pose(T)
+        if kf.xi is not None:  # the new pose supersedes the mapper's correction of the old one
+            kf.xi = torch.zeros(6, device=self.device, requires_grad=True)
+            kf.pose_opt = torch.optim.Adam([kf.xi], lr=self.cfg.pose_lr)
 
     def remove_keyframe(self, kf_id: int) -> None:
         """Drop keyframe ``kf_id`` from the training set."""
@@ -248,8 +280,17 @@ class Mapper:
         del self._keyframes[kf_id]
 
     def keyframe_pose(self, kf_id: int) -> np.ndarray:
-        """``T_world_cam (4, 4)`` of keyframe ``kf_id``."""
-        return self._get(kf_id).T_world_cam.copy()
+        """``T_world_cam (4, 4)`` of keyframe ``kf_id`` (with the mapper's correction, ``cfg.pose_lr > 0``)."""
+        kf = self._get(kf_id)
+        if kf.xi is None:
+            return kf.T_world_cam.copy()
+        with torch.no_grad():
+            C = pose_correction(kf.xi.detach().double()).cpu().numpy()
+        return kf.T_world_cam @ C
+
+    def _train_pose(self, kf: _Keyframe) -> torch.Tensor:
+        """``T_local_cam (4, 4)`` of a keyframe as trained: with its correction when it has one."""
+        return kf.T_local_cam if kf.xi is None else kf.T_local_cam @ pose_correction(kf.xi)
 
     def _get(self, kf_id: int) -> _Keyframe:
         try:
@@ -278,6 +319,7 @@ class Mapper:
         ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples."""
         cfg = self.cfg
         kfs = self._pick_keyframes()
+        self._picked = kfs
         n_pix = self._dirs_cam.shape[0]
         per = [cfg.rays_per_step // len(kfs) + (1 if i < cfg.rays_per_step % len(kfs) else 0) for i in range(len(kfs))]
         o_l, d_l, rgb_l, dep_l, sem_l, msk_l = [], [], [], [], [], []
@@ -288,7 +330,7 @@ class Mapper:
                 m_edge = int(round(m * cfg.edge_ray_fraction))
                 pick = torch.randint(0, kf.edges.shape[0], (m_edge,), device=self.device, generator=self._gen)
                 idx[:m_edge] = kf.edges.index_select(0, pick)
-            o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), kf.T_local_cam)
+            o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), self._train_pose(kf))
             o_l.append(o)
             d_l.append(d)
             rgb_l.append(kf.rgb.index_select(0, idx))
@@ -302,7 +344,7 @@ class Mapper:
                 msk_l.append(torch.zeros(m, dtype=torch.bool, device=self.device))
         origins, dirs = torch.cat(o_l), torch.cat(d_l)
         depth = torch.cat(dep_l)
-        near, far = ray_box_exit(origins, dirs, self.field.bounds_min, self.field.bounds_max)
+        near, far = ray_box_exit(origins.detach(), dirs.detach(), self.field.bounds_min, self.field.bounds_max)
         near = near.clamp_min(cfg.near)
         far = torch.maximum(far, near + 1e-3)
         t = depth_guided_samples(depth, near, far, cfg.n_uniform, cfg.n_band, cfg.band, True, self._gen)
@@ -359,9 +401,15 @@ class Mapper:
                 g["lr"] = lr
             batch = self.sample_batch()
             terms = self.losses(batch)
+            pose_opts = list({id(kf): kf.pose_opt for kf in self._picked if kf.pose_opt is not None}.values())
             self.optimizer.zero_grad(set_to_none=True)
+            for o in pose_opts:
+                o.zero_grad(set_to_none=True)
             terms["total"].backward()
             self.optimizer.step()
+            if self._iterations >= self.cfg.pose_after:
+                for o in pose_opts:
+                    o.step()
             self._iterations += 1
             samples += batch["t"].numel()
         # One host sync per call, not per iteration.

@@ -115,6 +115,23 @@ def test_table_gradient_matches_autograd_of_plain_gather():
     torch.testing.assert_close(custom, table.grad, atol=1e-5, rtol=1e-4)
 
 
+def test_point_gradient_matches_finite_differences():
+    """Points that need a gradient (pose refinement) get d features / d x of the trilinear
+    interpolation, checked in float64 against central differences; the table gradient is unchanged."""
+    spec = HashGridSpec(levels=4, log2_table_size=10, features_per_level=2, base_resolution=4, finest_resolution=64)
+    enc = HashGridEncoding(spec).double()
+    with torch.no_grad():
+        enc.table.uniform_(-1.0, 1.0)
+    x = (torch.rand(40, 3, dtype=torch.float64) * 0.9 + 0.05).requires_grad_(True)
+    assert torch.autograd.gradcheck(enc, (x,), eps=1e-6, atol=1e-5)
+    g_out = torch.randn(40, spec.output_dim, dtype=torch.float64)
+    (enc(x) * g_out).sum().backward()
+    with_points = enc.table.grad.clone()
+    enc.table.grad = None
+    (enc(x.detach()) * g_out).sum().backward()
+    torch.testing.assert_close(with_points, enc.table.grad)
+
+
 def test_encoding_input_checks():
     enc = HashGridEncoding(HashGridSpec(levels=2, log2_table_size=8, base_resolution=2, finest_resolution=8))
     with pytest.raises(ValueError, match=r"\(N, 3\)"):

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics, make_T
 from semslam.mapping.config import MappingConfig
-from semslam.mapping.mapper import Mapper, MapperError, depth_edge_pixels, keyframe_weights, lr_at
+from semslam.mapping.mapper import Mapper, MapperError, depth_edge_pixels, keyframe_weights, lr_at, pose_correction
 
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
 
@@ -222,6 +223,52 @@ def test_robust_semantic_loss_outvotes_labels_wrong_in_a_minority_of_views():
     for bad in (dict(semantic_loss="l1"), dict(semantic_robust_scale=0.0), dict(semantic_robust_after=-1)):
         with pytest.raises(ValueError, match="semantic_robust|semantic_loss"):
             MappingConfig(**bad)
+
+
+def test_pose_correction_is_a_rodrigues_rotation_and_a_translation():
+    w, tau = np.array([0.02, -0.05, 0.03]), np.array([0.1, -0.2, 0.3])
+    C = pose_correction(torch.tensor(np.r_[w, tau], dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(C[:3, :3], Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(C[:3, 3], tau)
+    np.testing.assert_allclose(C[3], [0, 0, 0, 1])
+    # at zero: the identity, with the derivative of a rotation vector (d R[2, 1] / d w_x = 1)
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    R = pose_correction(xi)
+    np.testing.assert_allclose(R.detach().numpy(), np.eye(4))
+    R[2, 1].backward()
+    np.testing.assert_allclose(xi.grad.numpy(), [1, 0, 0, 0, 0, 0], atol=1e-9)
+
+
+def test_pose_refinement_moves_a_perturbed_keyframe_back_and_keeps_the_first_fixed():
+    """Keyframe 3 is given a pose 4 cm and 2 degrees off: with ``pose_lr`` the mapper pulls it most
+    of the way back; the first keyframe (the gauge) and every pose with ``pose_lr = 0`` stay as given."""
+    torch.set_num_threads(1)
+    truth = poses(6)
+    off = make_T(Rotation.from_rotvec([0.0, np.radians(2.0), 0.0]).as_matrix(), [0.04, -0.02, 0.0])
+    given = [T if i != 3 else T @ off for i, T in enumerate(truth)]
+
+    def err(T, T_true):
+        return np.linalg.norm(T[:3, 3] - T_true[:3, 3])
+
+    for lr in (0.0, 2e-3):
+        m = Mapper(small_cfg(pose_lr=lr, pose_after=100), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+        for i, (T, T_true) in enumerate(zip(given, truth)):
+            rgb, d, s = cast(T_true)  # images from the true pose
+            m.add_keyframe(i, rgb, d, T, s)
+        m.step(400)
+        if lr == 0.0:
+            for i, T in enumerate(given):
+                np.testing.assert_array_equal(m.keyframe_pose(i), T)
+            continue
+        np.testing.assert_array_equal(m.keyframe_pose(0), given[0])
+        before, after = err(given[3], truth[3]), err(m.keyframe_pose(3), truth[3])
+        assert after < 0.4 * before, (before, after)
+        for i in (1, 2, 4, 5):  # correct poses stay within about a pixel (1.75 cm at 0.7 m here)
+            assert err(m.keyframe_pose(i), truth[i]) < 0.025
+        m.update_pose(3, truth[3])  # a new pose from the tracker replaces the correction
+        np.testing.assert_array_equal(m.keyframe_pose(3), truth[3])
+    with pytest.raises(ValueError, match="pose_lr"):
+        MappingConfig(pose_lr=-1.0)
 
 
 def test_depth_edge_pixels_and_edge_weighted_ray_sampling():

@@ -289,8 +289,11 @@ class Mapper:
         return kf.T_world_cam @ C
 
     def _train_pose(self, kf: _Keyframe) -> torch.Tensor:
-        """``T_local_cam (4, 4)`` of a keyframe as trained: with its correction when it has one."""
-        return kf.T_local_cam if kf.xi is None else kf.T_local_cam @ pose_correction(kf.xi)
+        """``T_local_cam (4, 4)`` of a keyframe as trained: with its correction once corrections train
+        (before ``cfg.pose_after`` the points then need no gradient, which costs nothing)."""
+        if kf.xi is None or self._iterations < self.cfg.pose_after:
+            return kf.T_local_cam
+        return kf.T_local_cam @ pose_correction(kf.xi)
 
     def _get(self, kf_id: int) -> _Keyframe:
         try:
@@ -407,9 +410,8 @@ class Mapper:
                 o.zero_grad(set_to_none=True)
             terms["total"].backward()
             self.optimizer.step()
-            if self._iterations >= self.cfg.pose_after:
-                for o in pose_opts:
-                    o.step()
+            for o in pose_opts:  # no gradient (a no-op) before cfg.pose_after
+                o.step()
             self._iterations += 1
             samples += batch["t"].numel()
         # One host sync per call, not per iteration.

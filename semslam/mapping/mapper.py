@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -243,10 +243,7 @@ class Mapper:
         T = check_rigid(T_world_cam, f"keyframe {kf_id} pose")
         d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         dev = self.device
-        xi = pose_opt = None
-        if self.cfg.pose_lr > 0 and self._keyframes:
-            xi = torch.zeros(6, device=dev, requires_grad=True)
-            pose_opt = torch.optim.Adam([xi], lr=self.cfg.pose_lr)
+        xi, pose_opt = self._new_pose_correction() if self.cfg.pose_lr > 0 and self._keyframes else (None, None)
         self._keyframes[kf_id] = _Keyframe(
             rgb=torch.from_numpy(np.ascontiguousarray(rgb).reshape(-1, 3)).to(dev),
             depth=torch.from_numpy(d.reshape(-1)).to(dev),
@@ -257,6 +254,11 @@ class Mapper:
             xi=xi,
             pose_opt=pose_opt,
         )
+
+    def _new_pose_correction(self) -> Tuple[torch.Tensor, torch.optim.Optimizer]:
+        """A zero pose correction ``(6,)`` and its Adam (``cfg.pose_lr``)."""
+        xi = torch.zeros(6, device=self.device, requires_grad=True)
+        return xi, torch.optim.Adam([xi], lr=self.cfg.pose_lr)
 
     def _edges(self, depth: np.ndarray) -> Optional[torch.Tensor]:
         if self.cfg.edge_ray_fraction <= 0:
@@ -271,8 +273,7 @@ class Mapper:
         kf.T_world_cam = T.copy()
         kf.T_local_cam = self._local_pose(T)
         if kf.xi is not None:  # the new pose supersedes the mapper's correction of the old one
-            kf.xi = torch.zeros(6, device=self.device, requires_grad=True)
-            kf.pose_opt = torch.optim.Adam([kf.xi], lr=self.cfg.pose_lr)
+            kf.xi, kf.pose_opt = self._new_pose_correction()
 
     def remove_keyframe(self, kf_id: int) -> None:
         """Drop keyframe ``kf_id`` from the training set."""

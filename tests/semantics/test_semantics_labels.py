@@ -159,3 +159,28 @@ def test_semantics_config_from_dict():
         from_dict(SemanticsConfig, {"inconsistency": {"drop_prob": -0.1}})
     with pytest.raises(ConfigError):
         from_dict(SemanticsConfig, {"labelz": "dataset"})
+
+
+def test_semantics_config_label_folder_must_exist_and_is_stored_absolute(tmp_path, monkeypatch):
+    from semslam.config.typed import from_dict
+    from semslam.errors import ConfigError
+    from semslam.semantics.config import SemanticsConfig
+
+    (tmp_path / "labels").mkdir()
+    monkeypatch.chdir(tmp_path)
+    cfg = from_dict(SemanticsConfig, {"labels": "folder:labels"})
+    assert cfg.labels == f"folder:{(tmp_path / 'labels').resolve()}"
+    with pytest.raises(ConfigError, match=r"^semantics.labels: label folder 'nope' does not exist$"):
+        from_dict(SemanticsConfig, {"labels": "folder:nope"})
+
+
+def test_semantics_config_num_classes():
+    from semslam.config.typed import from_dict
+    from semslam.errors import ConfigError
+    from semslam.semantics.config import MAX_CLASSES, SemanticsConfig
+
+    assert SemanticsConfig().num_classes == 0
+    assert from_dict(SemanticsConfig, {"num_classes": MAX_CLASSES}).num_classes == MAX_CLASSES
+    for bad in (1, -3, MAX_CLASSES + 1):
+        with pytest.raises(ConfigError, match="semantics.num_classes"):
+            from_dict(SemanticsConfig, {"num_classes": bad})

@@ -30,12 +30,10 @@ class AppNode(Node):
             logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="%(name)s: %(message)s")
 
     def make_palette(self):
-        """The run's semantic palette (the same in every process)."""
-        from semslam.semantics.palette import Palette
-        from semslam_app.labels import DEFAULT_CLASSES
+        """The run's semantic palette (``semslam_app.labels.run_palette``: the same in every process)."""
+        from semslam_app.labels import run_palette
 
-        names = self.class_names
-        return Palette.create(len(names), names) if names else Palette.create(DEFAULT_CLASSES)
+        return run_palette(self, self.cfg.semantics)
 
     def say(self, message: str) -> None:
         """One line on stderr, prefixed with the role (the orchestrator's terminal shows it)."""

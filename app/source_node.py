@@ -4,12 +4,16 @@
 oldest unread slot (a slow tracker misses frames). Otherwise the ring waits for the tracker's
 ack before reusing a slot (lossless backpressure: nothing is dropped). A frame that fails to load
 is reported and skipped. ``runtime.preload`` reads every frame before the first is sent (see
-``RuntimeConfig``). After the last frame an end-of-stream message follows the frames; the
+``RuntimeConfig``). Each frame carries the labels of the configured label source
+(``semantics.labels``, see ``semslam_app.labels``): applied here, once, every consumer downstream
+sees the same labels; a missing label file fails that frame's load, and a label id outside the
+run's palette stops the run with an error naming the id and the frame. After the last frame an end-of-stream message follows the frames; the
 process then idles, keeping the ring alive, until the orchestrator stops it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Dict, List, Optional
 
@@ -19,7 +23,8 @@ from semslam.errors import DatasetError, SemslamError
 from semslam.ipc.messages import FrameMsg
 from semslam.ipc.shm import FrameRing
 from semslam_app.appnode import AppNode
-from semslam_app.messages import EndOfStreamMsg
+from semslam_app.labels import check_label_range, run_label_source, run_palette
+from semslam_app.messages import EndOfStreamMsg, RunLogMsg
 
 
 class SourceNode(AppNode):
@@ -27,6 +32,11 @@ class SourceNode(AppNode):
         from semslam_app.cli import open_configured_dataset
 
         self.seq = open_configured_dataset(self.cfg)
+        self.labels = run_label_source(self.seq, self.cfg.semantics)
+        self.palette = run_palette(self.seq, self.cfg.semantics)
+        if self.cfg.semantics.labels != "dataset":
+            self.notify(RunLogMsg(role=self.role, line=f"frames carry the labels of {self.cfg.semantics.labels} "
+                                                       f"(the evaluation scores against the dataset's)"))
         intr = self.seq.intrinsics
         self.realtime = self.cfg.runtime.realtime
         policy = self.cfg.transport.resolved_ring_policy(self.realtime)
@@ -68,13 +78,17 @@ class SourceNode(AppNode):
         return frames
 
     def _load(self, i: int):
-        """Frame ``i``, or None when it fails to load (recorded and reported once)."""
+        """Frame ``i`` with the run's labels, or None when it (or its label file) fails to load
+        (recorded and reported once). ``PaletteError`` for a label id outside the palette."""
         try:
-            return self.seq[i]
+            frame = self.seq[i]
+            labels = self.labels.labels(frame)
         except DatasetError as e:
             self.failed.append(i)
             self.say(f"frame {i} skipped: {e}")
             return None
+        check_label_range(labels, self.palette, i)
+        return dataclasses.replace(frame, semantic=labels)
 
     def _waiting(self) -> bool:
         # called while the ring waits for the tracker: a long wait (mapping backpressure) is not a hang

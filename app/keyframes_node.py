@@ -1,15 +1,17 @@
-"""The keyframe manager process: keyframe set, subspace assignment, Atlas, routing to workers.
+"""The keyframe manager process: keyframe set, subspace grids, Atlas, routing to workers, budgets.
 
-It wraps ``KeyframeManagerCore`` (assignment, re-assignment, Atlas) and ``TrainingCap`` (which
-workers train). For every (map, subspace) that gets its first keyframe it asks the orchestrator to
-start a worker, then feeds the worker its keyframes, pose updates and removals over the worker's
-own PUSH socket (queued by ZeroMQ until the worker binds). A worker that (re)starts says hello with
-the keyframes it holds; the manager answers with every keyframe of its subspace and the full
-assignment, so a worker restarted from its checkpoint loses nothing.
+It wraps ``KeyframeManagerCore`` (placement, assignment, re-assignment, Atlas) and ``TurnTable``
+(which workers train). For every (map, subspace) that gets its first keyframe it asks the
+orchestrator to start a worker with its cube (``semslam.keyframes.cube.Cube``), then feeds the
+worker its keyframes (posed in the map's grid frame, with the iterations this worker owes each
+new one: its share of ``runtime.iterations_per_keyframe`` by pixels), pose updates and removals
+over the worker's own PUSH socket (queued by ZeroMQ until the worker binds). A worker that
+(re)starts says hello with the keyframes it holds; the manager answers with every keyframe of its
+subspace and the full assignment, so a worker restarted from its checkpoint loses nothing.
 
 Lossless mode: a keyframe is acknowledged to the tracker once every worker it went to has spent
-its iteration budget on it. At the end of the stream, the active map's workers run their final
-refinement, at most the cap at a time; the manager reports done when all have finished.
+its share on it. At the end of the stream, the active map's workers run their final refinement
+(``runtime.final_iterations`` split by keyframes); the manager reports done when all finished.
 """
 
 from __future__ import annotations
@@ -22,13 +24,13 @@ from semslam.geometry import Intrinsics
 from semslam.ipc.keyframe_store import KeyframeRef, keyframe_arrays
 from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MapEventMsg, PoseUpdatesMsg,
                                   StatsMsg)
+from semslam.keyframes.grid import budget_split
 from semslam.keyframes.manager import KeyframeManagerCore, Routing
-from semslam.keyframes.subspace import key_id
-from semslam.mapping.worker_core import TrainingCap
-from semslam.tracking.base import MapEvent
+from semslam.keyframes.subspace import key_id, parse_key_id
+from semslam.mapping.worker_core import TurnTable
+from semslam.tracking.base import MapEvent, MapEventKind
 from semslam_app.appnode import AppNode
-from semslam_app.grid import SubspaceGrid
-from semslam_app.messages import (EndOfStreamMsg, KeyframeAckMsg, WorkerControlMsg, WorkerHelloMsg,
+from semslam_app.messages import (EndOfStreamMsg, KeyframeAckMsg, RunLogMsg, WorkerControlMsg, WorkerHelloMsg,
                                   WorkerRequestMsg)
 from semslam_app.supervisor import mapper_role
 
@@ -37,9 +39,8 @@ WorkerKey = Tuple[int, Tuple[int, int, int]]
 
 class KeyframesNode(AppNode):
     def setup(self) -> None:
-        self.core = KeyframeManagerCore(self.cfg.keyframes)  # works in each map's grid frame (see grid.py)
-        self.grid = SubspaceGrid(self.cfg.keyframes.subspace_size, self.cfg.runtime.subspace_anchor)
-        self.cap = TrainingCap(self.cfg.runtime.max_training_workers)
+        self.core = KeyframeManagerCore(self.cfg.keyframes)
+        self.turns = TurnTable(self.cfg.runtime.max_training_workers)
         self.realtime = self.cfg.runtime.realtime
         self.from_tracker = self.pull(self.endpoints.tracker)
         self.from_workers = self.pull(self.endpoints.workers_out, bind=True)
@@ -50,6 +51,10 @@ class KeyframesNode(AppNode):
         self.retired: Set[str] = set()
         self.pending: Dict[int, Set[str]] = {}  # keyframe id -> workers still spending its budget
         self.kf_msgs: Dict[int, KeyframeMsg] = {}  # the keyframe message of every keyframe held
+        self.fresh: Set[int] = set()  # keyframes not yet sent to any worker (their budget is still to give)
+        self.assigned: Dict[Tuple[int, str], int] = {}  # (keyframe, role) -> iterations owed on it
+        self.told_nearest: Set[int] = set()  # maps whose "no cube saw it" line was said
+        self.final_share: Dict[str, int] = {}  # role -> iterations of its final refinement
         self.ended = False
         self.finishing: Set[str] = set()
         self.finished: Set[str] = set()
@@ -63,17 +68,19 @@ class KeyframesNode(AppNode):
         role = self._role(wk)
         sock = self.worker_socks.get(role)
         if sock is None:
-            size = self.cfg.keyframes.subspace_size
-            lo, hi = self.grid.bounds(wk[0], wk[1])
-            self.send(self.to_orchestrator, WorkerRequestMsg(map_id=wk[0], subspace=key_id(wk[1]),
-                                                             center=self.grid.center(wk[0], wk[1]), bounds_min=lo,
-                                                             bounds_max=hi), timeout_s=float("inf"))
+            cube = self.core.cube(wk[0], wk[1])
+            self.send(self.to_orchestrator, WorkerRequestMsg(map_id=wk[0], subspace=key_id(wk[1]), cube=cube.to_dict()),
+                      timeout_s=float("inf"))
             # connect-side PUSH: messages queue until the worker binds its address
             sock = self.push(self.endpoints.worker(wk[0], key_id(wk[1])), hwm=100000)
             self.worker_socks[role] = sock
+            self.turns.add(role)
+            c = cube.local_to_map(np.zeros((1, 3)))[0]
+            self._log(f"map {wk[0]}: subspace {key_id(wk[1])}, a {cube.size:g} m cube (+ {cube.margin:g} m margin) "
+                      f"centred at ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) in the map frame")
             if self.viewer is not None:
                 self.publish(self.viewer, StatsMsg(role=self.role, values={
-                    "subspace": key_id(wk[1]), "map": int(wk[0]), "size": float(size)}))
+                    "subspace": key_id(wk[1]), "map": int(wk[0]), "cube": cube.to_dict()}))
         return sock
 
     def _to_worker(self, wk: WorkerKey, msg) -> None:
@@ -81,44 +88,81 @@ class KeyframesNode(AppNode):
             return
         self.send(self._worker(wk), msg, timeout_s=float("inf"))
 
+    def _log(self, line: str) -> None:
+        """A line in run.log (through the orchestrator) and on stderr."""
+        self.say(line)
+        self.send(self.to_orchestrator, RunLogMsg(role=self.role, line=line), timeout_s=float("inf"))
+
     def _command(self, role: str, command: str, iterations: int = 0) -> None:
         sock = self.worker_socks.get(role)
         if sock is not None and role not in self.retired:
             self.send(sock, WorkerControlMsg(command=command, iterations=iterations), timeout_s=float("inf"))
 
-    def _keyframe_for(self, kf_id: int) -> KeyframeMsg:
+    def _keyframe_for(self, kf_id: int, wk: WorkerKey, iterations: int = 0) -> KeyframeMsg:
+        """Keyframe ``kf_id`` as worker ``wk`` gets it: posed in its map's grid frame, with what it owes."""
         rec = self.core.keyframe(kf_id)
         base = self.kf_msgs[kf_id]
         return KeyframeMsg(keyframe_id=kf_id, map_id=rec.map_id, timestamp=rec.timestamp,
-                           T_world_cam=self.grid.to_world(rec.map_id, rec.T_world_cam),
-                           images=base.images, intrinsics=base.intrinsics)
+                           T_world_cam=self.core.cube(*wk).pose_to_grid(rec.T_world_cam),
+                           images=base.images, intrinsics=base.intrinsics, iterations=iterations)
+
+    def _budgets(self, routing: Routing) -> Dict[Tuple[int, WorkerKey], int]:
+        """Iterations each live worker owes each fresh keyframe of ``routing.added``: the keyframe's
+        budget split by its pixels in each cube (only over the workers it goes to)."""
+        by_kf: Dict[int, List[WorkerKey]] = {}
+        for wk, ids in routing.added.items():
+            for k in ids:
+                if k in self.fresh and self._role(wk) not in self.retired:
+                    by_kf.setdefault(k, []).append(wk)
+        out = {}
+        for k, wks in by_kf.items():
+            shares = self.core.keyframe(k).shares
+            split = budget_split(self.cfg.runtime.iterations_per_keyframe, {wk: shares.get(wk[1], 0.0) for wk in wks})
+            out.update({(k, wk): n for wk, n in split.items()})
+        return out
 
     def _route(self, routing: Routing, new_kf: Optional[int] = None) -> None:
+        """Send what ``routing`` says to the workers; ``new_kf``: the keyframe the tracker just gave
+        (lossless: acknowledged once every live worker spent its share on it)."""
         for wk in routing.start_workers:
             self._worker(wk)
-        # the cap first: a worker must know it trains before the keyframe it trains on arrives
-        fed = [self._role(wk) for wk in sorted(routing.added) if self._role(wk) not in self.retired]
-        if fed:
-            to_park, to_unpark = self.cap.fed(fed)
-            for r in to_park:
-                self._command(r, "park")
-            for r in to_unpark:
-                self._command(r, "unpark")
+        for k in routing.nearest:
+            m = self.core.keyframe(k).map_id
+            if m not in self.told_nearest:
+                self.told_nearest.add(m)
+                self._log(f"map {m}: keyframe {k} sees nothing inside any subspace: it goes to the nearest one "
+                          "(said once per map)")
+        budgets = self._budgets(routing)
+        for (k, wk), n in budgets.items():
+            self.assigned[(k, self._role(wk))] = n
+            self.turns.owe(self._role(wk), n)
+        # turns first: a worker must know whether it trains before the keyframe it trains on arrives
+        self._take_turns()
         for wk, ids in sorted(routing.removed.items()):
             self._to_worker(wk, KeyframeRemovedMsg(keyframe_ids=ids, map_id=wk[0]))
         for wk, ids in sorted(routing.updated.items()):
+            cube = self.core.cube(*wk)
             self._to_worker(wk, PoseUpdatesMsg(map_id=wk[0], poses={
-                k: self.grid.to_world(wk[0], self.core.keyframe(k).T_world_cam) for k in ids}))
+                k: cube.pose_to_grid(self.core.keyframe(k).T_world_cam) for k in ids}))
         for wk, ids in sorted(routing.added.items()):
-            role = self._role(wk)
-            if role in self.retired:
-                continue
             for k in ids:
-                if k == new_kf and not self.realtime:
-                    self.pending.setdefault(k, set()).add(role)
-                self._to_worker(wk, self._keyframe_for(k))
-        if new_kf is not None and not self.realtime and not self.pending.get(new_kf):
-            self._ack([new_kf])  # touched no live worker: nothing to wait for
+                self._to_worker(wk, self._keyframe_for(k, wk, budgets.get((k, wk), 0)))
+        self.fresh -= {k for ids in routing.added.values() for k in ids}
+        if new_kf is not None and not self.realtime:
+            owing = {self._role(wk) for (k, wk), n in budgets.items() if k == new_kf and n > 0}
+            if owing and new_kf not in routing.deferred:
+                self.pending[new_kf] = owing
+            else:
+                # waiting for its map's grid (its budget is given when the grid is placed), or no live
+                # worker owes it anything: the tracker need not wait
+                self._ack([new_kf])
+
+    def _take_turns(self) -> None:
+        to_park, to_unpark = self.turns.turns()
+        for r in to_park:
+            self._command(r, "park")
+        for r in to_unpark:
+            self._command(r, "unpark")
 
     def _ack(self, ids: List[int]) -> None:
         for k in ids:
@@ -130,7 +174,7 @@ class KeyframesNode(AppNode):
             role = self._role(wk)
             self._command(role, "retire")
             self.retired.add(role)
-            self.cap.retire(role)
+            self.turns.retire(role)
             self._release(role)
 
     def _release(self, role: str) -> None:
@@ -146,6 +190,8 @@ class KeyframesNode(AppNode):
     # --- tracker messages ------------------------------------------------------------------------
     def _on_tracker(self, msg) -> None:
         if isinstance(msg, MapEventMsg):
+            if msg.event == MapEventKind.NEW_MAP:
+                self._route(self.core.place_pending())  # the parked map's waiting keyframes get their grid
             change = self.core.on_map_event(MapEvent(kind=msg.event, map_id=msg.map_id, frame_index=msg.frame_index,
                                                      detail=msg.detail))
             self._retire(change.stop_workers + change.discard_workers)
@@ -163,48 +209,58 @@ class KeyframesNode(AppNode):
             arrays = keyframe_arrays(msg.images)
             intr = Intrinsics.from_dict(msg.intrinsics)
             self.kf_msgs[msg.keyframe_id] = msg
-            self.grid.anchor_map(msg.map_id, msg.T_world_cam)
-            routing = self.core.add_keyframe(msg.keyframe_id, msg.map_id, msg.timestamp,
-                                             self.grid.to_grid(msg.map_id, msg.T_world_cam), intr,
+            self.fresh.add(msg.keyframe_id)
+            routing = self.core.add_keyframe(msg.keyframe_id, msg.map_id, msg.timestamp, msg.T_world_cam, intr,
                                              depth=arrays["depth"], images=msg.images)
             self._route(routing, new_kf=msg.keyframe_id)
         elif isinstance(msg, PoseUpdatesMsg):
-            self._route(self.core.update_poses({k: self.grid.to_grid(msg.map_id, T) for k, T in msg.poses.items()}))
+            self._route(self.core.update_poses(msg.poses))
         elif isinstance(msg, KeyframeRemovedMsg):
             routing = self.core.remove_keyframes(msg.keyframe_ids)
             for k in msg.keyframe_ids:
                 self.kf_msgs.pop(k, None)
+                self.fresh.discard(k)
             self._route(routing)
         elif isinstance(msg, EndOfStreamMsg):
+            self._route(self.core.place_pending())  # a map with fewer keyframes than placement needs
             self.ended = True
-            active = [self._role(wk) for wk in self.core.workers() if self._role(wk) not in self.retired]
-            self.finishing = set(active)
-            for r in self.cap.finish_order(active):
-                self._command(r, "finish", self.cfg.runtime.final_iterations)
-            self.say(f"end of stream: {len(self.core)} keyframes in {len(self.worker_socks)} subspace(s); "
-                     f"final refinement of {len(active)} worker(s)")
+            live = [wk for wk in self.core.workers() if self._role(wk) not in self.retired]
+            self.finishing = {self._role(wk) for wk in live}
+            # the final refinement reaches every network, in proportion to its keyframes
+            split = budget_split(self.cfg.runtime.final_iterations,
+                                 {self._role(wk): float(len(self.core.keyframes_of(*wk))) for wk in live})
+            self.final_share = split
+            for r, n in sorted(split.items()):
+                self.turns.owe(r, n)
+                self._command(r, "finish", n)
+            self._take_turns()
+            self._log(f"end of stream: {len(self.core)} keyframes in {len(self.worker_socks)} subspace(s); final "
+                      f"refinement of {len(live)} worker(s): " + ", ".join(f"{r} {n}" for r, n in sorted(split.items())))
 
     # --- worker messages -------------------------------------------------------------------------
     def _on_worker(self, msg) -> None:
         if isinstance(msg, WorkerHelloMsg):
-            wk = (msg.map_id, tuple(int(v) for v in msg.subspace.split("_")))
+            wk = (msg.map_id, parse_key_id(msg.subspace))
             held = set(msg.keyframe_ids)
             ids = self.core.keyframes_of(wk[0], wk[1])
             sock = self._worker(wk)
-            for k in ids:
-                self.send(sock, self._keyframe_for(k), timeout_s=float("inf"))
-            self.send(sock, AssignMsg(map_id=wk[0], subspace=msg.subspace, keyframe_ids=ids,
-                                      removed=sorted(held - set(ids)), full=True, center=self.grid.center(wk[0], wk[1])),
-                      timeout_s=float("inf"))
             role = msg.role
-            if role not in self.cap.training:
+            for k in ids:
+                # a budget it had not finished is owed again (one it finished was acknowledged)
+                owes = self.assigned.get((k, role), 0) if role in self.pending.get(k, ()) else 0
+                self.send(sock, self._keyframe_for(k, wk, owes), timeout_s=float("inf"))
+            self.send(sock, AssignMsg(map_id=wk[0], subspace=msg.subspace, keyframe_ids=ids,
+                                      removed=sorted(held - set(ids)), full=True,
+                                      center=self.core.cube(*wk).center), timeout_s=float("inf"))
+            if role not in self.turns.training:
                 self._command(role, "park")
             if self.ended and role in self.finishing and role not in self.finished:
-                # restarted during the final phase: run it again if it was its turn
-                self._command(role, "finish", self.cfg.runtime.final_iterations)
+                # restarted during the final phase: it runs its share again
+                self._command(role, "finish", self.final_share.get(role, 0))
         elif isinstance(msg, KeyframeAckMsg):
             done = []
             for k in msg.keyframe_ids:
+                self.turns.paid(msg.role, self.assigned.pop((k, msg.role), 0))
                 roles = self.pending.get(k)
                 if roles is not None:
                     roles.discard(msg.role)
@@ -212,12 +268,12 @@ class KeyframesNode(AppNode):
                         done.append(k)
             if done:
                 self._ack(done)
+            self._take_turns()
         elif isinstance(msg, DoneMsg):
             if msg.role in self.finishing and msg.role not in self.finished:
                 self.finished.add(msg.role)
-                nxt = self.cap.next_to_finish()
-                if nxt is not None:
-                    self._command(nxt, "finish", self.cfg.runtime.final_iterations)
+                self.turns.settle(msg.role)
+                self._take_turns()
 
     # --- node ------------------------------------------------------------------------------------
     def step(self) -> bool:

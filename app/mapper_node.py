@@ -1,7 +1,8 @@
 """A mapper worker process: one neural field for one (map, subspace).
 
-The ``Mapper`` works in the subspace's local frame (centre c; poses in and outputs out are world
-coordinates). The worker trains by the ``WorkerSchedule`` (continuously in realtime mode, else the
+The ``Mapper`` works in the subspace's local frame (its cube's centre c in its map's grid frame,
+``semslam.keyframes.cube``): poses arrive in the grid frame, live meshes go to the viewer in the
+map frame. The worker trains by the ``WorkerSchedule`` (continuously in realtime mode, else the
 per-keyframe iteration budget, then the final refinement), publishes preview renders and a live
 mesh every K seconds, checkpoints every K seconds, when parked and at stop to
 ``maps/<map>/<subspace>/checkpoint.pt`` (written then renamed), and runs at a lower OS priority
@@ -19,11 +20,13 @@ from typing import List, Optional, Set
 
 import numpy as np
 
+from semslam.geometry import transform_points
 from semslam.ipc.errors import KeyframeMissingError, TransportError
 from semslam.ipc.keyframe_store import keyframe_arrays
 from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MeshMsg, PoseUpdatesMsg,
                                   PreviewMsg, StatsMsg)
 from semslam.ipc.shm import FrameRing
+from semslam.keyframes.cube import Cube
 from semslam.keyframes.subspace import parse_key_id
 from semslam.mapping.worker_core import StreamGate, WorkerSchedule
 from semslam_app import runfolder
@@ -73,14 +76,10 @@ class MapperNode(AppNode):
         self.map_id = int(self.spec.map_id)
         self.subspace = str(self.spec.subspace)
         self.key = parse_key_id(self.subspace)
-        # the subspace in the map frame, as the manager placed its grid (see semslam_app.grid)
-        ex = self.spec.extra
-        self.center = np.asarray(ex["center"], dtype=np.float64)
-        self.cube_min = np.asarray(ex["bounds_min"], dtype=np.float64)
-        self.cube_max = np.asarray(ex["bounds_max"], dtype=np.float64)
-        margin = self.cfg.keyframes.margin
-        self.bounds_min = self.cube_min - margin
-        self.bounds_max = self.cube_max + margin
+        # the subspace as the manager placed it: the network lives in its map's grid frame
+        self.cube = Cube.from_dict(self.spec.extra["cube"])
+        self.center = self.cube.center
+        self.bounds_min, self.bounds_max = self.cube.bounds(grown=True)
         self.palette = self.make_palette()
         self.dir = runfolder.subspace_dir(self.run_dir, self.map_id, self.subspace)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -99,9 +98,10 @@ class MapperNode(AppNode):
             self.mapper = Mapper(self.cfg.mapping, self.intrinsics, self.bounds_min, self.bounds_max,
                                  centre=self.center, device=device, seed=self.cfg.seed)
         now = time.monotonic()
-        self.sched = WorkerSchedule(realtime=rt.realtime, iterations_per_keyframe=rt.iterations_per_keyframe,
-                                    checkpoint_every_s=rt.checkpoint_every_s, preview_every_s=rt.preview_every_s,
-                                    mesh_every_s=rt.mesh_every_s, now=now)
+        self.sched = WorkerSchedule(realtime=rt.realtime, checkpoint_every_s=rt.checkpoint_every_s,
+                                    preview_every_s=rt.preview_every_s, mesh_every_s=rt.mesh_every_s,
+                                    idle_training=rt.idle_training, now=now)
+        self.train_s = 0.0  # seconds spent in training steps (metrics.json run.workers)
         self.feed = self.pull(self.endpoints.worker(self.map_id, self.subspace), bind=True, hwm=100000)
         self.out = self.push(self.endpoints.workers_out)
         self.viewer = self.pub(self.endpoints.viewer) if self.cfg.viewer.mode != "none" else None
@@ -144,7 +144,7 @@ class MapperNode(AppNode):
             self.latest_pose = msg.T_world_cam
             is_new = k not in self.trained
             self.trained.add(k)
-            self._ack(self.sched.on_keyframe(k, is_new, added))
+            self._ack(self.sched.on_keyframe(k, is_new, added, msg.iterations))
         elif isinstance(msg, PoseUpdatesMsg):
             for k, T in msg.poses.items():
                 if k in m.keyframe_ids:
@@ -163,7 +163,7 @@ class MapperNode(AppNode):
                     self.sched.on_removed()
         elif isinstance(msg, WorkerControlMsg):
             if msg.command == "park":
-                self._ack(self.sched.park())
+                self.sched.park()
                 self._checkpoint()
             elif msg.command == "unpark":
                 self.sched.unpark()
@@ -181,8 +181,7 @@ class MapperNode(AppNode):
         t0 = time.monotonic()
         save_mapper(self.mapper, self.ckpt)
         runfolder.write_json_atomic(self.dir / STATE_FILE, {
-            "keyframes": sorted(self.trained), "iterations": self.mapper.iterations,
-            "center": self.center.tolist(), "cube_min": self.cube_min.tolist(), "cube_max": self.cube_max.tolist()})
+            "keyframes": sorted(self.trained), "iterations": self.mapper.iterations, **self.cube.to_dict()})
         now = time.monotonic()
         self.sched.did("checkpoint", now, now - t0)
 
@@ -197,7 +196,7 @@ class MapperNode(AppNode):
                                              images={"rgb": r["rgb"], "depth": r["depth"],
                                                      "semantic": r.get("semantic_rgb")},
                                              step=self.mapper.iterations, losses={"loss": self.last_loss},
-                                             T_world_cam=self.latest_pose))
+                                             T_world_cam=self.cube.pose_to_map(self.latest_pose)))
         now = time.monotonic()
         self.sched.did("preview", now, now - t0)
 
@@ -233,6 +232,7 @@ class MapperNode(AppNode):
         self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
         if self.viewer is not None:
             v, f, c = mesh_arrays(mesh)
+            v = transform_points(self.cube.T_map_grid, v).astype(v.dtype)  # the viewer shows the map frame
             sc = mesh_arrays(sem)[2] if sem is not None else None
             self.publish(self.viewer, MeshMsg(map_id=self.map_id, subspace=self.subspace, vertices=v, faces=f,
                                               colors=c, semantic_colors=sc))
@@ -274,6 +274,7 @@ class MapperNode(AppNode):
             stats = self.mapper.step(n)
             self.last_loss = stats.loss
             # aim at about half a second per step so control messages are seen promptly
+            self.train_s += stats.seconds
             per_it = stats.seconds / max(1, n)
             self.chunk = int(np.clip(0.5 / max(per_it, 1e-3), 1, 50))
             self._ack(self.sched.ran(n))
@@ -314,7 +315,8 @@ class MapperNode(AppNode):
     def summary(self) -> dict:
         m = getattr(self, "mapper", None)
         return {"iterations": int(m.iterations) if m else 0, "keyframes": len(m.keyframe_ids) if m else 0,
-                "map_id": self.map_id if m else -1, "subspace": getattr(self, "subspace", "")}
+                "map_id": self.map_id if m else -1, "subspace": getattr(self, "subspace", ""),
+                "train_s": round(getattr(self, "train_s", 0.0), 1)}
 
     def teardown(self) -> None:
         if getattr(self, "ring", None) is not None:

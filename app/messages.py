@@ -10,16 +10,14 @@ meshes...). These are the application's control messages between its processes:
   answers with every keyframe of the worker's subspace it lacks and the full assignment.
 - ``WorkerControlMsg``: manager -> worker: ``park``, ``unpark``, ``finish`` (final refinement, then
   checkpoint, mesh, done), ``retire`` (map became non-active: checkpoint, mesh, exit).
-- ``WorkerRequestMsg``: manager -> orchestrator: start the worker of (map, subspace) with centre c.
+- ``WorkerRequestMsg``: manager -> orchestrator: start the worker of (map, subspace) with its cube.
 - ``RunLogMsg``: any process -> orchestrator: a line for run.log (loop closures, new maps).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar, List, Optional
-
-import numpy as np
+from typing import Any, ClassVar, Dict, List
 
 from semslam.ipc.messages import Message, register
 
@@ -93,17 +91,12 @@ class RunLogMsg(Message):
 @register
 @dataclass
 class WorkerRequestMsg(Message):
+    """keyframe manager -> orchestrator: start the worker of (``map_id``, ``subspace``);
+    ``cube``: its ``semslam.keyframes.cube.Cube.to_dict()`` (where its network sits)."""
+
     KIND: ClassVar[str] = "app.worker_request"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     map_id: int
     subspace: str
-    center: Optional[np.ndarray] = None
-    bounds_min: Optional[np.ndarray] = None
-    bounds_max: Optional[np.ndarray] = None
-
-    def __post_init__(self) -> None:
-        for name in ("center", "bounds_min", "bounds_max"):
-            v = getattr(self, name)
-            if v is not None:
-                setattr(self, name, np.asarray(v, dtype=np.float64).reshape(3))
+    cube: Dict[str, Any] = field(default_factory=dict)

@@ -152,9 +152,8 @@ class Orchestrator:
             self.log(f"{msg.role}: {msg.line}")
         elif isinstance(msg, WorkerRequestMsg):
             role = mapper_role(msg.map_id, msg.subspace)
-            if msg.center is not None:
-                self.worker_info[role] = {"center": msg.center.tolist(), "bounds_min": msg.bounds_min.tolist(),
-                                          "bounds_max": msg.bounds_max.tolist()}
+            if msg.cube:
+                self.worker_info[role] = {"cube": msg.cube}
             if role not in self.procs and not self.stopping:
                 self.start(role, msg.map_id, msg.subspace)
 

@@ -11,12 +11,15 @@ class RuntimeConfig:
     """Orchestrator and process settings.
 
     Pace: ``realtime`` plays the source at the dataset's frame rate and the tracker never waits for
-    mapping. Without it the source runs as fast as tracking goes (lossless backpressure) and every
-    mapper worker trains ``iterations_per_keyframe`` iterations for each keyframe it receives before
-    the tracker may hand over the next keyframe; ``final_iterations`` more per worker at the end.
+    mapping. Without it the source runs as fast as tracking goes (lossless backpressure): each
+    keyframe buys ``iterations_per_keyframe`` iterations, split over the networks it feeds in
+    proportion to its pixels in each, and the tracker hands over the next keyframe once they ran.
+    At the end ``final_iterations`` more are split over the networks in proportion to their
+    keyframes. With ``idle_training`` a worker owed nothing trains on while others work (a lossless
+    run waits for them anyway; in realtime workers always train on).
 
-    Workers: at most ``max_training_workers`` train at once (the most recently fed ones); the others
-    are parked (checkpointed, idle until they get keyframes again). Workers run at ``worker_nice``
+    Workers: at most ``max_training_workers`` train at once, those owed the most iterations; the
+    others are parked (checkpointed, holding their owed work until their turn). Workers run at ``worker_nice``
     (added to their OS niceness) and, with ``worker_sched_idle`` (Linux), under the SCHED_IDLE
     policy, so the tracker keeps its pace on a small CPU: a niced thread still holds a core until
     the scheduler's next tick when a tracker thread wakes up, an idle-policy thread gives it up at
@@ -43,11 +46,9 @@ class RuntimeConfig:
     """
 
     realtime: bool = False
-    # where each map's subspace grid sits: its first keyframe camera at the centre of cube (0, 0, 0),
-    # or the grid of the map frame itself ("world": cube corners on multiples of the size)
-    subspace_anchor: Literal["first_keyframe", "world"] = "first_keyframe"
-    iterations_per_keyframe: int = 20
-    final_iterations: int = 100
+    iterations_per_keyframe: int = 40
+    final_iterations: int = 600
+    idle_training: bool = True
     max_training_workers: int = 2
     worker_nice: int = 10
     worker_sched_idle: bool = True

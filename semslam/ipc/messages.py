@@ -126,7 +126,8 @@ class KeyframeMsg(Message):
 
     ``images``: a ``KeyframeRef`` into the keyframe store (same host) or a dict ``rgb``/``depth``/
     ``semantic`` -> array (inline, for remote workers; also what the tracker sends the manager
-    before the store holds it). ``intrinsics``: fx, fy, cx, cy, width, height.
+    before the store holds it). ``intrinsics``: fx, fy, cx, cy, width, height. ``iterations``
+    (manager -> worker): the iterations this worker owes the keyframe, its share of the budget.
     """
 
     KIND: ClassVar[str] = "keyframe"
@@ -138,6 +139,7 @@ class KeyframeMsg(Message):
     T_world_cam: np.ndarray
     images: Any  # KeyframeRef | Dict[str, ArrayField]; Any to avoid an import cycle with the store
     intrinsics: Dict[str, float] = field(default_factory=dict)
+    iterations: int = 0
 
     def __post_init__(self) -> None:
         self.T_world_cam = _pose(self.T_world_cam, f"keyframe {self.keyframe_id} T_world_cam", optional=False)

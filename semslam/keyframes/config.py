@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import List, Literal
 
 from semslam.errors import ConfigError
 
@@ -16,15 +17,29 @@ class KeyframesConfig:
       ``near`` is also where the free-space part of every ray starts.
     - ``stride``: pixel stride of the depth subsampling used for assignment (every stride-th row
       and column); the manager keeps only these back-projected points per keyframe.
-    - ``margin``: metres; a keyframe also goes to a subspace whose cube grown by ``margin`` it
-      touches, so neighbouring networks overlap where their meshes meet.
+    - ``margin``: metres; each network covers its cube grown by ``margin`` and a keyframe also
+      goes to a subspace whose grown cube holds its pixels, so neighbouring networks overlap where
+      their meshes meet, and a room up to ``subspace_size + 2 margin`` fits one network.
+    - ``placement``: ``auto`` (cubes placed from the observed surface, square to the floor and
+      walls), ``user`` (``cubes``: centres in the map frame) or ``lattice`` (the map frame's grid,
+      a cube wherever a frustum reaches); see ``semslam.keyframes.grid``.
+    - ``placement_keyframes``: ``auto`` places a map's grid once it has this many keyframes (or
+      at the end of the stream); until then its keyframes wait (acknowledged, budgets kept).
+    - ``min_share``: ``auto`` starts a further cube when at least this fraction of the map's
+      observed surface lies in it and outside every existing cube.
+    - ``keyframe_share``: a keyframe feeds each cube that holds at least this fraction of its pixels.
     """
 
     subspace_size: float = 5.0
     near: float = 0.1
     far: float = 4.0
     stride: int = 16
-    margin: float = 0.1
+    margin: float = 0.25
+    placement: Literal["auto", "user", "lattice"] = "auto"
+    cubes: List[List[float]] = field(default_factory=list)
+    placement_keyframes: int = 3
+    min_share: float = 0.05
+    keyframe_share: float = 0.02
 
     def __post_init__(self) -> None:
         if not self.subspace_size > 0:
@@ -36,3 +51,13 @@ class KeyframesConfig:
             raise ConfigError(f"keyframes.stride must be >= 1, got {self.stride}")
         if not 0 <= self.margin < self.subspace_size / 2:
             raise ConfigError(f"keyframes.margin must be in [0, subspace_size / 2), got {self.margin}")
+        if self.placement == "user" and not self.cubes:
+            raise ConfigError("keyframes.placement: user needs keyframes.cubes (a list of [x, y, z] centres)")
+        for i, c in enumerate(self.cubes):
+            if len(c) != 3:
+                raise ConfigError(f"keyframes.cubes[{i}] must be [x, y, z], got {list(c)}")
+        if self.placement_keyframes < 1:
+            raise ConfigError(f"keyframes.placement_keyframes must be >= 1, got {self.placement_keyframes}")
+        for name in ("min_share", "keyframe_share"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ConfigError(f"keyframes.{name} must be in [0, 1), got {getattr(self, name)}")

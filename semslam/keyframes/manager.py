@@ -5,9 +5,11 @@ stores the images (``images`` is an opaque handle here, e.g. a shared-memory ref
 keyframes and pose updates to the mapper workers named in each ``Routing``, and starts or stops
 workers as ``Routing.start_workers`` and ``AtlasChange`` say.
 
-Assignment: each keyframe goes to every subspace of its map that its frustum touches (see
-``semslam.keyframes.frustum``); the manager keeps the keyframe's subsampled camera-frame ray ends
-so a pose update re-assigns it without the depth image.
+Assignment: each map has its own subspace grid (``semslam.keyframes.grid.MapGrid``: its frame,
+its cubes, which cubes a keyframe feeds and with what share of its budget); the manager keeps
+each keyframe's subsampled camera-frame ray ends so a pose update re-assigns it without the depth
+image. With ``auto`` placement a map's first keyframes wait (``Routing.deferred``) until its grid
+is placed from them; they are then routed like any other.
 
 Workers of parked (non-active) maps are not started by routing: updates for their keyframes are
 still reported (in ``updated`` / ``added`` / ``removed``) so the caller can queue them or let a
@@ -19,15 +21,18 @@ its first keyframe that way is listed in ``new_parked_workers`` (it starts with 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, FrozenSet, Iterable, List, Mapping, Optional, Set
+from typing import Any, Dict, FrozenSet, Iterable, List, Mapping, Optional
 
 import numpy as np
 
-from semslam.geometry import Intrinsics, check_rigid
+from semslam.geometry import Intrinsics, check_rigid, transform_points
 from semslam.keyframes.atlas import Atlas, AtlasChange, WorkerKey
 from semslam.keyframes.config import KeyframesConfig
-from semslam.keyframes.frustum import keys_of_rays, ray_endpoints_cam
-from semslam.keyframes.subspace import SubspaceKey, sorted_keys, subspace_center
+from semslam.keyframes.cube import Cube
+from semslam.keyframes.frustum import ray_endpoints_cam
+from semslam.keyframes.grid import MapGrid, PendingKeyframe
+from semslam.keyframes.placement import depth_normals_cam
+from semslam.keyframes.subspace import SubspaceKey, sorted_keys
 from semslam.tracking.base import MapEvent, MapEventKind, TrackingOutput
 
 
@@ -36,7 +41,9 @@ class KeyframeRecord:
     """One keyframe as the manager knows it.
 
     ``T_world_cam: (4, 4)`` float64 in its map's frame; ``ends_cam: (R, 3)`` float32 subsampled
-    ray ends used for (re-)assignment; ``images``: the caller's handle to its RGB/depth/semantics.
+    ray ends used for (re-)assignment (``has_depth``: measured surface, not a near/far frustum);
+    ``shares``: subspace key -> fraction of its iteration budget; ``images``: the caller's handle
+    to its RGB/depth/semantics.
     """
 
     id: int
@@ -47,6 +54,8 @@ class KeyframeRecord:
     ends_cam: np.ndarray
     subspaces: FrozenSet[SubspaceKey]
     images: Any = None
+    has_depth: bool = True
+    shares: Dict[SubspaceKey, float] = field(default_factory=dict)
 
 
 def _add(d: Dict[WorkerKey, List[int]], wk: WorkerKey, kf_id: int) -> None:
@@ -64,6 +73,8 @@ class Routing:
     - ``new_parked_workers``: subspaces of a non-active map that got their first keyframe (a pose
       correction moved one there); no worker is started for them until that map is active again.
     - ``unknown``: ids in a pose update or removal that the manager does not hold.
+    - ``deferred``: new keyframes waiting for their map's grid to be placed (nothing to train yet).
+    - ``nearest``: keyframes that saw nothing inside any cube and went to the nearest one.
     """
 
     added: Dict[WorkerKey, List[int]] = field(default_factory=dict)
@@ -72,6 +83,8 @@ class Routing:
     start_workers: List[WorkerKey] = field(default_factory=list)
     new_parked_workers: List[WorkerKey] = field(default_factory=list)
     unknown: List[int] = field(default_factory=list)
+    deferred: List[int] = field(default_factory=list)
+    nearest: List[int] = field(default_factory=list)
 
     def merge(self, other: "Routing") -> "Routing":
         """Append ``other``'s entries to this routing (in place) and return it."""
@@ -81,12 +94,14 @@ class Routing:
         self.start_workers.extend(w for w in other.start_workers if w not in self.start_workers)
         self.new_parked_workers.extend(w for w in other.new_parked_workers if w not in self.new_parked_workers)
         self.unknown.extend(other.unknown)
+        self.deferred.extend(other.deferred)
+        self.nearest.extend(other.nearest)
         return self
 
     @property
     def empty(self) -> bool:
         return not (self.added or self.updated or self.removed or self.start_workers or self.new_parked_workers
-                    or self.unknown)
+                    or self.unknown or self.deferred)
 
     def workers(self) -> List[WorkerKey]:
         """Every worker this routing has something for."""
@@ -108,6 +123,7 @@ class KeyframeManagerCore:
         self.config = config or KeyframesConfig()
         self.atlas = Atlas()
         self._keyframes: Dict[int, KeyframeRecord] = {}
+        self._grids: Dict[int, MapGrid] = {}
 
     # -- queries ------------------------------------------------------------------------------------
 
@@ -142,9 +158,15 @@ class KeyframeManagerCore:
         """Workers (subspaces that ever had a keyframe) of ``map_id``, by default the active map."""
         return self.atlas.workers(self.active_map if map_id is None else map_id)
 
-    def center(self, key: SubspaceKey) -> np.ndarray:
-        """Centre ``c: (3,)`` of subspace ``key`` (its network's local origin)."""
-        return subspace_center(key, self.config.subspace_size)
+    def grid(self, map_id: int) -> MapGrid:
+        """The subspace grid of map ``map_id`` (created empty, unplaced, when first asked)."""
+        if map_id not in self._grids:
+            self._grids[map_id] = MapGrid(self.config)
+        return self._grids[map_id]
+
+    def cube(self, map_id: int, key: SubspaceKey) -> Cube:
+        """Subspace ``key`` of map ``map_id``: its cube and grid frame (what its worker is given)."""
+        return self.grid(map_id).cube(key)
 
     # -- changes ------------------------------------------------------------------------------------
 
@@ -162,14 +184,49 @@ class KeyframeManagerCore:
         T = check_rigid(T_world_cam, f"pose of keyframe {kf_id}")
         cfg = self.config
         ends = ray_endpoints_cam(depth, intrinsics, cfg.far, cfg.stride)
-        keys = self._keys(ends, T)
-        self._keyframes[kf_id] = KeyframeRecord(kf_id, map_id, float(timestamp), T, intrinsics, ends,
-                                                frozenset(keys), images)
+        has_depth = depth is not None and bool(np.any(np.isfinite(depth) & (np.asarray(depth) > 0)))
+        rec = KeyframeRecord(kf_id, map_id, float(timestamp), T, intrinsics, ends, frozenset(), images, has_depth)
+        self._keyframes[kf_id] = rec
+        grid = self.grid(map_id)
         routing = Routing()
-        info = self.atlas.map(map_id)
-        for key in sorted_keys(keys):
-            self._assign(info, key, kf_id, routing)
+        if not grid.placed:
+            normals = depth_normals_cam(depth, intrinsics, max(1, cfg.stride // 2)) if has_depth else np.zeros((0, 3))
+            grid.pending.append(PendingKeyframe(kf_id, transform_points(T, ends) if has_depth else np.zeros((0, 3)),
+                                                normals @ T[:3, :3].T, T[:3, 3].copy(), -T[:3, 1]))
+            routing.deferred.append(kf_id)
+            if len(grid.pending) >= cfg.placement_keyframes:
+                routing.merge(self._place(map_id))
+            return routing
+        self._route_new(rec, routing)
         return routing
+
+    def place_pending(self) -> Routing:
+        """Place the grid of every map whose keyframes still wait (the end of the stream, a new map)."""
+        routing = Routing()
+        for map_id in sorted(self._grids):
+            if not self._grids[map_id].placed and self._grids[map_id].pending:
+                routing.merge(self._place(map_id))
+        return routing
+
+    def _place(self, map_id: int) -> Routing:
+        grid = self.grid(map_id)
+        waiting = [p.kf_id for p in grid.pending if p.kf_id in self._keyframes]
+        grid.place()
+        grid.pending = []
+        routing = Routing()
+        for kf_id in waiting:
+            self._route_new(self._keyframes[kf_id], routing)
+        return routing
+
+    def _route_new(self, rec: KeyframeRecord, routing: Routing) -> None:
+        a = self.grid(rec.map_id).assign(rec.ends_cam, rec.T_world_cam, rec.has_depth, learn=True)
+        rec.shares = a.shares
+        rec.subspaces = frozenset(a.shares)
+        if a.nearest:
+            routing.nearest.append(rec.id)
+        info = self.atlas.map(rec.map_id)
+        for key in sorted_keys(a.shares):
+            self._assign(info, key, rec.id, routing)
 
     def update_poses(self, updates: Mapping[int, np.ndarray]) -> Routing:
         """Apply new poses ``{kf id: (4, 4) T_world_cam}`` and re-assign the moved keyframes."""
@@ -180,8 +237,17 @@ class KeyframeManagerCore:
                 routing.unknown.append(kf_id)
                 continue
             rec.T_world_cam = check_rigid(updates[kf_id], f"pose update of keyframe {kf_id}")
-            new = self._keys(rec.ends_cam, rec.T_world_cam)
-            old = rec.subspaces
+            grid = self.grid(rec.map_id)
+            if not grid.placed:  # still waiting for placement: only its recorded surface moves
+                for p in grid.pending:
+                    if p.kf_id == kf_id:
+                        T = rec.T_world_cam
+                        p.points_map = transform_points(T, rec.ends_cam) if rec.has_depth else p.points_map
+                        p.camera_map, p.up_map = T[:3, 3].copy(), -T[:3, 1]
+                continue
+            a = grid.assign(rec.ends_cam, rec.T_world_cam, rec.has_depth, learn=False)
+            new, old = frozenset(a.shares), rec.subspaces
+            rec.shares = a.shares
             info = self.atlas.map(rec.map_id)
             for key in sorted_keys(old & new):
                 _add(routing.updated, (rec.map_id, key), kf_id)
@@ -190,7 +256,7 @@ class KeyframeManagerCore:
                 _add(routing.removed, (rec.map_id, key), kf_id)
             for key in sorted_keys(new - old):
                 self._assign(info, key, kf_id, routing)
-            rec.subspaces = frozenset(new)
+            rec.subspaces = new
         return routing
 
     def remove_keyframe(self, kf_id: int) -> Routing:
@@ -205,6 +271,9 @@ class KeyframeManagerCore:
             if rec is None:
                 routing.unknown.append(kf_id)
                 continue
+            grid = self._grids.get(rec.map_id)
+            if grid is not None:
+                grid.pending = [p for p in grid.pending if p.kf_id != kf_id]
             info = self.atlas.map(rec.map_id)
             for key in sorted_keys(rec.subspaces):
                 info.subspaces[key].discard(kf_id)
@@ -223,6 +292,7 @@ class KeyframeManagerCore:
             for kf_id in removed:
                 del self._keyframes[kf_id]
             self.atlas.maps[prev].subspaces.clear()
+            self._grids.pop(prev, None)  # a reset map's grid is placed anew
             change = self.atlas.activate(event.map_id)
             change.stop_workers = []  # nothing of a discarded map is kept
             change.discard_workers = discarded
@@ -251,10 +321,6 @@ class KeyframeManagerCore:
         return step
 
     # -- internals ----------------------------------------------------------------------------------
-
-    def _keys(self, ends_cam: np.ndarray, T_world_cam: np.ndarray) -> Set[SubspaceKey]:
-        cfg = self.config
-        return keys_of_rays(ends_cam, T_world_cam, size=cfg.subspace_size, near=cfg.near, margin=cfg.margin)
 
     def _assign(self, info, key: SubspaceKey, kf_id: int, routing: Routing) -> None:
         new_worker = key not in info.subspaces

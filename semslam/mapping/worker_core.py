@@ -3,16 +3,16 @@
 - ``WorkerSchedule``: what one worker does next: how many training iterations it may run now,
   which keyframes' iteration budgets are spent (the acks that give the tracker its backpressure
   in lossless mode), when a checkpoint, a preview and a mesh are due, and the final refinement.
-- ``TrainingCap``: which workers may train at once (the most recently fed ones), and the order in
-  which parked workers run their final refinement.
+- ``TurnTable``: which workers may train at once: those owed the most work (iterations of
+  keyframe budgets and final refinements not yet run), so none starves and none is waived.
 - ``StreamGate``: the realtime ``yield`` policy (train only while no frames arrive).
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, field
-from typing import Deque, Dict, Iterable, List, Optional, Set, Tuple
+from typing import Deque, Dict, List, Optional, Set, Tuple
 
 
 @dataclass
@@ -44,18 +44,21 @@ class StreamGate:
 class WorkerSchedule:
     """The training schedule of one mapper worker.
 
-    Realtime: train continuously while there is at least one keyframe (the tracker never waits).
-    Lossless: each *new* keyframe adds ``iterations_per_keyframe`` owed iterations; once they are run
-    the keyframe is acknowledged (``ran`` returns its id); a keyframe the worker already holds (sent
-    again after a restart) or one received while parked is acknowledged at once. ``finish(n)`` starts
-    the final refinement of ``n`` iterations; ``finished`` is then true once they ran.
+    Each *new* keyframe comes with the iterations this worker owes it (its share of the keyframe's
+    budget, chosen by the keyframe manager); once they have run the keyframe is acknowledged
+    (``ran`` returns its id): in lossless mode that is the tracker's backpressure. A keyframe the
+    worker already holds (sent again after a restart), or one that owes nothing, is acknowledged at
+    once. With nothing owed the worker trains on while ``idle_training`` (always in realtime mode)
+    and it is not parked. Parking (not its turn) holds training but waives nothing. ``finish(n)``
+    starts the final refinement of ``n`` iterations; ``finished`` is then true once they and every
+    owed budget ran.
     """
 
     realtime: bool
-    iterations_per_keyframe: int
     checkpoint_every_s: float
     preview_every_s: float
     mesh_every_s: float
+    idle_training: bool = True
     now: float = 0.0
     parked: bool = False
     num_keyframes: int = 0
@@ -75,36 +78,37 @@ class WorkerSchedule:
                        "mesh": self.mesh_every_s}
 
     # --- inputs ----------------------------------------------------------------------------------
-    def on_keyframe(self, kf_id: int, is_new: bool, added: bool) -> List[int]:
-        """A keyframe arrived: ``is_new``, never trained on (it owes a budget); ``added``, the mapper
-        did not hold it (a restarted worker gets its trained keyframes again: added, not new).
-        Returns ids to ack now."""
+    def on_keyframe(self, kf_id: int, is_new: bool, added: bool, iterations: int) -> List[int]:
+        """A keyframe arrived: ``is_new``, never trained on; ``added``, the mapper did not hold it (a
+        restarted worker gets its trained keyframes again: added, not new); ``iterations``: what this
+        worker owes it. Returns ids to ack now."""
         if added:
             self.num_keyframes += 1
-        if self.realtime or not is_new or self.parked or self.iterations_per_keyframe == 0:
+        if not is_new or iterations <= 0:
             return [int(kf_id)]
-        self._owed.append([int(kf_id), self.iterations_per_keyframe])
+        self._owed.append([int(kf_id), int(iterations)])
         return []
 
     def on_removed(self) -> None:
         self.num_keyframes = max(0, self.num_keyframes - 1)
 
-    def park(self) -> List[int]:
-        """Stop training (the cap is reached); owed budgets are waived and acked."""
+    def park(self) -> None:
+        """Not this worker's turn: hold training (owed budgets stay owed)."""
         self.parked = True
-        acks = [kf for kf, _ in self._owed]
-        self._owed.clear()
-        return acks
 
     def unpark(self) -> None:
         self.parked = False
 
     def finish(self, iterations: int) -> None:
-        """Start the final refinement (runs even when parked: the cap's turn order decides when)."""
+        """Start the final refinement of ``iterations`` (after what is still owed)."""
         self._final_left = max(0, int(iterations))
-        self.parked = False
 
     # --- decisions -------------------------------------------------------------------------------
+    @property
+    def owed(self) -> int:
+        """Iterations still owed: keyframe budgets plus what is left of the final refinement."""
+        return sum(r for _, r in self._owed) + (self._final_left or 0)
+
     @property
     def finishing(self) -> bool:
         return self._final_left is not None
@@ -115,15 +119,13 @@ class WorkerSchedule:
 
     def iterations_allowed(self, chunk: int) -> int:
         """How many iterations to run in the next step (0: nothing to train now)."""
-        if self.num_keyframes == 0:
+        if self.num_keyframes == 0 or self.parked:
             return 0
         if self._owed:
             return min(chunk, self._owed[0][1])
         if self._final_left is not None:
             return min(chunk, self._final_left)
-        if self.realtime and not self.parked:
-            return chunk
-        return 0
+        return chunk if (self.realtime or self.idle_training) else 0
 
     def ran(self, n: int) -> List[int]:
         """``n`` iterations ran; returns the keyframe ids whose budget is now spent."""
@@ -163,43 +165,58 @@ class WorkerSchedule:
 
 
 @dataclass
-class TrainingCap:
-    """At most ``max_training`` workers train at once: the most recently fed ones.
+class TurnTable:
+    """At most ``max_training`` workers train at once: those owed the most work.
 
-    ``fed(roles)`` records that these workers just received keyframes and returns
-    ``(to_park, to_unpark)``. ``retire(role)`` removes a worker (its map became non-active or it
-    finished). For the final refinement, ``finish_order(roles)`` starts up to the cap and
-    ``next_to_finish()`` hands out the rest one by one as others complete.
+    The manager records what it asks of each worker (``owe``: a keyframe's share of its budget, a
+    final refinement) and what was done (``paid``); ``turns()`` returns ``(to_park, to_unpark)``
+    so that the workers with the largest debt train (ties: the most recently fed). Free slots go
+    to the most recently fed workers with no debt (they train on, see ``WorkerSchedule``). A
+    worker's debt only ever shrinks by its own work, so every owed iteration gets its turn.
     """
 
     max_training: int
-    _recent: "OrderedDict[str, None]" = field(default_factory=OrderedDict)
+    _owed: Dict[str, int] = field(default_factory=dict)
+    _fed_at: Dict[str, int] = field(default_factory=dict)
+    _clock: int = 0
     _training: Set[str] = field(default_factory=set)
-    _finish_queue: Deque[str] = field(default_factory=deque)
 
-    def fed(self, roles: Iterable[str]) -> Tuple[List[str], List[str]]:
-        for r in roles:
-            self._recent.pop(r, None)
-            self._recent[r] = None
-        want = set(list(self._recent)[-self.max_training:])
-        to_park = sorted(self._training - want)
-        to_unpark = sorted(want - self._training)
-        self._training = want
-        return to_park, to_unpark
+    def add(self, role: str) -> None:
+        """A worker exists (started, or restarted and parked until its turn)."""
+        self._owed.setdefault(role, 0)
+        self._fed_at.setdefault(role, -1)
+
+    def owe(self, role: str, iterations: int) -> None:
+        self.add(role)
+        self._owed[role] += max(0, int(iterations))
+        self._clock += 1
+        self._fed_at[role] = self._clock
+
+    def paid(self, role: str, iterations: int) -> None:
+        if role in self._owed:
+            self._owed[role] = max(0, self._owed[role] - max(0, int(iterations)))
+
+    def settle(self, role: str) -> None:
+        """``role`` has nothing left to do (it reported its final refinement done)."""
+        if role in self._owed:
+            self._owed[role] = 0
+
+    def owed(self, role: str) -> int:
+        return self._owed.get(role, 0)
+
+    def retire(self, role: str) -> None:
+        self._owed.pop(role, None)
+        self._fed_at.pop(role, None)
+        self._training.discard(role)
 
     @property
     def training(self) -> Set[str]:
         return set(self._training)
 
-    def retire(self, role: str) -> None:
-        self._recent.pop(role, None)
-        self._training.discard(role)
-
-    def finish_order(self, roles: Iterable[str]) -> List[str]:
-        """Queue every worker for its final refinement; returns those to start now."""
-        order = sorted(roles, key=lambda r: (r not in self._training, r))
-        self._finish_queue = deque(order)
-        return [self._finish_queue.popleft() for _ in range(min(self.max_training, len(self._finish_queue)))]
-
-    def next_to_finish(self) -> Optional[str]:
-        return self._finish_queue.popleft() if self._finish_queue else None
+    def turns(self) -> Tuple[List[str], List[str]]:
+        """``(to_park, to_unpark)``: the change from the current training set to the wanted one."""
+        order = sorted(self._owed, key=lambda r: (-self._owed[r], -self._fed_at[r], r))
+        want = set(order[: self.max_training])
+        to_park, to_unpark = sorted(self._training - want), sorted(want - self._training)
+        self._training = want
+        return to_park, to_unpark

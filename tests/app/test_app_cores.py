@@ -7,14 +7,13 @@ import json
 
 import numpy as np
 import pytest
-import trimesh
 
 from semslam.eval.trajectory import read_tum
 from semslam.geometry import T_from_tum
-from semslam.mapping.worker_core import StreamGate, TrainingCap, WorkerSchedule
+from semslam.keyframes.grid import budget_split
+from semslam.mapping.worker_core import StreamGate, TurnTable, WorkerSchedule
 from semslam_app import runfolder
-from semslam_app.heldout import clip_to_cube, composite_nearest, heldout_indices
-from semslam_app.meshes import global_submesh, merge_meshes, to_local
+from semslam.eval.heldout import clip_to_cube, composite_nearest, heldout_indices
 from semslam_app.supervisor import Action, Supervisor, mapper_role, parse_mapper_role
 
 
@@ -53,37 +52,51 @@ def test_supervisor_silence_and_stop_order():
     assert sup.exited("tracker", 0, stopping=False).action is Action.NOTHING
 
 
-def _sched(realtime=False, budget=10):
-    return WorkerSchedule(realtime=realtime, iterations_per_keyframe=budget, checkpoint_every_s=5,
-                          preview_every_s=2, mesh_every_s=3, now=0.0)
+def _sched(realtime=False, idle=False):
+    return WorkerSchedule(realtime=realtime, checkpoint_every_s=5, preview_every_s=2, mesh_every_s=3,
+                          idle_training=idle, now=0.0)
 
 
 def test_worker_schedule_lossless_budget_and_acks():
     s = _sched()
     assert s.iterations_allowed(4) == 0  # no keyframe yet
-    assert s.on_keyframe(7, is_new=True, added=True) == []
-    assert s.iterations_allowed(4) == 4
+    assert s.on_keyframe(7, is_new=True, added=True, iterations=10) == []
+    assert s.iterations_allowed(4) == 4 and s.owed == 10
     assert s.ran(4) == []
     assert s.ran(6) == [7]
-    assert s.iterations_allowed(4) == 0  # budget spent: lossless mode waits for the next keyframe
-    assert s.on_keyframe(7, is_new=False, added=False) == [7]  # sent again: ack at once
-    s.on_keyframe(8, is_new=True, added=True)
-    assert s.park() == [8]
-    assert s.iterations_allowed(4) == 0
+    assert s.iterations_allowed(4) == 0  # budget spent, no idle training: wait for the next keyframe
+    assert s.on_keyframe(7, is_new=False, added=False, iterations=10) == [7]  # sent again: ack at once
+    assert s.on_keyframe(9, is_new=True, added=True, iterations=0) == [9]  # owes nothing: ack at once
+    s.on_keyframe(8, is_new=True, added=True, iterations=3)
+    s.park()  # not its turn: nothing is waived
+    assert s.iterations_allowed(4) == 0 and s.owed == 3
     s.finish(5)
-    assert s.finishing and not s.finished
+    assert s.finishing and not s.finished and s.owed == 8
+    assert s.iterations_allowed(10) == 0  # parked, even when finishing
+    s.unpark()
+    assert s.iterations_allowed(10) == 3  # the owed keyframe first
+    assert s.ran(3) == [8]
     assert s.iterations_allowed(10) == 5
     s.ran(5)
-    assert s.finished and s.iterations == 15
+    assert s.finished and s.iterations == 18
+
+
+def test_idle_training_trains_on_with_nothing_owed():
+    s = _sched(idle=True)
+    s.on_keyframe(1, is_new=True, added=True, iterations=2)
+    assert s.iterations_allowed(8) == 2
+    assert s.ran(2) == [1]
+    assert s.iterations_allowed(8) == 8  # nothing owed: trains on
+    s.park()
+    assert s.iterations_allowed(8) == 0
 
 
 def test_restarted_worker_in_the_final_phase_trains_its_resent_keyframes():
     # killed during its final refinement, restarted from a checkpoint: the manager sends its
     # (already trained) keyframes again and repeats the finish command; it must train and finish
     s = _sched()
-    assert s.on_keyframe(3, is_new=False, added=True) == [3]
-    assert s.on_keyframe(4, is_new=False, added=True) == [4]
-    s.park()
+    assert s.on_keyframe(3, is_new=False, added=True, iterations=0) == [3]
+    assert s.on_keyframe(4, is_new=False, added=True, iterations=0) == [4]
     s.finish(6)
     assert s.iterations_allowed(10) == 6
     s.ran(6)
@@ -92,9 +105,11 @@ def test_restarted_worker_in_the_final_phase_trains_its_resent_keyframes():
 
 def test_worker_schedule_realtime_and_due():
     s = _sched(realtime=True)
-    assert s.on_keyframe(1, is_new=True, added=True) == [1]
-    assert s.iterations_allowed(8) == 8
+    assert s.on_keyframe(1, is_new=True, added=True, iterations=3) == []
+    assert s.iterations_allowed(8) == 3
     assert s.due(10.0) == set()  # nothing trained yet
+    assert s.ran(3) == [1]  # realtime acks too once the share ran (the manager's turns count them)
+    assert s.iterations_allowed(8) == 8  # realtime trains on
     s.ran(8)
     assert s.due(1.0) == set()
     assert s.due(3.5) == {"preview", "mesh"}
@@ -115,19 +130,36 @@ def test_stream_gate_holds_training_while_frames_arrive():
     assert g.may_train(0.7, None)  # no ring to watch: never held back
 
 
-def test_training_cap_keeps_most_recent():
-    cap = TrainingCap(max_training=2)
-    assert cap.fed(["a"]) == ([], ["a"])
-    assert cap.fed(["b"]) == ([], ["b"])
-    assert cap.fed(["c"]) == (["a"], ["c"])
-    assert cap.training == {"b", "c"}
-    assert cap.fed(["a", "b"]) == (["c"], ["a"])
-    cap.retire("a")
-    assert cap.training == {"b"}
-    first = cap.finish_order(["a", "b", "c", "d"])
-    assert len(first) == 2 and "b" in first
-    rest = [cap.next_to_finish(), cap.next_to_finish()]
-    assert sorted(first + rest) == ["a", "b", "c", "d"] and cap.next_to_finish() is None
+def test_turns_go_to_the_most_owed_and_none_starves():
+    t = TurnTable(max_training=2)
+    for r in ("a", "b", "c"):
+        t.add(r)
+    t.owe("a", 30)
+    t.owe("b", 10)
+    t.owe("c", 20)
+    assert t.turns() == ([], ["a", "c"])
+    t.paid("a", 30)  # a's keyframes are acknowledged: b's debt now counts more than a's nothing
+    assert t.turns() == (["a"], ["b"])
+    assert t.training == {"b", "c"}
+    t.paid("c", 20)
+    t.paid("b", 10)
+    # nobody owes anything: the most recently fed train on (idle training)
+    assert t.training == {"b", "c"} and t.turns() == ([], [])
+    t.owe("a", 5)
+    assert t.turns() == (["b"], ["a"])
+    t.settle("a")
+    t.retire("c")
+    assert "c" not in t.turns()[1] and t.owed("a") == 0
+
+
+def test_budget_split_adds_up_and_reaches_everyone():
+    assert budget_split(40, {"a": 0.7, "b": 0.3}) == {"a": 28, "b": 12}
+    assert sum(budget_split(41, {"a": 0.5, "b": 0.25, "c": 0.25}).values()) == 41
+    assert budget_split(10, {"a": 0.99, "b": 0.01}) == {"a": 9, "b": 1}  # a share gets at least one
+    assert budget_split(0, {"a": 1.0}) == {"a": 0}
+    # the final refinement by keyframes: every network gets its part
+    parts = budget_split(600, {"w0": 65.0, "w1": 32.0, "w2": 3.0})
+    assert parts == {"w0": 390, "w1": 192, "w2": 18}
 
 
 def test_tum_writer_round_trip(tmp_path):
@@ -169,25 +201,6 @@ def test_run_block_values():
         "frames", "tracked", "keyframes", "maps", "subspaces", "restarts", "wall_s", "fps", "map_mb"}
 
 
-def test_merge_clips_each_submesh_to_its_cube():
-    size = 5.0
-    # a 12 m long box spanning cubes x = 0, 1, 2: each worker's mesh covers everything it saw
-    box = trimesh.creation.box(extents=(12.0, 1.0, 1.0))
-    box = box.subdivide().subdivide().subdivide()
-    box.apply_translation((6.0, 0.5, 0.5))
-    parts = []
-    for i in range(3):
-        key = (i, 0, 0)
-        c = (np.array(key) + 0.5) * size
-        parts.append(global_submesh(to_local(box, c), c, key, size))
-        assert np.all(parts[-1].triangles_center[:, 0] >= i * size - 1e-9)
-        assert np.all(parts[-1].triangles_center[:, 0] < (i + 1) * size)
-    merged = merge_meshes(parts)
-    # clipping removed the overlaps: the merged area is the box's area (each face kept once)
-    assert len(merged.faces) == len(box.faces)
-    assert merged.area == pytest.approx(box.area, rel=1e-9)
-
-
 def test_composite_takes_nearest_surface():
     h, w = 4, 5
     near = {"rgb": np.full((h, w, 3), 255, np.uint8), "depth": np.full((h, w), 1.0, np.float32),
@@ -227,44 +240,9 @@ def test_heldout_indices_skip_keyframes_and_lost_frames():
     assert len(few) == 4 and few[0] == 1 and few[-1] > 250
 
 
-def test_grid_anchored_at_first_keyframe():
-    from semslam_app.grid import SubspaceGrid
-
-    g = SubspaceGrid(size=5.0)
-    T0 = np.eye(4)
-    T0[:3, 3] = (0.2, -0.1, 1.4)
-    g.anchor_map(0, T0)
-    g.anchor_map(0, np.eye(4))  # later keyframes do not move the grid
-    assert np.allclose(g.center(0, (0, 0, 0)), T0[:3, 3])
-    lo, hi = g.bounds(0, (1, 0, 0))
-    assert np.allclose(lo, T0[:3, 3] + (2.5, -2.5, -2.5)) and np.allclose(hi - lo, 5.0)
-    T = np.eye(4)
-    T[:3, 3] = (3.0, 0.0, 0.0)
-    assert np.allclose(g.to_world(0, g.to_grid(0, T)), T)
-    assert np.allclose(g.to_grid(0, T)[:3, 3], (5.3, 2.6, 1.1))  # origin = T0 - size / 2
-    w = SubspaceGrid(size=5.0, anchor="world")
-    w.anchor_map(3, T0)
-    assert np.allclose(w.center(3, (0, 0, 0)), (2.5, 2.5, 2.5))
-
-
-def test_merge_clips_to_shifted_cubes():
-    size = 4.0
-    origin = np.array([0.3, -0.7, 0.1])
-    box = trimesh.creation.box(extents=(7.8, 1.0, 1.0)).subdivide().subdivide().subdivide()
-    box.apply_translation(origin + (4.0, 2.0, 2.0))  # spans cubes x = 0 and 1 of the shifted grid
-    parts = []
-    for i in range(2):
-        c = origin + (np.array([i, 0, 0]) + 0.5) * size
-        part = global_submesh(to_local(box, c), c, (i, 0, 0), size)
-        x = part.triangles_center[:, 0] - origin[0]
-        assert np.all((x >= i * size) & (x < (i + 1) * size))
-        parts.append(part)
-    assert merge_meshes(parts).area == pytest.approx(box.area, rel=1e-9)
-
-
 def test_slow_outputs_are_spaced_to_their_share_of_the_time():
     s = _sched(realtime=True)
-    s.on_keyframe(1, is_new=True, added=True)
+    s.on_keyframe(1, is_new=True, added=True, iterations=0)
     s.ran(1)
     assert "preview" in s.due(2.0)
     s.did("preview", 2.0, cost_s=3.0)  # a 3 s render: at most output_share of the time

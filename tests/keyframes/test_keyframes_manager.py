@@ -17,7 +17,7 @@ from semslam.tracking.gt import GtTracker
 
 NARROW = Intrinsics(fx=20.0, fy=20.0, cx=3.5, cy=2.5, width=8, height=6)
 R_LOOK_X = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-CFG = KeyframesConfig(subspace_size=5.0, near=0.1, far=4.0, stride=1, margin=0.0)
+CFG = KeyframesConfig(subspace_size=5.0, near=0.1, far=4.0, stride=1, margin=0.0, placement="lattice")
 
 
 def _depth(value: float) -> np.ndarray:
@@ -39,7 +39,7 @@ def test_add_routes_to_touched_subspaces_and_starts_workers():
     assert r.added == {(0, (0, 0, 0)): [1]} and r.start_workers == []  # that worker exists already
     assert m.keyframes_of(0, (0, 0, 0)) == [0, 1] and m.keyframes_of(0, (1, 0, 0)) == [0]
     assert m.workers() == [(0, (0, 0, 0)), (0, (1, 0, 0))]
-    np.testing.assert_allclose(m.center((1, 0, 0)), [7.5, 2.5, 2.5])
+    np.testing.assert_allclose(m.cube(0, (1, 0, 0)).center, [7.5, 2.5, 2.5])
 
 
 def test_pose_update_reassigns():

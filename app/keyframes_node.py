@@ -16,6 +16,7 @@ its share on it. At the end of the stream, the active map's workers run their fi
 
 from __future__ import annotations
 
+import json
 from typing import Dict, List, Optional, Set, Tuple
 
 import numpy as np
@@ -80,7 +81,7 @@ class KeyframesNode(AppNode):
                       f"centred at ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) in the map frame")
             if self.viewer is not None:
                 self.publish(self.viewer, StatsMsg(role=self.role, values={
-                    "subspace": key_id(wk[1]), "map": int(wk[0]), "cube": cube.to_dict()}))
+                    "subspace": key_id(wk[1]), "map": int(wk[0]), "cube": json.dumps(cube.to_dict())}))
         return sock
 
     def _to_worker(self, wk: WorkerKey, msg) -> None:

@@ -227,7 +227,7 @@ class MapperNode(AppNode):
             self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
             return None, None
         mesh = color_vertices(mesh, beating(m.color))
-        sem = semantic_mesh(mesh, beating(m.semantic_color), self.palette) if final else None
+        sem = semantic_mesh(mesh, beating(m.semantic_color), self.palette, self.cfg.semantics.max_distance) if final else None
         self.heartbeat()
         self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
         if self.viewer is not None:

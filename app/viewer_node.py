@@ -8,12 +8,14 @@ feed is PUB/SUB: when this process is slow or dead, publishers drop messages and
 
 from __future__ import annotations
 
+import json
 from typing import Dict, List
 
 import numpy as np
 
 from semslam.ipc.arrays import to_array
 from semslam.ipc.messages import MapEventMsg, MeshMsg, PoseUpdatesMsg, PreviewMsg, StatsMsg, TrackMsg
+from semslam.keyframes.cube import Cube
 from semslam.keyframes.subspace import parse_key_id
 from semslam_app import runfolder
 from semslam_app.appnode import AppNode
@@ -36,8 +38,7 @@ class ViewerNode(AppNode):
         self.positions: Dict[int, List[np.ndarray]] = {}
         self.kf_poses: Dict[int, np.ndarray] = {}
         self.kf_maps: Dict[int, int] = {}
-        self.workers = set()
-        self.sizes: Dict[int, float] = {}
+        self.cubes: Dict[tuple, Cube] = {}  # (map, subspace key) -> where its network is
         self.active_map = 0
         self.last_frame = 0
 
@@ -73,11 +74,10 @@ class ViewerNode(AppNode):
             if wk is not None and "iterations" in msg.values:
                 vals = {k: float(x) for k, x in msg.values.items() if k != "iterations" and isinstance(x, (int, float))}
                 v.log_stats(wk[0], parse_key_id(wk[1]), int(msg.values["iterations"]), vals)
-            elif msg.role == "keyframes" and "subspace" in msg.values:
-                m = int(msg.values["map"])
-                self.workers.add((m, parse_key_id(str(msg.values["subspace"]))))
-                self.sizes[m] = float(msg.values["size"])
-                v.log_subspaces(self.workers, self.sizes[m], active_map=self.active_map, frame_index=self.last_frame)
+            elif msg.role == "keyframes" and "cube" in msg.values:
+                cube = Cube.from_dict(json.loads(str(msg.values["cube"])))
+                self.cubes[(int(msg.values["map"]), cube.key)] = cube
+                v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=self.last_frame)
         elif isinstance(msg, MapEventMsg):
             self.active_map = msg.map_id
             v.log_active_map(msg.map_id, msg.frame_index, f"{msg.event.value} {msg.detail}".strip())

@@ -43,8 +43,10 @@ import rerun as rr
 
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics
+from semslam.geometry.se3 import rot_to_quat
 from semslam.keyframes.atlas import WorkerKey
-from semslam.keyframes.subspace import SubspaceKey, key_id, subspace_center
+from semslam.keyframes.cube import Cube
+from semslam.keyframes.subspace import SubspaceKey, key_id
 from semslam.viz import paths
 from semslam.viz.blueprint import build_blueprint
 from semslam.viz.config import ViewerConfig
@@ -331,20 +333,22 @@ class Viewer:
         self.rec.log(paths.KEYFRAMES, rr.Points3D(pos, colors=colours, labels=[str(i) for i in ids],
                                                   show_labels=False, radii=0.03), static=static)
 
-    def log_subspaces(self, workers: Iterable[WorkerKey], size: float, active_map: Optional[int] = None,
+    def log_subspaces(self, cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = None,
                       frame_index: Optional[int] = None) -> None:
-        """The cubes of the given ``(map, subspace)`` workers (the active map's drawn solid-coloured)."""
+        """The cubes of the given ``(map, subspace) -> Cube`` workers as labelled outlines where their
+        networks are (map frame, rotated with the grid); the other maps' in grey."""
         if not self.enabled:
             return
         static = self._time_or_static(frame_index)
-        workers = sorted(workers)
-        centres = np.array([subspace_center(k, size) for _, k in workers], dtype=np.float32).reshape(-1, 3)
+        keys = sorted(cubes)
+        centres = np.array([cubes[wk].local_to_map(np.zeros((1, 3)))[0] for wk in keys], dtype=np.float32).reshape(-1, 3)
+        quats = [rr.Quaternion(xyzw=rot_to_quat(cubes[wk].T_map_grid[:3, :3])) for wk in keys]
         colours = [_map_colour(m) if active_map is None or m == active_map else np.array([128, 128, 128], np.uint8)
-                   for m, _ in workers]
-        self.rec.log(paths.SUBSPACES, rr.Boxes3D(centers=centres, half_sizes=[[size / 2] * 3] * len(workers),
-                                                 colors=colours or None,
-                                                 labels=[f"{m}/{key_id(k)}" for m, k in workers] or None,
-                                                 radii=0.01), static=static)
+                   for m, _ in keys]
+        self.rec.log(paths.SUBSPACES, rr.Boxes3D(centers=centres, half_sizes=[[cubes[wk].size / 2] * 3 for wk in keys],
+                                                 quaternions=quats or None, colors=colours or None,
+                                                 labels=[f"{m}/{key_id(k)}" for m, k in keys] or None,
+                                                 radii=0.01, fill_mode="majorwireframe"), static=static)
 
     def log_mesh(self, map_id: int, key: SubspaceKey, vertices: np.ndarray, faces: np.ndarray, *,
                  vertex_colors: Optional[np.ndarray] = None, vertex_normals: Optional[np.ndarray] = None,

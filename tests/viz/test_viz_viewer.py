@@ -16,6 +16,7 @@ import rerun as rr
 
 from semslam.config.typed import from_dict
 from semslam.errors import ConfigError
+from semslam.keyframes.cube import Cube
 from semslam.geometry import Intrinsics, make_T
 from semslam.semantics.palette import Palette
 from semslam.viz import paths
@@ -41,7 +42,9 @@ def _log_everything(v: Viewer) -> None:
     v.log_frame(3, INTR, None)  # lost: no pose
     v.log_trajectory({0: rng.random((3, 3)), 1: rng.random((4, 3))}, frame_index=3)
     v.log_keyframes({0: np.eye(4), 2: np.eye(4)}, {0: 0, 2: 0}, frame_index=3)
-    v.log_subspaces([(0, (0, 0, 0)), (1, (-1, 0, 2))], 5.0, active_map=1, frame_index=3)
+    rot = make_T(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), [0.5, 0.0, 0.0])
+    v.log_subspaces({(0, (0, 0, 0)): Cube((0, 0, 0), [0.0, 0.0, 1.4], 5.0, 0.25),
+                     (1, (-1, 0, 2)): Cube((-1, 0, 2), [-5.0, 0.0, 10.0], 5.0, 0.25, rot)}, active_map=1, frame_index=3)
     verts = rng.random((4, 3))
     faces = np.array([[0, 1, 2], [1, 2, 3]])
     v.log_mesh(0, (0, 0, 0), verts, faces, vertex_colors=np.full((4, 3), 200, np.uint8), translation=[2.5, 2.5, 2.5])

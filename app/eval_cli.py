@@ -21,7 +21,8 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from semslam.errors import DatasetError, SemslamError
-from semslam.eval.trajectory import AteResult, ErrorStats, Trajectory, ate, read_tum, rpe
+from semslam.eval.trajectory import (AteResult, ErrorStats, Trajectory, ate, ate_per_map, map_ids_at, pooled_stats,
+                                    read_tum, rpe)
 
 PROG = "semslam-eval"
 
@@ -40,21 +41,12 @@ class Row:
     scale: float
 
 
-def _maps_of(run: Path, traj: Trajectory) -> np.ndarray:
-    """Map id of each pose of ``traj`` (from frames.txt; all 0 without it)."""
-    p = run / "frames.txt"
-    ids = np.zeros(len(traj), dtype=np.int64)
-    if not p.is_file():
-        return ids
-    rows = [line.split() for line in p.read_text().splitlines() if line.strip() and not line.startswith("#")]
-    if not rows:
-        return ids
-    t = np.array([float(r[1]) for r in rows])
-    m = np.array([int(r[2]) for r in rows])
-    j = np.clip(np.searchsorted(t, traj.timestamps), 0, len(t) - 1)
-    jm = np.clip(j - 1, 0, len(t) - 1)
-    best = np.where(np.abs(t[jm] - traj.timestamps) < np.abs(t[j] - traj.timestamps), jm, j)
-    return m[best]
+def map_ids(run: Path, traj: Trajectory) -> np.ndarray:
+    """Map id ``(N,)`` of each pose of ``traj``: the nearest-in-time frame's in frames.txt (all 0 without it)."""
+    from semslam_app import runfolder
+
+    rows = runfolder.read_frames(run)
+    return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), np.array([r[2] for r in rows], dtype=np.int64))
 
 
 def _monocular(run: Path) -> bool:
@@ -82,9 +74,19 @@ def _row(name: str, ref: Trajectory, est: Trajectory, align: str, max_diff: floa
     return Row(name, len(est), len(ref), align, res.stats, rt, rr, res.alignment.scale), res
 
 
-def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[str] = None,
-                 max_diff: float = 0.01, delta: int = 1) -> tuple[List[Row], Dict[int, AteResult]]:
-    """Table rows (per map, all maps pooled, keyframes, online poses) and the per-map ATE results."""
+@dataclass
+class RunTrajectories:
+    """A run's ``reference`` and final ``estimate``, the map id of each estimated pose ``maps: (N,)``
+    and the alignment its trajectories are evaluated with."""
+
+    reference: Trajectory
+    estimate: Trajectory
+    maps: np.ndarray
+    align: str
+
+
+def load_run(run: Path, reference: Optional[Path] = None, align: Optional[str] = None) -> RunTrajectories:
+    """Read a run folder's trajectories (``DatasetError`` when one is missing or unreadable)."""
     run = Path(run)
     if not run.is_dir():
         raise DatasetError(f"run folder '{run}' does not exist")
@@ -94,31 +96,50 @@ def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[st
     ref_path = Path(reference) if reference is not None else run / "reference.txt"
     if not ref_path.is_file():
         raise DatasetError(f"reference trajectory '{ref_path}' does not exist (give --reference PATH)")
-    align = align or ("sim3" if _monocular(run) else "se3")
-    ref, est = read_tum(ref_path), read_tum(traj_path)
-    maps = _maps_of(run, est)
-    rows: List[Row] = []
-    per_map: Dict[int, AteResult] = {}
-    errors = []
-    for m in np.unique(maps):
-        sub = est.subset(np.nonzero(maps == m)[0])
-        if len(sub) < 3:
-            continue
-        row, res = _row(f"map {m}" if len(np.unique(maps)) > 1 else "frames", ref, sub, align, max_diff, delta)
-        rows.append(row)
-        per_map[int(m)] = res
-        errors.append(res.errors)
-    if not rows:
-        raise DatasetError(f"'{traj_path}' has fewer than 3 poses per map: nothing to evaluate")
+    est = read_tum(traj_path)
+    return RunTrajectories(read_tum(ref_path), est, map_ids(run, est), align or ("sim3" if _monocular(run) else "se3"))
+
+
+def run_ate(run: Path, reference: Optional[Path] = None, align: Optional[str] = None,
+            max_diff: float = 0.01) -> Dict[int, AteResult]:
+    """Per-map ATE of a run (``semslam.eval.trajectory.ate_per_map``): what ``semslam-eval`` prints
+    and what metrics.json holds."""
+    t = load_run(run, reference, align)
+    return ate_per_map(t.reference, t.estimate, t.maps, t.align, max_diff)  # type: ignore[arg-type]
+
+
+def _row(name: str, ref: Trajectory, est: Trajectory, res: AteResult, max_diff: float, delta: int) -> Row:
+    rt = rr = None
+    try:
+        r = rpe(ref, est, delta=delta, max_diff=max_diff, align="sim3" if res.align == "sim3" else "none")
+        rt, rr = r.translation, r.rotation_deg
+    except DatasetError:
+        pass  # too few poses for RPE
+    return Row(name, len(est), len(ref), res.align, res.stats, rt, rr, res.alignment.scale)
+
+
+def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[str] = None,
+                 max_diff: float = 0.01, delta: int = 1) -> tuple[List[Row], Dict[int, AteResult]]:
+    """Table rows (per map, all maps pooled, keyframes, online poses) and the per-map ATE results."""
+    run = Path(run)
+    t = load_run(run, reference, align)
+    ref, est, maps = t.reference, t.estimate, t.maps
+    per_map = ate_per_map(ref, est, maps, t.align, max_diff)  # type: ignore[arg-type]
+    if not per_map:
+        raise DatasetError(f"'{run / 'trajectory.txt'}' has fewer than 3 poses per map: nothing to evaluate")
+    several = len(np.unique(maps)) > 1
+    rows = [_row(f"map {m}" if several else "frames", ref, est.subset(np.flatnonzero(maps == m)), res, max_diff, delta)
+            for m, res in per_map.items()]
     if len(rows) > 1:
-        allerr = np.concatenate(errors)
-        rows.append(Row("all maps", len(allerr), len(ref), align, ErrorStats.of(allerr), None, None, float("nan")))
+        s = pooled_stats(per_map)
+        rows.append(Row("all maps", s.n, len(ref), t.align, s, None, None, float("nan")))
     for name, fname in (("keyframes", "keyframes.txt"), ("online", "trajectory_online.txt")):
         p = run / fname
-        if p.is_file() and len(np.unique(maps)) == 1:
+        if p.is_file() and not several:
             other = read_tum(p)
             if len(other) >= 3:
-                rows.append(_row(name, ref, other, align, max_diff, delta)[0])
+                res = ate(ref, other, align=t.align, max_diff=max_diff)  # type: ignore[arg-type]
+                rows.append(_row(name, ref, other, res, max_diff, delta))
     return rows, per_map
 
 

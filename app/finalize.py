@@ -6,78 +6,88 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
-import numpy as np
-
-from semslam.keyframes.subspace import parse_key_id, subspace_center
+from semslam.eval.heldout import HeldoutFrame, HeldoutResult, cube_renderer, evaluate_heldout, heldout_indices
+from semslam.keyframes.cube import Cube
 from semslam_app import runfolder
-from semslam_app.heldout import HeldoutFrame, clip_to_cube, evaluate_heldout, heldout_indices
-from semslam_app.meshes import global_submesh, load_mesh, merge_meshes
+from semslam_app.meshes import load_mesh, merged_map_mesh
 
 
-def merge_run_meshes(run: Path, size: float, log) -> Dict[str, object]:
-    """Merge each map's sub-meshes into global ``maps/<map>/mesh.ply`` (several maps) and the main
-    map's (the one with the largest merged surface) into ``mesh.ply`` / ``mesh_semantic.ply``."""
-    by_map: Dict[int, Dict[str, list]] = {}
+def _fmt(value: Optional[float], spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def map_cubes(run: Path, log) -> Dict[int, List[Tuple[Cube, Path]]]:
+    """Each map's subspaces ``(cube, folder)``, in folder order, from the ``worker.json`` of every
+    subspace folder (the one place a subspace's geometry is read from); a folder without one is
+    said in run.log and left out."""
+    out: Dict[int, List[Tuple[Cube, Path]]] = {}
     for map_id, sub, folder in runfolder.subspace_folders(run):
-        try:
-            key = parse_key_id(sub)
-        except ValueError:
-            continue
         state = folder / "worker.json"
-        c = subspace_center(key, size)
-        if state.is_file():
-            c = np.asarray(json.loads(state.read_text()).get("center", c), dtype=np.float64)
+        try:
+            cube = Cube.from_dict(json.loads(state.read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            log(f"subspace {map_id}/{sub}: no usable worker.json ({type(e).__name__}: {e}): left out")
+            continue
+        out.setdefault(map_id, []).append((cube, folder))
+    return out
+
+
+def merge_run_meshes(run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log) -> Dict[str, object]:
+    """Merge each map's sub-meshes into map-frame ``maps/<map>/mesh.ply`` (several maps) and the main
+    map's (the one with the largest merged surface) into ``mesh.ply`` / ``mesh_semantic.ply``.
+    Returns ``main_map`` (None without any sub-mesh), ``faces`` and ``mesh`` (its merged mesh)."""
+    merged: Dict[int, Dict[str, object]] = {}
+    parts_of: Dict[int, int] = {}
+    for m, entries in sorted(cubes.items()):
+        t0 = time.perf_counter()
+        map_cubes_ = [c for c, _ in entries]
         for name in (runfolder.MESH, runfolder.MESH_SEMANTIC):
-            m = load_mesh(folder / name)
-            if m is not None:
-                by_map.setdefault(map_id, {}).setdefault(name, []).append(global_submesh(m, c, key, size))
-    merged = {m: {n: merge_meshes(parts) for n, parts in d.items()} for m, d in by_map.items()}
+            parts = [(mesh, i) for i, (_, folder) in enumerate(entries)
+                     if (mesh := load_mesh(folder / name)) is not None]
+            if parts:
+                merged.setdefault(m, {})[name] = merged_map_mesh(parts, map_cubes_)
+                if name == runfolder.MESH:
+                    parts_of[m] = len(parts)
+        if runfolder.MESH in merged.get(m, {}):
+            log(f"meshes: map {m}: {parts_of[m]} of {len(entries)} sub-meshes merged, "
+                f"{len(merged[m][runfolder.MESH].faces)} faces, {time.perf_counter() - t0:.1f} s")
     if not merged:
         log("no sub-mesh to merge")
         return {"main_map": None}
-    main = max(merged, key=lambda m: merged[m].get(runfolder.MESH).area if runfolder.MESH in merged[m] else 0.0)
+    main = max(merged, key=lambda m: merged[m][runfolder.MESH].area if runfolder.MESH in merged[m] else 0.0)
     for m, d in merged.items():
         for name, mesh in d.items():
             if len(merged) > 1:
                 mesh.export(run / "maps" / str(m) / name)
             if m == main:
                 mesh.export(run / name)
-    faces = len(merged[main][runfolder.MESH].faces) if runfolder.MESH in merged[main] else 0
-    log(f"merged mesh of map {main}: {faces} faces from {len(by_map[main].get(runfolder.MESH, []))} subspace(s)")
-    return {"main_map": main, "faces": faces}
+    mesh = merged[main].get(runfolder.MESH)
+    faces = len(mesh.faces) if mesh is not None else 0
+    log(f"merged mesh of map {main}: {faces} faces from {parts_of.get(main, 0)} subspace(s)")
+    return {"main_map": main, "faces": faces, "mesh": mesh}
 
 
-def ate_block(run: Path) -> Optional[Dict[str, float]]:
-    """ATE of trajectory.txt against reference.txt, each map aligned on its own (SE3), in cm."""
-    from semslam.eval.trajectory import ErrorStats, Trajectory, ate, read_tum
+def ate_block(per_map) -> Optional[Dict[str, float]]:
+    """The ``ate`` block (cm) of per-map ATE results (``semslam_app.eval_cli.run_ate``: the figures
+    ``semslam-eval`` prints), the maps' aligned errors pooled."""
+    from semslam.eval.trajectory import pooled_stats
 
-    ref_p, est_p = run / runfolder.REFERENCE, run / runfolder.TRAJECTORY
-    if not ref_p.is_file() or not est_p.is_file() or est_p.stat().st_size == 0:
+    if not per_map:
         return None
-    ref, est = read_tum(ref_p), read_tum(est_p)
-    frames = runfolder.read_frames(run)
-    map_of = {round(t, 6): m for _, t, m, _, _ in frames}
-    maps = np.array([map_of.get(round(float(t), 6), 0) for t in est.timestamps])
-    errors = []
-    for m in sorted(set(maps.tolist())):
-        idx = np.flatnonzero(maps == m)
-        if len(idx) < 3:
-            continue
-        errors.append(ate(ref, est.subset(idx), align="se3").errors)
-    if not errors:
-        return None
-    s = ErrorStats.of(np.concatenate(errors))
+    s = pooled_stats(per_map)
     return {"rmse_cm": round(s.rmse * 100, 3), "mean_cm": round(s.mean * 100, 3), "max_cm": round(s.max * 100, 3),
-            "frames": int(s.n), "maps_aligned": len(errors)}
+            "frames": int(s.n), "maps_aligned": len(per_map)}
 
 
-def heldout_block(cfg, run: Path, seq, log) -> Optional[Dict[str, object]]:
-    """Held-out frames rendered from the networks their frustum touches (see ``semslam_app.heldout``)."""
+def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Path]]]) -> Optional[Dict[str, object]]:
+    """Held-out frames rendered from the networks of their map (``semslam.eval.heldout``): each
+    network renders only the pixels whose rays cross its grown cube, at the frame's tracked pose
+    moved into its map's grid frame."""
     from semslam.eval.trajectory import read_tum
-    from semslam.keyframes.frustum import frustum_subspaces
     from semslam.mapping.checkpoint import load_checkpoint
     from semslam_app.labels import run_palette
 
@@ -92,60 +102,75 @@ def heldout_block(cfg, run: Path, seq, log) -> Optional[Dict[str, object]]:
     kf = [i for i, _, _, _, is_kf in frames if is_kf]
     pick = heldout_indices(len(seq), kf, tracked, rt.heldout_every, rt.heldout_max_frames)
     row = {i: (t, m) for i, t, m, _, _ in frames}
-    ckpts = {(m, s): f / runfolder.CHECKPOINT for m, s, f in runfolder.subspace_folders(run)
-             if (f / runfolder.CHECKPOINT).is_file()}
-    if not pick or not ckpts:
+    nets = {m: [(c, f / runfolder.CHECKPOINT) for c, f in entries if (f / runfolder.CHECKPOINT).is_file()]
+            for m, entries in cubes.items()}
+    if not pick or not any(nets.values()):
         return None
-    kcfg = cfg.keyframes
-    mappers: Dict[Tuple[int, str], object] = {}
-    size = kcfg.subspace_size
-    origins, cubes = {}, {}
-    for wk, ck in ckpts.items():
-        state = ck.parent / "worker.json"
-        c = subspace_center(parse_key_id(wk[1]), size)
-        if state.is_file():
-            c = np.asarray(json.loads(state.read_text()).get("center", c), dtype=np.float64)
-        origins[wk] = c - subspace_center(parse_key_id(wk[1]), size)
-        # the network answers for its cube grown by the keyframe margin (world frame of its map)
-        half = 0.5 * size + kcfg.margin
-        cubes[wk] = (c - half, c + half)
-
-    def _touches(fr: HeldoutFrame, wk) -> bool:
-        T = np.array(fr.T_world_cam, dtype=np.float64)
-        T[:3, 3] -= origins[wk]  # into the grid frame of that subspace's map
-        keys = frustum_subspaces(None, T, seq.intrinsics, size=size, near=kcfg.near, far=kcfg.far, stride=kcfg.stride)
-        return parse_key_id(wk[1]) in keys
+    fns: Dict[int, list] = {}
 
     def renderers(fr: HeldoutFrame):
-        fns = []
-        for wk in sorted(ckpts):
-            if wk[0] != fr.map_id or not _touches(fr, wk):
-                continue
-            if wk not in mappers:
-                mappers[wk] = load_checkpoint(ckpts[wk], device=cfg.device).mapper
-            mapper = mappers[wk]
-            lo, hi = cubes[wk]
-            fns.append(lambda T, intr, _m=mapper, _lo=lo, _hi=hi: clip_to_cube(
-                _m.render(T, intr, normals=False, uint8=False), T, intr, _lo, _hi))
-        return fns
+        if fr.map_id not in fns:  # a map's networks are loaded when its first frame comes
+            fns[fr.map_id] = [cube_renderer(load_checkpoint(ck, device=cfg.device).mapper, cube)
+                              for cube, ck in nets.get(fr.map_id, [])]
+        return fns[fr.map_id]
 
-    hf: List[HeldoutFrame] = []
-    for i in pick:
-        t, m = row[i]
-        f = seq[i]
-        hf.append(HeldoutFrame(index=i, map_id=m, T_world_cam=pose_of[round(t, 6)], rgb=f.rgb, depth=f.depth,
-                               semantic=f.semantic))
-    palette = run_palette(seq)
-    block = evaluate_heldout(hf, renderers, seq.intrinsics, rt.heldout_scale, palette)
+    def heldout_frames():
+        for i in pick:
+            t, m = row[i]
+            f = seq[i]
+            yield HeldoutFrame(index=i, map_id=m, T_world_cam=pose_of[round(t, 6)], rgb=f.rgb, depth=f.depth,
+                               semantic=f.semantic)
+
+    t0 = time.perf_counter()
+    done = [0]
+
+    def progress(res: HeldoutResult) -> None:
+        done[0] += 1
+        log(f"held-out {done[0]}/{len(pick)} frames, {time.perf_counter() - t0:.0f} s")
+
+    block = evaluate_heldout(heldout_frames(), renderers, seq.intrinsics, rt.heldout_scale, run_palette(seq, cfg.semantics),
+                             cfg.semantics.max_distance, on_frame=progress)
     log(f"held-out: {block['frames']} frames at {block['resolution'][0]}x{block['resolution'][1]}: "
-        f"depth L1 {block['depth_l1_cm']} cm, PSNR {block['psnr_db']} dB")
+        f"depth L1 {_fmt(block['depth_l1_cm'], '.3f')} cm, PSNR {_fmt(block['psnr_db'], '.2f')} dB"
+        + (f", mIoU {_fmt(block['semantic']['miou'], '.1f')} %" if block["semantic"] else ""))
     return block
+
+
+def mesh_block(seq, mesh, per_map, main_map, log) -> Optional[Dict[str, Optional[float]]]:
+    """The ``mesh`` block: the main map's merged mesh against the observed part of the dataset's
+    exact mesh (None without one), moved into the dataset's frame by the alignment of that map's
+    trajectory to the reference (a SLAM map lives in the tracker's frame)."""
+    from semslam.eval.mesh import dataset_mesh_scores
+
+    if getattr(seq, "mesh_path", None) is None or mesh is None:
+        return None
+    if not per_map or main_map not in per_map:
+        log(f"mesh metrics skipped: map {main_map} has no trajectory alignment to the reference")
+        return None
+    t0 = time.perf_counter()
+    aligned = mesh.copy()
+    aligned.vertices = per_map[main_map].alignment.apply_points(mesh.vertices)
+    scores = dataset_mesh_scores(aligned, seq)
+    if scores is not None:
+        log(f"mesh: accuracy {_fmt(scores['accuracy_cm'], '.2f')} cm, completion ratio "
+            f"{_fmt(scores['completion_ratio'], '.3f')}, {time.perf_counter() - t0:.0f} s")
+    return scores
+
+
+def workers_block(summaries: Dict[str, dict]) -> Dict[str, Dict[str, object]]:
+    """``{role: {keyframes, iterations, train_s}}`` of the mapper workers' final summaries (the keys
+    each summary has)."""
+    keys = ("keyframes", "iterations", "train_s")
+    return {role: {k: s[k] for k in keys if k in s} for role, s in sorted(summaries.items())
+            if role.startswith("mapper") and isinstance(s, dict)}
 
 
 def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -> dict:
     """Write what the processes could not: the trajectory fallback, merged meshes, metrics.json.
     ``seq``: the run's dataset, already opened (opened again when not given)."""
+    from semslam.errors import DatasetError
     from semslam_app.cli import open_configured_dataset
+    from semslam_app.eval_cli import run_ate
 
     run = Path(run)
     traj = run / runfolder.TRAJECTORY
@@ -153,7 +178,8 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -
     if not traj.is_file() and online.is_file():
         shutil.copyfile(online, traj)  # the tracker died before its final poses: the online ones are all there is
         log("trajectory.txt: the tracker ended early; written from trajectory_online.txt")
-    meshes = merge_run_meshes(run, cfg.keyframes.subspace_size, log)
+    cubes = map_cubes(run, log)
+    meshes = merge_run_meshes(run, cubes, log)
     trk = result.summaries.get("tracker", {})
     frames = runfolder.read_frames(run)
     n_frames = int(trk.get("frames", len(frames)))
@@ -172,25 +198,38 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -
     metrics["run"]["loop_closures"] = int(trk.get("loop_closures", 0))
     if "track_ms_per_frame" in trk:
         metrics["run"]["track_ms_per_frame"] = float(trk["track_ms_per_frame"])
+    metrics["run"]["workers"] = workers_block(result.summaries)
     if result.error:
         metrics["run"]["error"] = result.error
+    per_map = {}
     try:
-        a = ate_block(run)
+        per_map = run_ate(run)
+        a = ate_block(per_map)
         if a is not None:
             metrics["ate"] = a
-    except Exception as e:  # a metric must never cost the run folder
+    except DatasetError as e:  # no trajectory or reference: no ATE, said once
         log(f"ATE not computed: {e}")
+    except Exception as e:  # a metric must never cost the run folder
+        log(f"ATE not computed: {type(e).__name__}: {e}")
     if evaluate and not result.interrupted and not result.error:
         try:
             seq = seq if seq is not None else open_configured_dataset(cfg)
-            h = heldout_block(cfg, run, seq, log)
-            if h is not None:
-                metrics["heldout"] = h
-        except KeyboardInterrupt:  # SIGINT/SIGTERM while evaluating: the rest of the folder still gets written
-            log("held-out evaluation interrupted: skipped")
-            metrics["run"]["interrupted"] = True
         except Exception as e:
-            log(f"held-out evaluation failed: {type(e).__name__}: {e}")
+            log(f"evaluation skipped: the dataset did not open: {type(e).__name__}: {e}")
+            seq = None
+        steps = (("heldout", lambda: heldout_block(cfg, run, seq, log, cubes)),
+                 ("mesh", lambda: mesh_block(seq, meshes.get("mesh"), per_map, meshes.get("main_map"), log)))
+        for key, step in steps if seq is not None else ():
+            try:
+                block = step()
+                if block is not None:
+                    metrics[key] = block
+            except KeyboardInterrupt:  # SIGINT/SIGTERM while evaluating: the rest of the folder still gets written
+                log(f"{key} evaluation interrupted: skipped")
+                metrics["run"]["interrupted"] = True
+                break
+            except Exception as e:  # one metric failing keeps the others
+                log(f"{key} evaluation failed: {type(e).__name__}: {e}")
     if meshes.get("main_map") is not None:
         metrics["run"]["mesh_faces"] = meshes["faces"]
     runfolder.write_json_atomic(run / runfolder.METRICS, metrics)

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 import trimesh
 
-from semslam.keyframes.subspace import SubspaceKey, clip_to_subspace
+from semslam.keyframes.cube import Cube, owner_of
 
 
 def to_local(mesh: trimesh.Trimesh, center: np.ndarray) -> trimesh.Trimesh:
@@ -26,18 +26,19 @@ def clip_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:
     return out
 
 
-def global_submesh(local_mesh: trimesh.Trimesh, center: np.ndarray, key: SubspaceKey, size: float) -> trimesh.Trimesh:
-    """A sub-mesh in its local frame moved to global coordinates (``t_G = t_S + c``) and clipped to
-    its own cube (faces whose centroid lies inside; the cubes partition space, so neighbouring
-    sub-meshes do not overlap after clipping). The grid may be shifted (``semslam_app.grid``): the
-    cube is the one of ``key`` whose centre is ``center``."""
-    c = np.asarray(center, dtype=np.float64)
-    g = local_mesh.copy()
-    g.apply_translation(c)
-    if len(g.faces) == 0:
-        return g
-    grid_origin = c - (np.asarray(key, dtype=np.float64) + 0.5) * size
-    return clip_faces(g, clip_to_subspace(g.triangles_center - grid_origin, key, size))
+def submesh_in_map(local_mesh: trimesh.Trimesh, cubes: Sequence[Cube], index: int) -> trimesh.Trimesh:
+    """The sub-mesh of ``cubes[index]``, stored in its local frame, moved to the map frame and cut
+    to the faces that cube answers for: those whose centroid (grid frame) has it as its owner among
+    all the ``cubes`` of the map (``semslam.keyframes.cube.owner_of``), so neighbouring sub-meshes,
+    which overlap by the margin, neither overlap nor leave a gap once merged."""
+    cube = cubes[index]
+    kept = local_mesh
+    if len(local_mesh.faces):
+        centroids_grid = np.asarray(local_mesh.triangles_center, dtype=np.float64) + cube.center
+        kept = clip_faces(local_mesh, owner_of(centroids_grid, cubes) == index)
+    out = kept.copy()
+    out.vertices = cube.local_to_map(np.asarray(kept.vertices))
+    return out
 
 
 def merge_meshes(parts: Sequence[trimesh.Trimesh]) -> trimesh.Trimesh:
@@ -70,6 +71,7 @@ def mesh_arrays(mesh: trimesh.Trimesh) -> Tuple[np.ndarray, np.ndarray, Optional
     return np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32), colors
 
 
-def merged_run_meshes(entries: List[Tuple[trimesh.Trimesh, np.ndarray, SubspaceKey]], size: float) -> trimesh.Trimesh:
-    """``(local mesh, centre, key)`` of every subspace of a map -> the merged global mesh."""
-    return merge_meshes([global_submesh(m, c, k, size) for m, c, k in entries])
+def merged_map_mesh(parts: Sequence[Tuple[trimesh.Trimesh, int]], cubes: Sequence[Cube]) -> trimesh.Trimesh:
+    """``(local mesh, index of its cube in cubes)`` of subspaces of one map -> the merged map-frame
+    mesh (``cubes``: every cube of that map, meshed or not)."""
+    return merge_meshes([submesh_in_map(m, cubes, i) for m, i in parts])

@@ -30,15 +30,15 @@ import yaml
 from semslam.config.typed import from_dict, to_dict
 from semslam.data.registry import open_dataset
 from semslam.errors import DatasetError, SemslamError
-from semslam.eval.image import depth_error_cm, lpips, psnr, ssim
-from semslam.eval.mesh import mesh_scores, observed_reference_points
+from semslam.eval.heldout import HeldoutFrame, HeldoutResult, evaluate_heldout
+from semslam.eval.mesh import dataset_mesh_scores
 from semslam.eval.semantic import SemanticAccumulator
 from semslam.mapping.checkpoint import load_weights, save_checkpoint
 from semslam.mapping.config import MappingConfig
 from semslam.mapping.cpu_tuning import configure_cpu
 from semslam.mapping.mapper import Mapper
 from semslam.mapping.meshing import color_vertices, cull_outside_frusta, extract_mesh, observed_bounds, semantic_mesh
-from semslam.semantics.config import InconsistencyConfig
+from semslam.semantics.config import InconsistencyConfig, SemanticsConfig
 from semslam.semantics.labels import make_label_source
 from semslam.semantics.palette import Palette
 
@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a mapping config key (YAML value), e.g. rays_per_step=2048; repeatable")
     p.add_argument("--eval-every", type=int, default=5, help="evaluate every N-th held-out frame (default 5; 1 = all)")
     p.add_argument("--grids", type=int, default=3, help="PNG grids for this many evaluated frames (default 3)")
+    p.add_argument("--max-distance", type=float, default=SemanticsConfig.max_distance,
+                   help="rendered semantic colours farther than this from every palette colour are unknown "
+                        "(semantics.max_distance, default %(default)s)")
     p.add_argument("--mesh-voxel", type=float, default=0.02, help="marching-cubes voxel in metres (default 0.02)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -110,6 +113,60 @@ def write_grid(path: Path, rows: List[List[np.ndarray]]) -> None:
 
 def _finite_or_none(x: Optional[float]) -> Optional[float]:
     return None if x is None or not math.isfinite(x) else float(x)
+
+
+def heldout_metrics(mapper: Mapper, ds, held: List[int], palette: Palette, source, *, has_sem: bool,
+                    has_gt_labels: bool, max_distance: float, grids_dir: Optional[Path] = None, grids: int = 0,
+                    progress: bool = False) -> Dict:
+    """The ``heldout`` block: ``held`` frames of ``ds`` rendered by ``mapper`` from their reference
+    pose at full resolution and scored by ``semslam.eval.heldout.evaluate_heldout`` (the app's
+    evaluation), plus ``semantic_input_labels``: the label ``source``'s maps of those frames against
+    the dataset's labels. The first ``grids`` frames get a PNG grid in ``grids_dir``."""
+    sem_in_acc = SemanticAccumulator()
+
+    def frames():
+        for i in held:
+            f = ds[i]
+            if has_sem and f.semantic is not None:
+                inp = source.labels(f)
+                if inp is not None:
+                    sem_in_acc.add(inp, f.semantic)
+            yield HeldoutFrame(index=i, map_id=0, T_world_cam=f.T_world_cam, rgb=f.rgb, depth=f.depth,
+                               semantic=f.semantic)
+
+    def render(T, intr):
+        return mapper.render(T, intr, semantics=has_sem, normals=False, uint8=False)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(held), desc="evaluating", unit="frame", file=sys.stderr)
+    written = [0]
+
+    def on_frame(res: HeldoutResult) -> None:
+        if bar is not None:
+            bar.update(1)
+        if grids_dir is None or written[0] >= grids:
+            return
+        written[0] += 1
+        vmax = float(max(res.depth.max(), 1e-3))
+        rendered_rgb = (res.render["rgb"] * 255.0 + 0.5).astype(np.uint8)
+        rows = [[res.rgb, rendered_rgb], [depth_colour(res.depth, vmax), depth_colour(res.render["depth"], vmax)]]
+        if res.labels is not None:
+            rows.append([palette.encode(res.semantic), palette.encode(res.labels)])
+        write_grid(Path(grids_dir) / f"grid_{res.frame.index:06d}.png", rows)
+
+    block = evaluate_heldout(frames(), lambda fr: [render], ds.intrinsics, 1.0, palette if has_sem else None,
+                             max_distance, on_frame=on_frame)
+    if bar is not None:
+        bar.close()
+    if not has_gt_labels:
+        block["semantic"] = None
+    block["semantic_input_labels"] = (
+        {k: _finite_or_none(v) for k, v in sem_in_acc.result().to_dict().items()}
+        if has_gt_labels and sem_in_acc.frames else None)
+    return block
 
 
 def run(args) -> Dict:
@@ -202,37 +259,9 @@ def run(args) -> Dict:
     (out_dir / "train.json").write_text(json.dumps({"iterations": mapper.iterations, "seconds": round(train_seconds, 1)}) + "\n")
 
     # --- held-out evaluation ----------------------------------------------------------------
-    depth_sum = depth_px = 0.0
-    psnrs, ssims, lpipss = [], [], []
-    sem_acc, sem_in_acc = SemanticAccumulator(), SemanticAccumulator()
-    sem_frames = 0
-    ev = held if bar is None else __import__("tqdm").tqdm(held, desc="evaluating", unit="frame", file=sys.stderr)
-    for j, i in enumerate(ev):
-        f = ds[i]
-        r = mapper.render(f.T_world_cam, semantics=has_sem, normals=False)
-        de = depth_error_cm(r["depth"], f.depth)
-        if de.pixels:
-            depth_sum += de.mean_cm * de.pixels
-            depth_px += de.pixels
-        psnrs.append(psnr(r["rgb"], f.rgb))
-        ssims.append(ssim(r["rgb"], f.rgb))
-        lp = lpips(r["rgb"], f.rgb)
-        if lp is not None:
-            lpipss.append(lp)
-        pred_lab = None
-        if has_sem and f.semantic is not None:
-            pred_lab = palette.decode(r["semantic_rgb"])
-            sem_acc.add(pred_lab, f.semantic)
-            inp = source.labels(f)
-            if inp is not None:
-                sem_in_acc.add(inp, f.semantic)
-            sem_frames += 1
-        if j < args.grids:
-            vmax = float(max(f.depth.max(), 1e-3))
-            rows = [[f.rgb, r["rgb"]], [depth_colour(f.depth, vmax), depth_colour(r["depth"], vmax)]]
-            if pred_lab is not None:
-                rows.append([palette.encode(np.clip(f.semantic, 0, palette.num_classes - 1)), palette.encode(pred_lab)])
-            write_grid(out_dir / f"grid_{i:06d}.png", rows)
+    heldout = heldout_metrics(mapper, ds, held, palette, source, has_sem=has_sem, has_gt_labels=has_gt_labels,
+                              max_distance=args.max_distance, grids_dir=out_dir, grids=args.grids,
+                              progress=bar is not None)
 
     # --- meshes -----------------------------------------------------------------------------
     log("extracting meshes...")
@@ -251,39 +280,12 @@ def run(args) -> Dict:
         log("warning: the SDF has no surface inside the bounds: the meshes are empty")
         for name in ("mesh.ply", "mesh_semantic.ply"):
             mesh.export(out_dir / name)
-    mesh_metrics = None
-    ref_path = getattr(ds, "mesh_path", None)
-    if ref_path is not None and Path(ref_path).is_file() and not len(mesh.faces):
-        # nothing reconstructed: nothing is complete, accuracy is undefined
-        mesh_metrics = {"accuracy_cm": None, "completion_cm": None, "completion_ratio": 0.0}
-    elif ref_path is not None and Path(ref_path).is_file():
-        import trimesh
-
+    if getattr(ds, "mesh_path", None) is not None:
         log("mesh metrics against the observed part of the reference mesh...")
-        ref = trimesh.load(ref_path, process=False)
-        every = max(1, n // 100)  # the observed part from (up to) 100 frames spread over the sequence
-        obs_idx = list(range(0, n, every))
-        obs_frames = [ds[i] for i in obs_idx]
-        ref_pts = observed_reference_points(
-            ref, [fr.depth for fr in obs_frames], np.stack([fr.T_world_cam for fr in obs_frames]), intr
-        )
-        mesh_metrics = mesh_scores(mesh, ref_pts).to_dict()
-
-    def sem_dict(acc: SemanticAccumulator):
-        if acc.frames == 0:
-            return None
-        return {k: _finite_or_none(v) for k, v in acc.result().to_dict().items()}
+    mesh_metrics = dataset_mesh_scores(mesh, ds)
 
     metrics = {
-        "heldout": {
-            "frames": len(held),
-            "depth_l1_cm": _finite_or_none(depth_sum / depth_px) if depth_px else None,
-            "psnr_db": _finite_or_none(float(np.mean(psnrs))) if psnrs else None,
-            "ssim": _finite_or_none(float(np.mean(ssims))) if ssims else None,
-            "lpips": float(np.mean(lpipss)) if lpipss else None,
-            "semantic": sem_dict(sem_acc) if has_gt_labels else None,
-            "semantic_input_labels": sem_dict(sem_in_acc) if has_gt_labels else None,
-        },
+        "heldout": heldout,
         "map": {"parameters": info.parameters, "mb_on_disk": round(info.mb_on_disk, 3)},
         "train": {
             "iterations": mapper.iterations, "seconds": round(train_seconds, 1), "keyframes": len(kf_idx),

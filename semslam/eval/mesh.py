@@ -13,7 +13,8 @@ count as incomplete.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Dict, Optional, Sequence, Union
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import trimesh
@@ -167,3 +168,33 @@ def observed_reference_points(
     ref = sample_surface(reference, sample_count(reference, num_samples, samples_per_m2), seed)
     d, _ = tree.query(ref, k=1, distance_upper_bound=max_dist, workers=1)
     return ref[np.isfinite(d)]
+
+
+def observation_indices(num_frames: int, max_frames: int = 100) -> List[int]:
+    """Frames that define the observed part of a reference: every ``num_frames // max_frames``-th
+    (at least every one), spread over the whole sequence."""
+    return list(range(0, int(num_frames), max(1, int(num_frames) // max(1, int(max_frames)))))
+
+
+def dataset_mesh_scores(mesh: trimesh.Trimesh, seq, max_frames: int = 100) -> Optional[Dict[str, Optional[float]]]:
+    """``mesh``'s ``accuracy_cm``, ``completion_cm`` and ``completion_ratio`` against the part of the
+    dataset's exact mesh that its frames observed (``observed_reference_points`` from the frames of
+    ``observation_indices``), or None when the dataset has no exact mesh.
+
+    ``mesh`` must be in the dataset's frame (align a SLAM map first); ``seq`` is a dataset: its
+    ``mesh_path`` (absent or None: no mesh), length, ``intrinsics`` and frames' ``depth`` and
+    ``T_world_cam``. An empty ``mesh`` completes nothing: ratio 0, distances None.
+    """
+    ref_path = getattr(seq, "mesh_path", None)
+    if ref_path is None or not Path(ref_path).is_file():
+        return None
+    if len(mesh.faces) == 0:
+        return {"accuracy_cm": None, "completion_cm": None, "completion_ratio": 0.0}
+    reference = trimesh.load(ref_path, process=False, force="mesh")
+    depths, poses = [], []
+    for i in observation_indices(len(seq), max_frames):  # one frame's images at a time
+        f = seq[i]
+        depths.append(f.depth)
+        poses.append(f.T_world_cam)
+    ref_pts = observed_reference_points(reference, depths, np.stack(poses), seq.intrinsics)
+    return mesh_scores(mesh, ref_pts).to_dict()

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional, Sequence, Tuple
+from typing import Dict, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -137,6 +137,11 @@ class Alignment:
         out[:, :3, 3] = self.scale * out[:, :3, 3] @ self.R.T + self.t
         return out
 
+    def apply_points(self, points: np.ndarray) -> np.ndarray:
+        """Aligned copies ``(N, 3)`` of ``points: (N, 3)`` (e.g. a map's mesh into the reference frame)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return self.scale * p @ self.R.T + self.t
+
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> Alignment:
     """Least-squares ``dst ~ s R src + t`` for ``src, dst: (N, 3)`` (Umeyama 1991; Horn without scale)."""
@@ -230,6 +235,45 @@ def ate(ref: Trajectory, est: Trajectory, align: Align = "se3", max_diff: float 
     aligned = al.apply(e.poses)
     err = np.linalg.norm(aligned[:, :3, 3] - r.positions, axis=1)
     return AteResult(ErrorStats.of(err), align, al, err, e.timestamps, aligned, r.poses, len(est), len(ref))
+
+
+def map_ids_at(timestamps: np.ndarray, frame_timestamps: np.ndarray, frame_maps: np.ndarray) -> np.ndarray:
+    """``(N,) int64`` map id of each of ``timestamps: (N,)``: the one of the nearest-in-time frame of
+    ``frame_timestamps, frame_maps: (F,)`` (all 0 when there are no frames)."""
+    ts = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    ft = np.asarray(frame_timestamps, dtype=np.float64).reshape(-1)
+    fm = np.asarray(frame_maps, dtype=np.int64).reshape(-1)
+    if len(ft) == 0:
+        return np.zeros(len(ts), dtype=np.int64)
+    order = np.argsort(ft, kind="stable")
+    ft, fm = ft[order], fm[order]
+    j = np.clip(np.searchsorted(ft, ts), 0, len(ft) - 1)
+    jm = np.clip(j - 1, 0, len(ft) - 1)
+    best = np.where(np.abs(ft[jm] - ts) < np.abs(ft[j] - ts), jm, j)
+    return fm[best]
+
+
+def ate_per_map(ref: Trajectory, est: Trajectory, maps: np.ndarray, align: Align = "se3", max_diff: float = 0.01,
+                min_poses: int = 3) -> Dict[int, AteResult]:
+    """ATE of each map of ``est`` (``maps: (N,)`` the map id of each pose) against ``ref``, each map
+    aligned on its own (every map of a SLAM run has its own frame). Maps with fewer than
+    ``min_poses`` poses are left out. Pool the maps with ``pooled_stats``."""
+    maps = np.asarray(maps, dtype=np.int64).reshape(-1)
+    if len(maps) != len(est):
+        raise ValueError(f"{len(maps)} map ids for {len(est)} poses")
+    out: Dict[int, AteResult] = {}
+    for m in np.unique(maps):
+        idx = np.flatnonzero(maps == m)
+        if len(idx) >= min_poses:
+            out[int(m)] = ate(ref, est.subset(idx), align=align, max_diff=max_diff)
+    return out
+
+
+def pooled_stats(results: Dict[int, AteResult]) -> ErrorStats:
+    """Statistics of the aligned errors of every map together."""
+    if not results:
+        raise DatasetError("no map has enough poses to evaluate")
+    return ErrorStats.of(np.concatenate([r.errors for r in results.values()]))
 
 
 def rpe(ref: Trajectory, est: Trajectory, delta: int = 1, max_diff: float = 0.01, align: Align = "none") -> RpeResult:

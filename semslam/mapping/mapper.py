@@ -439,6 +439,7 @@ class Mapper:
         semantics: bool = True,
         normals: bool = True,
         uint8: bool = True,
+        pixels: Optional[np.ndarray] = None,
     ) -> Dict[str, np.ndarray]:
         """Render a view from ``T_world_cam (4, 4)`` with ``intrinsics`` (default: the keyframes').
 
@@ -446,13 +447,20 @@ class Mapper:
         ``depth (H, W) float32`` metres (0 where no surface), ``acc (H, W) float32``, and when asked
         ``semantic_rgb (H, W, 3)`` (like rgb) and ``normal (H, W, 3) float32`` world-frame unit vectors.
         Uses no measured depth (coarse SDF march, then a band around the first crossing).
+        ``pixels: (H, W) bool`` renders only those pixels (the others are 0 everywhere, acc included).
         """
         T = check_rigid(T_world_cam, "render pose")
         intr = intrinsics or self.intrinsics
+        sel = None
+        if pixels is not None:
+            mask = np.asarray(pixels, dtype=bool)
+            if mask.shape != (intr.height, intr.width):
+                raise MapperError(f"render pixels must be a ({intr.height}, {intr.width}) mask, got {mask.shape}")
+            sel = torch.from_numpy(np.flatnonzero(mask)).to(self.device)
         self.field.eval()
         r = render_image(
             self.field, self.sharpness().detach(), intr, self._local_pose(T), self.render_settings(),
-            semantics=semantics, normals=normals,
+            semantics=semantics, normals=normals, pixels=sel,
         )
 
         def img(x: torch.Tensor) -> np.ndarray:

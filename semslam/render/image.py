@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict
+from typing import Dict, Optional
 
+import numpy as np
 import torch
 
 from semslam.field.field import SemanticSDFField
@@ -57,45 +58,63 @@ def find_surfaces(
     near: torch.Tensor,
     far: torch.Tensor,
     settings: RenderSettings,
+    pixels: Optional[torch.Tensor] = None,
 ) -> tuple:
-    """First-surface ``t_hit, hit: (H * W,)`` of every pixel ray (see ``RenderSettings``)."""
+    """First-surface ``t_hit, hit: (M,)`` of the pixel rays ``pixels: (M,)`` (flat row-major indices;
+    default all ``H * W``) of a full image's ``origins, dirs, near, far: (H * W, ...)`` (see
+    ``RenderSettings``). Only the guide pixels around the asked ones are marched, so a pixel gets the
+    same answer whether it is rendered alone or with the whole image."""
     full = lambda o, d, a, b: march(field.sdf, o, d, a, b, settings.n_coarse, settings.surface_eps)  # noqa: E731
     k = settings.guide_stride
     h, w = intr.height, intr.width
-    if k <= 1 or h < 2 * k or w < 2 * k:
-        return full(origins, dirs, near, far)
     dev = origins.device
+    sel = torch.arange(h * w, device=dev) if pixels is None else pixels.to(dev)
+    if sel.numel() == 0:
+        return torch.zeros(0, device=dev, dtype=near.dtype), torch.zeros(0, device=dev, dtype=torch.bool)
+    if k <= 1 or h < 2 * k or w < 2 * k:
+        return full(origins[sel], dirs[sel], near[sel], far[sel])
     us, vs = _guide_axis(w, k).to(dev), _guide_axis(h, k).to(dev)
-    g_idx = (vs[:, None] * w + us[None, :]).reshape(-1)
-    t_g, hit_g = full(origins[g_idx], dirs[g_idx], near[g_idx], far[g_idx])
-    t_g = t_g.view(len(vs), len(us))
-    hit_g = hit_g.view(len(vs), len(us))
-    u = torch.arange(w, device=dev)
-    v = torch.arange(h, device=dev)
-    iu0 = (torch.searchsorted(us, u, right=True) - 1).clamp(0, len(us) - 1)
-    iv0 = (torch.searchsorted(vs, v, right=True) - 1).clamp(0, len(vs) - 1)
-    iu1 = (iu0 + 1).clamp(max=len(us) - 1)
+    nu = len(us)
+    iu0 = (torch.searchsorted(us, sel % w, right=True) - 1).clamp(0, nu - 1)
+    iv0 = (torch.searchsorted(vs, sel // w, right=True) - 1).clamp(0, len(vs) - 1)
+    iu1 = (iu0 + 1).clamp(max=nu - 1)
     iv1 = (iv0 + 1).clamp(max=len(vs) - 1)
-    corners_t = torch.stack([t_g[iv0][:, iu0], t_g[iv0][:, iu1], t_g[iv1][:, iu0], t_g[iv1][:, iu1]], -1).reshape(-1, 4)
-    corners_h = torch.stack([hit_g[iv0][:, iu0], hit_g[iv0][:, iu1], hit_g[iv1][:, iu0], hit_g[iv1][:, iu1]], -1).reshape(-1, 4)
-    lo = (corners_t.amin(-1) - settings.guide_margin).clamp_min(0)
-    hi = corners_t.amax(-1) + settings.guide_margin
-    lo = torch.maximum(lo, near)
-    hi = torch.minimum(hi, far)
+    corner = torch.stack([iv0 * nu + iu0, iv0 * nu + iu1, iv1 * nu + iu0, iv1 * nu + iu1], -1)  # (M, 4) guide ids
+    needed = torch.unique(corner)
+    g_pix = vs[needed // nu] * w + us[needed % nu]
+    t_grid = torch.zeros(len(vs) * nu, device=dev, dtype=near.dtype)
+    hit_grid = torch.zeros(len(vs) * nu, device=dev, dtype=torch.bool)
+    t_grid[needed], hit_grid[needed] = full(origins[g_pix], dirs[g_pix], near[g_pix], far[g_pix])
+    corners_t, corners_h = t_grid[corner], hit_grid[corner]
+    o, d, a, b = origins[sel], dirs[sel], near[sel], far[sel]
+    lo = torch.maximum((corners_t.amin(-1) - settings.guide_margin).clamp_min(0), a)
+    hi = torch.minimum(corners_t.amax(-1) + settings.guide_margin, b)
     guided = corners_h.all(-1) & (hi - lo <= settings.guide_max_span + 2 * settings.guide_margin) & (hi > lo)
-    t_hit = torch.zeros_like(near)
-    hit = torch.zeros_like(near, dtype=torch.bool)
+    t_hit = torch.zeros_like(a)
+    hit = torch.zeros_like(a, dtype=torch.bool)
     gi = guided.nonzero()[:, 0]
     if gi.numel():
-        tg, hg = march(field.sdf, origins[gi], dirs[gi], lo[gi], hi[gi], settings.n_guided, settings.surface_eps)
+        tg, hg = march(field.sdf, o[gi], d[gi], lo[gi], hi[gi], settings.n_guided, settings.surface_eps)
         t_hit[gi] = tg
         hit[gi] = hg
     rest = (~hit).nonzero()[:, 0]
     if rest.numel():
-        tr, hr = full(origins[rest], dirs[rest], near[rest], far[rest])
+        tr, hr = full(o[rest], d[rest], a[rest], b[rest])
         t_hit[rest] = tr
         hit[rest] = hr
     return t_hit, hit
+
+
+def pixels_crossing_box(intr: Intrinsics, T_box_cam: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                        near: float = 0.0) -> np.ndarray:
+    """``(H, W) bool``: the pixels whose ray from ``T_box_cam: (4, 4)`` (camera -> the box's frame)
+    crosses the box ``[lo, hi]`` (``(3,)`` each) beyond ``near`` metres of z-depth."""
+    dirs_cam = image_directions(intr, "cpu")
+    T = torch.as_tensor(np.asarray(T_box_cam), dtype=torch.float32)
+    origins, dirs = rays_from_pose(dirs_cam, T)
+    t0, t1 = ray_box_exit(origins, dirs, torch.as_tensor(np.asarray(lo), dtype=torch.float32),
+                          torch.as_tensor(np.asarray(hi), dtype=torch.float32))
+    return (t1 > t0.clamp_min(near)).numpy().reshape(intr.height, intr.width)
 
 
 @torch.no_grad()
@@ -108,12 +127,14 @@ def render_image(
     *,
     semantics: bool = True,
     normals: bool = True,
+    pixels: Optional[torch.Tensor] = None,
 ) -> Dict[str, torch.Tensor]:
     """Render ``rgb (H, W, 3)``, ``sem (H, W, 3)`` in [0, 1], ``depth (H, W)`` z-depth metres (0 where
     nothing is hit), ``normal (H, W, 3)`` unit SDF gradients in the local frame (0 where nothing is hit)
     and ``acc (H, W)``, all float32 torch tensors on the field's device.
 
-    ``T_local_cam: (4, 4)`` float32 camera-to-local pose on the field's device.
+    ``T_local_cam: (4, 4)`` float32 camera-to-local pose on the field's device. ``pixels: (M,)``
+    flat row-major indices of the pixels to render (default all); every other pixel is 0.
     """
     dev = field.bounds_min.device
     dirs_cam = image_directions(intr, dev)
@@ -121,7 +142,9 @@ def render_image(
     near_all, far_all = ray_box_exit(origins, dirs, field.bounds_min, field.bounds_max)
     near_all = near_all.clamp_min(settings.near)
     far_all = torch.maximum(far_all, near_all + 1e-3)
-    t_hit_all, hit_all = find_surfaces(field, intr, origins, dirs, near_all, far_all, settings)
+    sel = torch.arange(dirs.shape[0], device=dev) if pixels is None else pixels.to(dev)
+    t_hit_all, hit_all = find_surfaces(field, intr, origins, dirs, near_all, far_all, settings, sel)
+    origins, dirs, near_all, far_all = origins[sel], dirs[sel], near_all[sel], far_all[sel]
     keys = ["rgb", "depth", "acc"] + (["sem"] if semantics else []) + (["normal"] if normals else [])
     out = {k: [] for k in keys}
     eps = max(field.finest_cell_m, 1e-3)
@@ -147,6 +170,8 @@ def render_image(
     h, w = intr.height, intr.width
     res = {}
     for k, v in out.items():
-        x = torch.cat(v)
-        res[k] = x.view(h, w, -1) if x.ndim == 2 else x.view(h, w)
+        x = torch.cat(v) if v else torch.zeros((0, 3) if k in ("rgb", "sem", "normal") else (0,), device=dev)
+        full = torch.zeros((h * w,) + tuple(x.shape[1:]), dtype=torch.float32, device=dev)
+        full[sel] = x
+        res[k] = full.view(h, w, -1) if full.ndim == 2 else full.view(h, w)
     return res

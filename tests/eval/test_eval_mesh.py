@@ -95,3 +95,43 @@ def test_default_sampling_follows_area():
     # density-based defaults: a shifted 4 m^2 plane still scores ~1 cm
     s = mesh_scores(_plane(z=0.01), _plane())
     assert s.accuracy_cm == pytest.approx(1.0, abs=0.15)
+
+
+def test_observation_indices_spread_over_the_sequence():
+    from semslam.eval.mesh import observation_indices
+
+    assert observation_indices(300) == list(range(0, 300, 3))
+    assert observation_indices(60) == list(range(60))
+    assert observation_indices(900, max_frames=100) == list(range(0, 900, 9))
+
+
+def test_dataset_mesh_scores_against_the_observed_reference(tmp_path):
+    from types import SimpleNamespace
+
+    from semslam.eval.mesh import dataset_mesh_scores
+
+    intr = Intrinsics(fx=40.0, fy=40.0, cx=15.5, cy=11.5, width=32, height=24)
+    # a 4 x 4 m floor at z = 0; cameras 1 m above it, looking down, see only its middle
+    ref = _plane(-2, 2, -2, 2)
+    ref.export(tmp_path / "mesh.ply")
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[2, 3] = 1.0
+    frames = [SimpleNamespace(depth=np.ones((24, 32), np.float32), T_world_cam=T) for _ in range(3)]
+
+    class Seq:
+        mesh_path = tmp_path / "mesh.ply"
+        intrinsics = intr
+
+        def __len__(self):
+            return len(frames)
+
+        def __getitem__(self, i):
+            return frames[i]
+
+    seen = _plane(-0.35, 0.35, -0.25, 0.25)  # about what the camera sees (0.4 m / 1 m half-width)
+    s = dataset_mesh_scores(seen, Seq())
+    assert s["completion_ratio"] > 0.95 and s["accuracy_cm"] < 1.0  # the unseen floor does not count
+    assert dataset_mesh_scores(trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int)), Seq()) == {
+        "accuracy_cm": None, "completion_cm": None, "completion_ratio": 0.0}
+    assert dataset_mesh_scores(seen, SimpleNamespace()) is None  # no exact mesh

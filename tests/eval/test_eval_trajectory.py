@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from semslam.errors import DatasetError
-from semslam.eval.trajectory import Trajectory, associate, ate, read_tum, rpe, umeyama, write_tum
+from semslam.eval.trajectory import (Trajectory, associate, ate, ate_per_map, map_ids_at, pooled_stats, read_tum, rpe,
+                                    umeyama, write_tum)
 from semslam.geometry import make_T
 
 evo_sync = pytest.importorskip("evo.core.sync")
@@ -185,3 +186,36 @@ def test_semslam_eval_errors(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path / "r")])
     assert "reference trajectory" in capsys.readouterr().err
+
+
+def test_map_ids_at_nearest_frame_and_per_map_ate():
+    ids = map_ids_at(np.array([0.0, 0.049, 0.051, 0.2, 9.0]), np.array([0.1, 0.0, 0.2]), np.array([1, 0, 2]))
+    np.testing.assert_array_equal(ids, [0, 0, 1, 2, 2])
+    assert map_ids_at(np.array([1.0, 2.0]), np.zeros(0), np.zeros(0)).tolist() == [0, 0]
+    ref = _walk(60, 3)
+    est = _noisy_estimate(ref, 4)
+    maps = np.where(np.arange(len(est)) < 2, 5, 0)  # map 5 has two poses: too few to align
+    per_map = ate_per_map(ref, est, maps)
+    assert list(per_map) == [0]
+    assert per_map[0].stats.rmse == pytest.approx(ate(ref, est.subset(np.arange(2, len(est)))).stats.rmse)
+    assert pooled_stats(per_map).n == len(est) - 2
+    # the alignment moves points as it moves the poses' positions
+    al = per_map[0].alignment
+    np.testing.assert_allclose(al.apply_points(est.positions[2:]), al.apply(est.poses[2:])[:, :3, 3], atol=1e-12)
+
+
+def test_metrics_json_and_semslam_eval_give_the_same_ate(tmp_path):
+    from types import SimpleNamespace
+
+    from semslam.config.loader import load_config
+    from semslam_app.eval_cli import evaluate_run
+    from semslam_app.finalize import finalize_run
+
+    run, ref, est = _run_folder(tmp_path, two_maps=True)
+    rows, per_map = evaluate_run(run)
+    result = SimpleNamespace(summaries={}, restarts=0, wall_s=1.0, interrupted=False, error=None)
+    m = finalize_run(load_config(), run, result, log=lambda line: None, evaluate=False)
+    pooled = rows[-1].ate
+    assert rows[-1].name == "all maps" and m["ate"]["maps_aligned"] == len(per_map) == 2
+    assert m["ate"]["rmse_cm"] == round(pooled.rmse * 100, 3) and m["ate"]["max_cm"] == round(pooled.max * 100, 3)
+    assert m["ate"]["frames"] == pooled.n

@@ -1,0 +1,242 @@
+"""Held-out evaluation: frames that trained nothing, rendered from a map's networks and scored.
+
+One function, ``evaluate_heldout``, gives the ``heldout`` figures of ``semslam-app``'s metrics.json
+and of ``tools/map_offline.py``: a frame is rendered at its pose (never from its measured depth) by
+the networks that answer for what it sees, the renders are composited per pixel by the nearest
+surface, and the composite is scored against the frame's colour, depth and labels.
+
+- depth L1 is pixel-weighted: the mean absolute error over every valid reference pixel of every
+  evaluated frame (a frame with more valid depth counts more);
+- PSNR, SSIM and LPIPS are means over frames;
+- semantics: the rendered colours decode to labels by the nearest palette colour within
+  ``max_distance``; one confusion matrix over all frames gives the scores. Reference ids beyond
+  the palette count as unknown (0, not scored): no network can have learnt them.
+
+A subspace network answers only for its cube grown by the overlap margin (``cube_renderer``): it
+renders only the pixels whose rays cross that box, and a surface it renders outside the box is
+dropped (there it extrapolates from the few keyframes that reached over the border).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Dict, Iterable, List, Optional, Sequence
+
+import numpy as np
+
+from semslam.eval.image import DepthError, depth_error_cm, lpips, psnr, ssim
+from semslam.eval.semantic import SemanticAccumulator
+from semslam.geometry import Intrinsics
+from semslam.semantics.palette import DEFAULT_MAX_DISTANCE, Palette
+
+#: a network that renders a view: ``(T_world_cam (4, 4), intrinsics) -> {"rgb", "depth", "acc",
+#: "semantic_rgb"?}``, or None when it has nothing to say about that view
+RenderFn = Callable[..., Optional[Dict[str, np.ndarray]]]
+
+#: accumulated opacity above which a network is said to see a surface at a pixel
+SURFACE_ACC = 0.5
+
+
+def heldout_indices(num_frames: int, keyframe_ids: Sequence[int], tracked: Sequence[int], every: int,
+                    max_frames: int) -> List[int]:
+    """Every ``every``-th tracked non-keyframe frame, spread evenly down to at most ``max_frames``."""
+    kf = set(int(k) for k in keyframe_ids)
+    ok = set(int(t) for t in tracked)
+    cand = [i for i in range(num_frames) if i not in kf and i in ok][::max(1, every)]
+    if max_frames <= 0:
+        return []
+    if len(cand) > max_frames:
+        pick = np.linspace(0, len(cand) - 1, max_frames).round().astype(int)
+        cand = [cand[i] for i in sorted(set(pick.tolist()))]
+    return cand
+
+
+def _as_unit_rgb(img: np.ndarray) -> np.ndarray:
+    img = np.asarray(img)
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    return np.clip(img.astype(np.float32), 0.0, 1.0)
+
+
+def composite_nearest(renders: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
+    """Per pixel, the render whose surface is nearest.
+
+    Each render: ``rgb (H, W, 3)`` (uint8 or float [0, 1]), ``depth (H, W)`` metres, ``acc (H, W)`` in
+    [0, 1], optional ``semantic_rgb (H, W, 3)``. A pixel takes the render with the smallest depth among
+    those with ``acc >= SURFACE_ACC``; where none sees a surface, the one with the largest ``acc``.
+    Returns float rgb/semantic_rgb in [0, 1], depth and acc float32, and ``source (H, W)`` int: the
+    index of the render chosen.
+    """
+    if not renders:
+        raise ValueError("composite_nearest needs at least one render")
+    depth = np.stack([np.asarray(r["depth"], np.float32) for r in renders])  # (R, H, W)
+    acc = np.stack([np.asarray(r.get("acc", np.ones_like(r["depth"])), np.float32) for r in renders])
+    sees = acc >= SURFACE_ACC
+    key = np.where(sees, depth, np.inf)
+    nearest = np.argmin(key, axis=0)
+    fallback = np.argmax(acc, axis=0)
+    source = np.where(sees.any(axis=0), nearest, fallback)
+    h, w = source.shape
+    ii, jj = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    out = {
+        "depth": depth[source, ii, jj],
+        "acc": acc[source, ii, jj],
+        "rgb": np.stack([_as_unit_rgb(r["rgb"]) for r in renders])[source, ii, jj],
+        "source": source.astype(np.int32),
+    }
+    if all("semantic_rgb" in r and r["semantic_rgb"] is not None for r in renders):
+        out["semantic_rgb"] = np.stack([_as_unit_rgb(r["semantic_rgb"]) for r in renders])[source, ii, jj]
+    return out
+
+
+def clip_to_cube(render: Dict[str, np.ndarray], T_world_cam: np.ndarray, intrinsics: Intrinsics, lo: np.ndarray,
+                 hi: np.ndarray) -> Dict[str, np.ndarray]:
+    """``render`` with ``acc`` set to 0 where its surface point (the rendered z-depth back-projected
+    from ``T_world_cam``) lies outside the box ``[lo, hi]`` (``(3,)`` each, in the frame of
+    ``T_world_cam``)."""
+    from semslam.geometry import transform_points
+    from semslam.geometry.camera import backproject_depth
+
+    depth = np.asarray(render["depth"], np.float32)
+    pts = transform_points(np.asarray(T_world_cam, np.float64), backproject_depth(depth, intrinsics).reshape(-1, 3))
+    inside = np.all((pts >= np.asarray(lo)) & (pts <= np.asarray(hi)), axis=1).reshape(depth.shape)
+    out = dict(render)
+    out["acc"] = np.where(inside & (depth > 0), np.asarray(render["acc"], np.float32), 0.0).astype(np.float32)
+    return out
+
+
+def cube_renderer(mapper, cube, semantics: bool = True) -> RenderFn:
+    """The ``RenderFn`` of a subspace network: ``mapper`` (a ``semslam.mapping.mapper.Mapper`` trained
+    in its map's grid frame) answering for ``cube`` (a ``semslam.keyframes.cube.Cube``) grown by its
+    margin. A map-frame pose is moved into the grid frame, only the pixels whose rays cross the
+    grown cube are rendered (None when there are none), and surfaces outside it are dropped."""
+    from semslam.render.image import pixels_crossing_box
+
+    lo, hi = cube.bounds(grown=True)
+
+    def render(T_world_cam: np.ndarray, intr: Intrinsics) -> Optional[Dict[str, np.ndarray]]:
+        T_grid_cam = cube.pose_to_grid(T_world_cam)
+        mask = pixels_crossing_box(intr, T_grid_cam, lo, hi, near=mapper.cfg.near)
+        if not mask.any():
+            return None
+        r = mapper.render(T_grid_cam, intr, semantics=semantics, normals=False, uint8=False, pixels=mask)
+        return clip_to_cube(r, T_grid_cam, intr, lo, hi)
+
+    return render
+
+
+def _resize(img: np.ndarray, width: int, height: int, nearest: bool) -> np.ndarray:
+    import cv2
+
+    if img.shape[1] == width and img.shape[0] == height:
+        return img
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
+    return cv2.resize(img, (width, height), interpolation=interp)
+
+
+@dataclass
+class HeldoutFrame:
+    """A held-out frame: the dataset's images and the pose it is rendered at, ``T_world_cam: (4, 4)``
+    in the frame of map ``map_id``."""
+
+    index: int
+    map_id: int
+    T_world_cam: np.ndarray
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32 m
+    semantic: Optional[np.ndarray] = None  # (H, W) int labels
+
+
+@dataclass
+class HeldoutResult:
+    """One scored frame, at the evaluated resolution ``(h, w)``: the composite ``render`` (see
+    ``composite_nearest``), the reference ``rgb (h, w, 3) uint8``, ``depth (h, w)`` and ``semantic
+    (h, w) int32`` (ids beyond the palette set to 0) it was scored against, and the predicted
+    ``labels (h, w) int32`` (None without semantics)."""
+
+    frame: HeldoutFrame
+    render: Dict[str, np.ndarray]
+    rgb: np.ndarray
+    depth: np.ndarray
+    semantic: Optional[np.ndarray]
+    labels: Optional[np.ndarray]
+    depth_error: DepthError
+    psnr_db: float
+    ssim: float
+    lpips: Optional[float]
+
+
+def known_labels(labels: np.ndarray, palette: Palette) -> np.ndarray:
+    """``(H, W) int32`` copy of ``labels`` with ids outside ``[0, palette.num_classes)`` set to 0 (unknown)."""
+    lab = np.asarray(labels).astype(np.int32)
+    return np.where((lab >= 0) & (lab < palette.num_classes), lab, 0).astype(np.int32)
+
+
+def score_frame(frame: HeldoutFrame, renders: Sequence[Dict[str, np.ndarray]], intr: Intrinsics,
+                palette: Optional[Palette] = None, max_distance: float = DEFAULT_MAX_DISTANCE) -> HeldoutResult:
+    """Composite ``renders`` (each at ``intr``'s resolution) and score them against ``frame`` resized
+    to that resolution."""
+    comp = composite_nearest(renders)
+    rgb = _resize(frame.rgb, intr.width, intr.height, nearest=False)
+    depth = _resize(frame.depth, intr.width, intr.height, nearest=True)
+    sem = labels = None
+    if palette is not None and frame.semantic is not None and "semantic_rgb" in comp:
+        sem = known_labels(_resize(np.asarray(frame.semantic).astype(np.int32), intr.width, intr.height, nearest=True),
+                           palette)
+        labels = palette.decode(comp["semantic_rgb"], max_distance=max_distance)
+    return HeldoutResult(frame=frame, render=comp, rgb=rgb, depth=depth, semantic=sem, labels=labels,
+                         depth_error=depth_error_cm(comp["depth"], depth), psnr_db=psnr(comp["rgb"], rgb),
+                         ssim=ssim(comp["rgb"], rgb), lpips=lpips(comp["rgb"], rgb))
+
+
+def _finite_or_none(x: float) -> Optional[float]:
+    return float(x) if np.isfinite(x) else None
+
+
+def evaluate_heldout(frames: Iterable[HeldoutFrame], renderers: Callable[[HeldoutFrame], Sequence[RenderFn]],
+                     intrinsics: Intrinsics, scale: float = 1.0, palette: Optional[Palette] = None,
+                     max_distance: float = DEFAULT_MAX_DISTANCE,
+                     on_frame: Optional[Callable[[HeldoutResult], None]] = None) -> Dict[str, object]:
+    """The ``heldout`` block: ``frames`` (the count scored), ``resolution [w, h]``, ``depth_l1_cm``
+    (pixel-weighted), ``psnr_db``, ``ssim``, ``lpips`` (means over frames; None where nothing was
+    measured) and ``semantic`` (total/class accuracy, mIoU, fwIoU in %, or None).
+
+    ``frames`` is read once, in order (a generator keeps one frame in memory at a time);
+    ``renderers(frame)`` gives the render functions that may see it, a frame none renders is
+    skipped. Images are scored at ``scale`` times the camera resolution (the reference resized to
+    match). ``on_frame`` gets each frame's ``HeldoutResult`` (progress, image grids).
+    """
+    intr = intrinsics.scaled(scale) if scale != 1.0 else intrinsics
+    depth_sum, depth_px = 0.0, 0
+    psnrs: List[float] = []
+    ssims: List[float] = []
+    lpipss: List[float] = []
+    sem = SemanticAccumulator(palette.num_classes if palette is not None else None)
+    used = 0
+    for fr in frames:
+        renders = [r for r in (fn(fr.T_world_cam, intr) for fn in renderers(fr)) if r is not None]
+        if not renders:
+            continue
+        res = score_frame(fr, renders, intr, palette, max_distance)
+        if res.depth_error.pixels:
+            depth_sum += res.depth_error.mean_cm * res.depth_error.pixels
+            depth_px += res.depth_error.pixels
+        psnrs.append(res.psnr_db)
+        ssims.append(res.ssim)
+        if res.lpips is not None:
+            lpipss.append(res.lpips)
+        if res.labels is not None:
+            sem.add(res.labels, res.semantic)
+        used += 1
+        if on_frame is not None:
+            on_frame(res)
+    mean = lambda v: _finite_or_none(float(np.mean(v))) if v else None  # noqa: E731
+    return {
+        "frames": used,
+        "resolution": [intr.width, intr.height],
+        "depth_l1_cm": _finite_or_none(depth_sum / depth_px) if depth_px else None,
+        "psnr_db": mean(psnrs),
+        "ssim": mean(ssims),
+        "lpips": mean(lpipss),
+        "semantic": {k: _finite_or_none(v) for k, v in sem.result().to_dict().items()} if sem.frames else None,
+    }

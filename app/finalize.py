@@ -110,7 +110,8 @@ def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Pa
 
     def renderers(fr: HeldoutFrame):
         if fr.map_id not in fns:  # a map's networks are loaded when its first frame comes
-            fns[fr.map_id] = [cube_renderer(load_checkpoint(ck, device=cfg.device).mapper, cube)
+            all_cubes = [c for c, _ in cubes.get(fr.map_id, [])]
+            fns[fr.map_id] = [cube_renderer(load_checkpoint(ck, device=cfg.device).mapper, cube, cubes=all_cubes)
                               for cube, ck in nets.get(fr.map_id, [])]
         return fns[fr.map_id]
 

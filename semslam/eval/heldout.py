@@ -12,9 +12,10 @@ surface, and the composite is scored against the frame's colour, depth and label
   ``max_distance``; one confusion matrix over all frames gives the scores. Reference ids beyond
   the palette count as unknown (0, not scored): no network can have learnt them.
 
-A subspace network answers only for its cube grown by the overlap margin (``cube_renderer``): it
-renders only the pixels whose rays cross that box, and a surface it renders outside the box is
-dropped (there it extrapolates from the few keyframes that reached over the border).
+A subspace network answers only for the surface it owns (``cube_renderer``): it renders only the
+pixels whose rays cross its cube grown by the overlap margin, and a surface it renders where another
+cube of its map owns space (``semslam.keyframes.cube.owner_of``, the rule the merged mesh is cut
+by) is dropped (there it extrapolates from the few keyframes that reached over the border).
 """
 
 from __future__ import annotations
@@ -90,29 +91,43 @@ def composite_nearest(renders: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.
 
 
 def clip_to_cube(render: Dict[str, np.ndarray], T_world_cam: np.ndarray, intrinsics: Intrinsics, lo: np.ndarray,
-                 hi: np.ndarray) -> Dict[str, np.ndarray]:
+                 hi: np.ndarray, keep: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> Dict[str, np.ndarray]:
     """``render`` with ``acc`` set to 0 where its surface point (the rendered z-depth back-projected
     from ``T_world_cam``) lies outside the box ``[lo, hi]`` (``(3,)`` each, in the frame of
-    ``T_world_cam``)."""
+    ``T_world_cam``), or where ``keep(points (N, 3)) -> (N,) bool`` says no."""
     from semslam.geometry import transform_points
     from semslam.geometry.camera import backproject_depth
 
     depth = np.asarray(render["depth"], np.float32)
     pts = transform_points(np.asarray(T_world_cam, np.float64), backproject_depth(depth, intrinsics).reshape(-1, 3))
-    inside = np.all((pts >= np.asarray(lo)) & (pts <= np.asarray(hi)), axis=1).reshape(depth.shape)
+    inside = np.all((pts >= np.asarray(lo)) & (pts <= np.asarray(hi)), axis=1)
+    if keep is not None:
+        inside &= np.asarray(keep(pts), dtype=bool)
+    inside = inside.reshape(depth.shape)
     out = dict(render)
     out["acc"] = np.where(inside & (depth > 0), np.asarray(render["acc"], np.float32), 0.0).astype(np.float32)
     return out
 
 
-def cube_renderer(mapper, cube, semantics: bool = True) -> RenderFn:
+def cube_renderer(mapper, cube, semantics: bool = True, cubes: Optional[Sequence] = None) -> RenderFn:
     """The ``RenderFn`` of a subspace network: ``mapper`` (a ``semslam.mapping.mapper.Mapper`` trained
-    in its map's grid frame) answering for ``cube`` (a ``semslam.keyframes.cube.Cube``) grown by its
-    margin. A map-frame pose is moved into the grid frame, only the pixels whose rays cross the
-    grown cube are rendered (None when there are none), and surfaces outside it are dropped."""
+    in its map's grid frame) answering for ``cube`` (a ``semslam.keyframes.cube.Cube``). A map-frame
+    pose is moved into the grid frame and only the pixels whose rays cross the cube grown by its
+    margin are rendered (None when there are none). The surface it renders counts where that
+    network owns it: inside its grown cube and, given ``cubes`` (all the cubes of its map, ``cube``
+    among them), where ``semslam.keyframes.cube.owner_of`` names it, the rule the merged mesh is
+    cut by. A network's free space near its faces is seen by few of its keyframes (those looking
+    across a face mostly feed the next cube), and a surface it invents there would hide the next
+    network's true one from the nearest-surface composite."""
+    from semslam.keyframes.cube import owner_of
     from semslam.render.image import pixels_crossing_box
 
     lo, hi = cube.bounds(grown=True)
+    keep = None
+    if cubes is not None and len(cubes) > 1:
+        cubes = list(cubes)
+        index = next(i for i, c in enumerate(cubes) if c.key == cube.key)
+        keep = lambda pts: owner_of(pts, cubes) == index  # noqa: E731
 
     def render(T_world_cam: np.ndarray, intr: Intrinsics) -> Optional[Dict[str, np.ndarray]]:
         T_grid_cam = cube.pose_to_grid(T_world_cam)
@@ -120,7 +135,7 @@ def cube_renderer(mapper, cube, semantics: bool = True) -> RenderFn:
         if not mask.any():
             return None
         r = mapper.render(T_grid_cam, intr, semantics=semantics, normals=False, uint8=False, pixels=mask)
-        return clip_to_cube(r, T_grid_cam, intr, lo, hi)
+        return clip_to_cube(r, T_grid_cam, intr, lo, hi, keep)
 
     return render
 

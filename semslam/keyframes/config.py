@@ -19,7 +19,10 @@ class KeyframesConfig:
       and column); the manager keeps only these back-projected points per keyframe.
     - ``margin``: metres; each network covers its cube grown by ``margin`` and a keyframe also
       goes to a subspace whose grown cube holds its pixels, so neighbouring networks overlap where
-      their meshes meet, and a room up to ``subspace_size + 2 margin`` fits one network.
+      their meshes meet, and a room up to ``subspace_size + 2 margin`` fits one network. 0.5 m:
+      with 0.25 m the 5.2 m side of ``synthetic/room0`` fitted with 5 cm to spare, and the drift of
+      ORB-SLAM3's online poses before its loop closure pushed 5 % of the wall past it (a third
+      network for that strip).
     - ``placement``: ``auto`` (cubes placed from the observed surface, square to the floor and
       walls), ``user`` (``cubes``: centres in the map frame) or ``lattice`` (the map frame's grid,
       a cube wherever a frustum reaches); see ``semslam.keyframes.grid``.
@@ -34,7 +37,7 @@ class KeyframesConfig:
     near: float = 0.1
     far: float = 4.0
     stride: int = 16
-    margin: float = 0.25
+    margin: float = 0.5
     placement: Literal["auto", "user", "lattice"] = "auto"
     cubes: List[List[float]] = field(default_factory=list)
     placement_keyframes: int = 3

@@ -30,14 +30,17 @@ from semslam.keyframes.subspace import SubspaceKey
 _SUPPORT_DEG = 12.0
 
 
-def depth_normals_cam(depth: np.ndarray, intrinsics: Intrinsics, stride: int) -> np.ndarray:
-    """Camera-frame unit normals ``(M, 3) float64`` of the surface in ``depth: (H, W)`` metres, from
-    the cross product of the back-projected neighbours ``stride`` pixels apart (pixels where the
-    three depths are valid and within 5 % of each other; depth edges give no normal)."""
+def depth_normals_cam(depth: np.ndarray, intrinsics: Intrinsics, stride: int, step: int = 2) -> np.ndarray:
+    """Camera-frame unit normals ``(M, 3) float64`` of the surface in ``depth: (H, W)`` metres, at
+    every ``stride``-th pixel, from the cross product of its back-projected neighbours ``step``
+    pixels right and down (pixels where the three depths are valid and within 5 % of each other;
+    depth edges give no normal). The neighbours stay close whatever the stride: far apart, a
+    slanted floor changes depth by more than 5 % between them and gives no normal at all."""
     d = np.asarray(depth, dtype=np.float64)
     h, w = d.shape
-    v, u = np.mgrid[0:h - stride:stride, 0:w - stride:stride]
-    z0, zr, zd = d[v, u], d[v, u + stride], d[v + stride, u]
+    step = max(1, int(step))
+    v, u = np.mgrid[0:h - step:max(1, stride), 0:w - step:max(1, stride)]
+    z0, zr, zd = d[v, u], d[v, u + step], d[v + step, u]
     ok = (z0 > 0) & (zr > 0) & (zd > 0) & np.isfinite(z0 + zr + zd)
     ok &= (np.abs(zr - z0) < 0.05 * z0) & (np.abs(zd - z0) < 0.05 * z0)
 
@@ -45,7 +48,7 @@ def depth_normals_cam(depth: np.ndarray, intrinsics: Intrinsics, stride: int) ->
         return np.stack([(uu - intrinsics.cx) / intrinsics.fx * zz, (vv - intrinsics.cy) / intrinsics.fy * zz, zz], -1)
 
     p0 = back(u[ok], v[ok], z0[ok])
-    n = np.cross(back(u[ok] + stride, v[ok], zr[ok]) - p0, back(u[ok], v[ok] + stride, zd[ok]) - p0)
+    n = np.cross(back(u[ok] + step, v[ok], zr[ok]) - p0, back(u[ok], v[ok] + step, zd[ok]) - p0)
     norm = np.linalg.norm(n, axis=1)
     keep = norm > 1e-12
     return n[keep] / norm[keep, None]

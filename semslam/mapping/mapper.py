@@ -356,6 +356,9 @@ class Mapper:
             t = torch.sort(torch.cat([t, self._mined_samples(origins, dirs, depth, near, far)], -1), -1).values
         return {
             "origins": origins, "dirs": dirs, "t": t, "depth": depth,
+            # a ray whose measured surface lies past the box leaves it through free space: it
+            # teaches free space only (``compute_losses``), never a surface at the box's face
+            "exits": (depth > far) & (depth > 0),
             "rgb": torch.cat(rgb_l).float() / 255.0,
             "sem": torch.cat(sem_l).float() / 255.0,
             "sem_mask": torch.cat(msk_l),
@@ -523,15 +526,19 @@ def compute_losses(
     )
     zero = r["depth"].sum() * 0.0
     terms: Dict[str, torch.Tensor] = {}
-    if cfg.w_color > 0:
-        terms["color"] = cfg.w_color * (r["rgb"] - batch["rgb"]).abs().mean()
     depth = batch["depth"]
-    valid = depth > 0
+    # rays that leave the box before their measured surface (a subspace network's rays towards a
+    # wall of the next cube) carry no colour, depth or label for this network: their pixel is
+    # another cube's surface; fitted here, it would paint that wall onto this box's face
+    hits = ~batch["exits"] if "exits" in batch else torch.ones_like(depth, dtype=torch.bool)
+    valid = (depth > 0) & hits
     n_valid = valid.sum().clamp_min(1)
+    if cfg.w_color > 0:
+        terms["color"] = cfg.w_color * ((r["rgb"] - batch["rgb"]).abs().mean(-1) * hits).sum() / hits.sum().clamp_min(1)
     if cfg.w_depth > 0:
         terms["depth"] = cfg.w_depth * (((r["depth"] - depth) ** 2) * valid).sum() / n_valid
     if has_sem:
-        m = batch["sem_mask"]
+        m = batch["sem_mask"] & hits
         err = ((r["sem"] - batch["sem"]) ** 2).sum(-1)
         if cfg.semantic_loss == "robust" and robust_semantics:
             c2 = cfg.semantic_robust_scale**2
@@ -541,7 +548,7 @@ def compute_losses(
         tr = cfg.truncation
         t = batch["t"]
         diff = depth[:, None] - t  # z-distance to the measured surface along the ray
-        v = valid[:, None]
+        v = (depth > 0)[:, None]  # the exiting rays too: their samples are all free space
         near_s = v & (diff.abs() <= tr)
         free = v & (diff > tr)
         sdf = r["sdf"]

@@ -104,3 +104,19 @@ def test_a_subspace_network_renders_only_the_pixels_crossing_its_cube():
     # looking away from the cube: nothing to render, no call
     away = T_map_grid @ make_T(np.diag([1.0, -1.0, -1.0]), np.zeros(3))
     assert fn(away, INTR) is None and len(m.calls) == 1
+
+
+def test_a_network_counts_only_the_surface_its_cube_owns():
+    # two cubes side by side along grid x, overlapping by their 1 m margins; the camera sees the plane
+    # z = 2 over x in [1.2, 2.8]: all of it inside the left cube grown, its x > 2 half in the right core
+    left = Cube(key=(0, 0, 0), center=np.array([0.0, 0.0, 2.0]), size=4.0, margin=1.0)
+    right = Cube(key=(1, 0, 0), center=np.array([4.0, 0.0, 2.0]), size=4.0, margin=1.0)
+    m = _FakeMapper()
+    cam = make_T(np.eye(3), np.array([2.0, 0.0, 0.0]))  # looking down +z
+    alone = cube_renderer(m, left, semantics=False)(cam, INTR)["acc"] > 0
+    mine = cube_renderer(m, left, semantics=False, cubes=[left, right])(cam, INTR)["acc"] > 0
+    theirs = cube_renderer(m, right, semantics=False, cubes=[left, right])(cam, INTR)["acc"] > 0
+    half = INTR.width // 2
+    assert alone.all()  # without its neighbours a network answers for all of its grown cube
+    assert mine[:, :half].all() and not mine[:, half:].any()  # the right cube owns x > 2
+    assert theirs[:, half:].all() and not theirs[:, :half].any()

@@ -16,8 +16,8 @@ from semslam.tracking.gt import GtTracker
 
 def test_real_keyframes_cover_their_depth(redkitchen_dir):
     seq = open_dataset(redkitchen_dir, format="7scenes", max_frames=60)
-    # the lattice of 1 m cubes, so that the kitchen spans many subspaces; default stride 16 and margin
-    manager = KeyframeManagerCore(KeyframesConfig(subspace_size=1.0, placement="lattice"))
+    # the lattice of 1 m cubes (margin 0.25 m), so that the kitchen spans many subspaces; default stride 16
+    manager = KeyframeManagerCore(KeyframesConfig(subspace_size=1.0, margin=0.25, placement="lattice"))
     tracker = GtTracker(GtTrackerConfig())
     frames = {}
     for frame in seq:

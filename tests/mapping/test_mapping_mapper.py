@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics, make_T
 from semslam.mapping.config import MappingConfig
-from semslam.mapping.mapper import Mapper, MapperError, depth_edge_pixels, keyframe_weights, lr_at, pose_correction
+from semslam.mapping.mapper import (Mapper, MapperError, compute_losses, depth_edge_pixels, keyframe_weights, lr_at,
+                                    pose_correction)
 
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
 
@@ -311,3 +312,24 @@ def test_mined_samples_go_to_a_surface_in_front_of_the_measured_depth():
     assert counts["clean"].mean() < 2.0, counts["clean"].mean()
     with pytest.raises(ValueError, match="mined_samples"):
         MappingConfig(mined_samples=-1)
+
+
+def test_rays_leaving_the_box_before_their_surface_teach_free_space_only():
+    """A wall at z = 2 seen through a box that ends at z = 1 (a subspace network whose keyframe looks
+    at the next cube's wall): those rays are flagged as exiting and give no colour, depth or label
+    loss, only free space; the same rays in a box that holds the wall give all of them."""
+    h, w = INTR.height, INTR.width
+    depth = np.full((h, w), 2.0, np.float32)
+    sem = np.zeros((h, w, 3), np.uint8)
+    sem[...] = (200, 10, 10)
+    losses = {}
+    for name, hi_z in (("short", 1.0), ("holds", 3.0)):
+        m = Mapper(small_cfg(rays_per_step=256), INTR, [-3.0, -3.0, -3.0], [3.0, 3.0, hi_z], seed=0)
+        m.add_keyframe(0, np.full((h, w, 3), 250, np.uint8), depth, np.eye(4), semantic_rgb=sem)
+        batch = m.sample_batch()
+        assert bool(batch["exits"].all()) == (name == "short") and (name == "short" or not batch["exits"].any())
+        losses[name] = {k: float(v) for k, v in compute_losses(m.field, m.sharpness(), batch, m.cfg).items()}
+    short, holds = losses["short"], losses["holds"]
+    for term in ("color", "depth", "semantic"):
+        assert short.get(term, 0.0) == 0.0 and holds[term] > 0.0, (term, short, holds)
+    assert short["free_space"] > 0.0

@@ -65,8 +65,9 @@ def composite_nearest(renders: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.
     Each render: ``rgb (H, W, 3)`` (uint8 or float [0, 1]), ``depth (H, W)`` metres, ``acc (H, W)`` in
     [0, 1], optional ``semantic_rgb (H, W, 3)``. A pixel takes the render with the smallest depth among
     those with ``acc >= SURFACE_ACC``; where none sees a surface, the one with the largest ``acc``.
-    Returns float rgb/semantic_rgb in [0, 1], depth and acc float32, and ``source (H, W)`` int: the
-    index of the render chosen.
+    Returns float rgb/semantic_rgb in [0, 1] (where a surface is seen the semantic colour divided by
+    ``acc``: the label colour of the surface), depth and acc float32, and ``source (H, W)`` int:
+    the index of the render chosen.
     """
     if not renders:
         raise ValueError("composite_nearest needs at least one render")
@@ -86,7 +87,10 @@ def composite_nearest(renders: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.
         "source": source.astype(np.int32),
     }
     if all("semantic_rgb" in r and r["semantic_rgb"] is not None for r in renders):
-        out["semantic_rgb"] = np.stack([_as_unit_rgb(r["semantic_rgb"]) for r in renders])[source, ii, jj]
+        sem = np.stack([_as_unit_rgb(r["semantic_rgb"]) for r in renders])[source, ii, jj]
+        # the surface's label colour, not dimmed by its opacity (a colour of no class at silhouettes)
+        a = out["acc"][..., None]
+        out["semantic_rgb"] = np.where(a >= SURFACE_ACC, np.clip(sem / np.maximum(a, 1e-6), 0.0, 1.0), sem)
     return out
 
 
@@ -145,7 +149,10 @@ def _resize(img: np.ndarray, width: int, height: int, nearest: bool) -> np.ndarr
 
     if img.shape[1] == width and img.shape[0] == height:
         return img
-    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
+    # INTER_NEAREST takes each block's top-left pixel, 1.5 pixels (at 1/4) from the centre that the
+    # scaled intrinsics render; at every depth or label edge that offset alone counted as error.
+    # INTER_NEAREST_EXACT takes the pixel at the block's centre, as the render and INTER_AREA do.
+    interp = cv2.INTER_NEAREST_EXACT if nearest else cv2.INTER_AREA
     return cv2.resize(img, (width, height), interpolation=interp)
 
 

@@ -120,3 +120,29 @@ def test_a_network_counts_only_the_surface_its_cube_owns():
     assert alone.all()  # without its neighbours a network answers for all of its grown cube
     assert mine[:, :half].all() and not mine[:, half:].any()  # the right cube owns x > 2
     assert theirs[:, half:].all() and not theirs[:, :half].any()
+
+
+def test_reference_depth_is_sampled_at_the_pixel_centres_the_render_uses():
+    # a depth edge at full-resolution column 21: at 1/4 the render's pixel 5 samples column 21.5
+    # (pixel-centre convention), so the reference must come from the block centre, not its corner
+    full = Intrinsics(fx=200.0, fy=200.0, cx=79.5, cy=59.5, width=160, height=120)
+    depth = np.full((120, 160), 1.0, np.float32)
+    depth[:, 21:] = 2.0
+    intr = full.scaled(0.25)
+    u = np.arange(intr.width)
+    u_full = (u + 0.5) * 4 - 0.5  # where each low-resolution pixel's ray goes through
+    rendered = np.broadcast_to(np.where(u_full < 21, 1.0, 2.0).astype(np.float32), (intr.height, intr.width)).copy()
+    fr = HeldoutFrame(index=0, map_id=0, T_world_cam=np.eye(4), rgb=np.zeros((120, 160, 3), np.uint8), depth=depth)
+    block = evaluate_heldout([fr], lambda f: [lambda T, i: {"rgb": np.zeros((i.height, i.width, 3), np.float32),
+                                                             "depth": rendered, "acc": np.ones_like(rendered)}], full, 0.25)
+    assert block["depth_l1_cm"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_the_semantic_colour_is_the_surfaces_not_dimmed_by_opacity():
+    palette = Palette.create(4)
+    c = palette.colours_float[3]
+    h, w = INTR.height, INTR.width
+    frame = _frame(0, np.full((h, w), 2.0, np.float32), semantic=np.full((h, w), 3, np.int32))
+    dim = _render(2.0, sem=0.6 * c, acc=0.6)  # a silhouette: 60 % opaque, its colour weighted as much
+    block = evaluate_heldout([frame], lambda fr: [lambda T, intr: dim], INTR, palette=palette)
+    assert block["semantic"]["miou"] == pytest.approx(100.0)

@@ -46,8 +46,10 @@ class RuntimeConfig:
     """
 
     realtime: bool = False
-    iterations_per_keyframe: int = 40
-    final_iterations: int = 600
+    # the Quick-start budget: synthetic/room0 (73 keyframes, 2 networks) in about 16 minutes on
+    # 2 cores, 10.5 of them tracking and mapping the frames, 4.5 refining, 1 evaluating
+    iterations_per_keyframe: int = 50
+    final_iterations: int = 3000
     idle_training: bool = True
     max_training_workers: int = 2
     worker_nice: int = 10

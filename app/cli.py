@@ -3,9 +3,14 @@
 Parses options, resolves the config (the one validation point), makes the run folder, and hands
 over to the orchestrator (``semslam_app.orchestrator``), which runs the processes; then finishes the
 run folder (merged meshes, metrics.json) and prints a summary. Every user error, and a run that
-fails (a critical process died), ends as one line ``semslam-app: error: ...`` on stderr with exit
-status 2; nothing is printed as a traceback. An interrupted run (SIGINT/SIGTERM) still writes its
-run folder and exits with 130.
+fails (a critical process died, a file of the run folder could not be written), ends as one line
+``semslam-app: error: ...`` on stderr with exit status 2; nothing is printed as a traceback. An
+interrupted run (SIGINT/SIGTERM) still writes its run folder and exits with 130.
+
+The run folder is never shared by accident: ``--output`` on a folder that holds a run is refused
+unless ``--resume`` (continue that run: its mapper workers start from their checkpoints; the
+dataset and config must be the same) or ``--overwrite`` (its files are removed first); the default
+folder ``runs/<dataset>-<time>`` is created atomically, with a suffix when the name is taken.
 """
 
 from __future__ import annotations
@@ -15,9 +20,10 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 from semslam.errors import SemslamError
+from semslam.writes import WriteError, writing
 
 PROG = "semslam-app"
 
@@ -32,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="config YAML (a path or a name under configs/); default: configs/<dataset>.yaml or configs/base.yaml")
     p.add_argument("--data-root", default=None, help="root folder of named datasets (default: $SEMSLAM_DATA, then ./data)")
     p.add_argument("--output", default=None, help="run folder (default: runs/<dataset>-<time>)")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="--output holds a run: continue it (same dataset and config; its mapper workers start from their checkpoints)")
+    again.add_argument("--overwrite", action="store_true", help="--output holds a run: remove its files and start afresh")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="compute device for mapping (default from config: auto)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--tracker", choices=["gt", "orbslam3"], default=None, help="tracking backend (default from config: gt)")
@@ -91,9 +101,60 @@ def resolve(args: argparse.Namespace):
 
 
 def default_run_folder(dataset_spec: str) -> Path:
-    """``runs/<dataset>-<YYYYmmdd-HHMMSS>`` with the dataset spec made file-name safe."""
+    """``runs/<dataset>-<YYYYmmdd-HHMMSS>`` with the dataset spec made file-name safe (the name;
+    ``prepare_run_folder`` makes it unique)."""
     stem = dataset_spec.strip("/").replace("/", "-").replace("\\", "-").lstrip(".-") or "run"
     return Path("runs") / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def first_difference(old, new, key: str = "") -> Optional[Tuple[str, object, object]]:
+    """The first ``(dotted key, old value, new value)`` where two config trees differ, or None."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k in list(old) + [k for k in new if k not in old]:
+            d = first_difference(old.get(k, "<absent>"), new.get(k, "<absent>"), f"{key}.{k}" if key else str(k))
+            if d is not None:
+                return d
+        return None
+    return None if old == new else (key or "<config>", old, new)
+
+
+def prepare_run_folder(output: Optional[str], cfg, resume: bool = False, overwrite: bool = False) -> Tuple[Path, bool]:
+    """The run folder for ``--output`` (or the default one, made unique) and whether the run resumes
+    the one it holds; ``SemslamError`` for a folder that holds a run without ``--resume`` or
+    ``--overwrite``, a resume of another dataset or config, or a folder that cannot be made."""
+    import yaml
+
+    from semslam.config.loader import config_to_dict
+    from semslam_app import runfolder
+
+    if output is None:
+        if resume or overwrite:
+            raise SemslamError(f"--{'resume' if resume else 'overwrite'} needs --output RUN_DIR")
+        return runfolder.create_unique(default_run_folder(cfg.dataset.spec)), False
+    out = Path(output)
+    if out.exists() and not out.is_dir():
+        raise SemslamError(f"--output {out} is a file, not a folder")
+    if out.is_dir() and runfolder.holds_run(out):
+        if resume:
+            saved = out / runfolder.CONFIG
+            try:
+                old = yaml.safe_load(saved.read_text())
+            except (OSError, yaml.YAMLError) as e:
+                raise SemslamError(f"--resume: cannot read {saved} ({getattr(e, 'strerror', None) or type(e).__name__})") from None
+            # compared as YAML data: the file holds the dict that config.yaml of this run would
+            d = first_difference(old, yaml.safe_load(yaml.safe_dump(config_to_dict(cfg), sort_keys=False)))
+            if d is not None:
+                raise SemslamError(f"--resume: the run in {out} has {d[0]}={d[1]!r}, this one {d[2]!r} "
+                                   "(resume with the same dataset and config)")
+            return out, True
+        if not overwrite:
+            raise SemslamError(f"--output {out} holds a run; give --resume to continue it or --overwrite to replace it")
+        runfolder.clear_run(out)
+    elif resume:
+        raise SemslamError(f"--resume: {out} holds no run")
+    with writing(out):
+        out.mkdir(parents=True, exist_ok=True)
+    return out, False
 
 
 def open_configured_dataset(cfg):
@@ -136,11 +197,14 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = resolve(args)
     seq = open_configured_dataset(cfg)  # bad dataset input fails here, before any process starts
-    out = Path(args.output) if args.output else default_run_folder(cfg.dataset.spec)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+    out, resumed = prepare_run_folder(args.output, cfg, resume=getattr(args, "resume", False),
+                                      overwrite=getattr(args, "overwrite", False))
+    with writing(out / runfolder.CONFIG):
+        save_config(cfg, out / runfolder.CONFIG)
     log = runfolder.RunLog(out / runfolder.RUN_LOG, echo=lambda line: print(f"[{PROG}] {line}", file=sys.stderr, flush=True))
     try:
+        if resumed:
+            log(f"resuming the run in {out}: the mapper workers start from their checkpoints")
         log(f"dataset {seq.name}: {len(seq)} frames; tracker {cfg.tracking.backend}; viewer {cfg.viewer.mode}; "
             f"{'realtime' if cfg.runtime.realtime else 'lossless'}")
         info = {"intrinsics": seq.intrinsics.to_dict(), "fps": float(getattr(seq, "fps", 30.0) or 30.0),
@@ -149,11 +213,20 @@ def run(args: argparse.Namespace) -> int:
         # a stop request while the run folder is being finished only cuts the evaluation short
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, _interrupt)
-        metrics = finalize_run(cfg, out, result, log, seq=seq)
+        metrics = {"run": {}}
+        try:
+            metrics = finalize_run(cfg, out, result, log, seq=seq)
+        except WriteError as e:
+            result.error = result.error or str(e)
+        except OSError as e:  # a writer of the finishing steps that reports no WriteError of its own
+            result.error = result.error or str(WriteError(e.filename or out, e.strerror or str(e)))
+        left = runfolder.remove_temporary(out)
+        if left:
+            log(f"removed {len(left)} temporary file(s) that stopped writers left: {', '.join(p.name for p in left[:5])}")
         if metrics["run"].get("interrupted"):
             result.interrupted = True
         if result.error:
-            raise RunFailed(f"{result.error}; run folder written to {out}")
+            raise RunFailed(f"{result.error}; what was written is in {out}")
         _print_summary(out, metrics)
         if result.interrupted:
             log("interrupted: run folder written")

@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional
+
+from semslam.ipc.endpoints import Endpoints
+from semslam.ipc.node import EXIT_ORPHANED, PARENT_POLL_S
 
 
 @dataclass
@@ -56,11 +60,27 @@ def _node_for(spec: ProcessSpec):
     return cls(spec)
 
 
+def _exit_if_orphaned_before(started: threading.Event, parent_pid: int, endpoints: Endpoints) -> None:
+    """Until the node runs (``started``), end the process as soon as its parent is gone: the
+    imports take seconds (torch), the node's own watch starts only after them, and nothing of
+    the run exists in this process yet (the last one out still removes the run's ipc folder)."""
+    while not started.wait(PARENT_POLL_S):
+        if os.getppid() != parent_pid:
+            endpoints.leave_run(None, sweep=True)
+            os._exit(EXIT_ORPHANED)
+
+
 def child_main(spec: ProcessSpec) -> None:
     """Body of every child process: ignore SIGINT, stop on SIGTERM or the stop message."""
+    import multiprocessing
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # before any import that could take long
+    parent = multiprocessing.parent_process()
+    node_runs = threading.Event()
+    if parent is not None:
+        threading.Thread(target=_exit_if_orphaned_before, daemon=True, name="orphan-watch-imports",
+                         args=(node_runs, parent.pid, Endpoints.from_dict(spec.endpoints))).start()
     if spec.cpu_capability:
         # torch picks its kernels at the first operation, so this holds as long as none ran yet
         os.environ["ATEN_CPU_CAPABILITY"] = spec.cpu_capability
@@ -84,6 +104,10 @@ def child_main(spec: ProcessSpec) -> None:
     import semslam_app.messages  # noqa: F401  (registers the app's message kinds with the codec)
 
     node = _node_for(spec)
+    # an orphan (the orchestrator was killed) stops within half the stop timeout, or its watchdog
+    # ends it: every process of the run is gone well within the stop timeout
+    node.orphan_grace_s = 0.5 * node.cfg.runtime.stop_timeout_s
+    node_runs.set()  # from here the node watches its parent (and cleans up what it makes)
     code = run_node(node)
     sys.stderr.flush()
     os._exit(code)  # skip interpreter teardown of torch/zmq threads: everything is closed already

@@ -3,11 +3,15 @@ order, and writes the run folder.
 
 Processes are started with the spawn start method. The orchestrator binds the control PUB (stop
 messages) and the heartbeat PULL (heartbeats, done reports, worker start requests), watches
-every child (exit codes and heartbeats, through the ``Supervisor`` core), restarts a dead mapper
-worker from its checkpoint, and replaces ``processes.json`` atomically whenever a process starts.
-SIGINT and SIGTERM (its own handlers, even if the shell ignored SIGINT) stop everything within
-``runtime.stop_timeout_s``; the run folder is written in every case, and no shared-memory
-segment of the run (swept by its prefix) or child process is left behind.
+every child (exit codes and heartbeats, through the ``Supervisor`` core: a silent process is
+killed only when its state and CPU time say it hangs, not when it is starved), restarts a dead
+mapper worker from its checkpoint, and replaces ``processes.json`` atomically whenever a process
+starts. SIGINT and SIGTERM (its own handlers, even if the shell ignored SIGINT) stop everything
+within ``runtime.stop_timeout_s``; the run folder is written in every case, and no shared-memory
+segment of the run (swept by its prefix) or child process is left behind. A failed write of the
+run folder (its own or a child's: full disk, read-only, permission) stops the run in order with
+that one line as the error. At start it removes what runs whose orchestrator was killed left
+(``sweep_stale_runs``); their children exit by themselves (``semslam.ipc.node``).
 """
 
 from __future__ import annotations
@@ -24,15 +28,18 @@ import zmq
 
 from semslam.config.loader import config_to_dict, save_config
 from semslam.errors import SemslamError
+from semslam.ipc import procinfo
 from semslam.ipc.codec import decode, encode
-from semslam.ipc.endpoints import Endpoints
+from semslam.ipc.endpoints import Endpoints, sweep_stale_runs
 from semslam.ipc.errors import TransportError
 from semslam.ipc.messages import DoneMsg, HeartbeatMsg, StopMsg
 from semslam.ipc.segment import sweep_segments
+from semslam.writes import WriteError
 from semslam_app import runfolder
 from semslam_app.entry import ProcessSpec, child_main
 from semslam_app.messages import RunLogMsg, WorkerRequestMsg
-from semslam_app.supervisor import Action, Supervisor, mapper_role, parse_mapper_role, role_kind
+from semslam_app.supervisor import (Action, Liveness, Supervisor, mapper_role, parse_mapper_role, role_kind,
+                                    scheduling_for)
 
 
 class RunFailed(SemslamError):
@@ -65,7 +72,7 @@ class Orchestrator:
         rt = cfg.runtime
         self.sup = Supervisor(cfg.transport.heartbeat_timeout_s, rt.max_restarts,
                               worker_heartbeat_timeout_s=rt.worker_heartbeat_timeout_s,
-                              startup_grace_s=rt.startup_grace_s)
+                              startup_grace_s=rt.startup_grace_s, probe_s=rt.hang_probe_s)
         self.summaries: Dict[str, dict] = {}
         self.stop_reason: Optional[str] = None
         self.stopping = False
@@ -90,12 +97,11 @@ class Orchestrator:
     def _spec(self, role: str, map_id: Optional[int] = None, subspace: Optional[str] = None) -> ProcessSpec:
         extra = dict(self.dataset_info)
         extra.update(self.worker_info.get(role, {}))
-        worker = role_kind(role) == "mapper"
+        sched = scheduling_for(role, self.cfg.runtime)
         return ProcessSpec(role=role, config=self._cfg_dict, endpoints=self.endpoints.to_dict(),
                            run_dir=str(self.run_dir), tracker_acks=self.tracker_acks, map_id=map_id,
-                           subspace=subspace, extra=extra, nice=self.cfg.runtime.worker_nice if worker else 0,
-                           sched_idle=worker and self.cfg.runtime.worker_sched_idle,
-                           cpu_capability=self.cfg.runtime.worker_kernels() if worker else None)
+                           subspace=subspace, extra=extra, nice=sched.nice, sched_idle=sched.sched_idle,
+                           cpu_capability=sched.cpu_capability)
 
     def start(self, role: str, map_id: Optional[int] = None, subspace: Optional[str] = None) -> None:
         spec = self._spec(role, map_id, subspace)
@@ -104,22 +110,40 @@ class Orchestrator:
         self.procs[role] = p
         restart = role in self.sup.records
         self.sup.started(role, p.pid, time.monotonic())
-        runfolder.write_json_atomic(self.run_dir / runfolder.PROCESSES_JSON, self.sup.pids())
         if not restart:
             self.log(f"start {role} pid {p.pid}")
+        try:
+            runfolder.write_json_atomic(self.run_dir / runfolder.PROCESSES_JSON, self.sup.pids())
+        except WriteError as e:
+            self._fail(str(e))
+
+    def _fail(self, message: str) -> None:
+        """The run cannot go on: log the reason, and stop in order (the first reason is the error)."""
+        self.log(f"error: {message}")
+        if self.error is None:
+            self.error = message
 
     def _check_children(self) -> None:
         now = time.monotonic()
         for role in self.sup.silent(now):
             p = self.procs.get(role)
-            if p is not None and p.is_alive():
-                self.log(f"{role} sent no heartbeat in time: killing it")
+            if p is None or not p.is_alive():
+                continue
+            verdict = self.sup.probe(role, procinfo.sample(p.pid), now)
+            if verdict.liveness is Liveness.SLOW:
+                self.log(verdict.message)
+            elif verdict.liveness is Liveness.HUNG:
+                self.log(f"{verdict.message}: killing it")
                 self.sup.mark_killed(role)
                 p.kill()
+        drained = False
         for role, p in list(self.procs.items()):
             rec = self.sup.records.get(role)
             if rec is None or not rec.alive or p.is_alive():
                 continue
+            if not drained:  # the error a process reported just before it exited decides its fate
+                self._pump(0)
+                drained = True
             p.join(0)
             decision = self.sup.exited(role, p.exitcode, stopping=self.stopping)
             if decision.action is Action.RESTART:
@@ -127,9 +151,7 @@ class Orchestrator:
                 self.start(role, mid, sub)
                 self.log(f"{decision.message}: new pid {self.procs[role].pid}")
             elif decision.action is Action.FATAL:
-                self.log(f"error: {decision.message}")
-                if self.error is None:
-                    self.error = decision.message
+                self._fail(decision.message)
             elif role_kind(role) == "viewer" and not self.stopping:
                 self.log(decision.message)
 
@@ -146,6 +168,7 @@ class Orchestrator:
                 self.summaries.setdefault(msg.role, {}).update(msg.summary)
             if not msg.ok and msg.error:
                 self.log(f"{msg.role} failed: {msg.error}")
+                self.sup.failed(msg.role, msg.error)
             if msg.role == "keyframes" and msg.summary.get("complete"):
                 self.sup.mark_done("keyframes")
         elif isinstance(msg, RunLogMsg):
@@ -156,6 +179,18 @@ class Orchestrator:
                 self.worker_info[role] = {"cube": msg.cube}
             if role not in self.procs and not self.stopping:
                 self.start(role, msg.map_id, msg.subspace)
+
+    def _await_setup(self, role: str) -> None:
+        """Wait until ``role`` sent its first heartbeat (its setup is done: for the viewer, its
+        subscription is bound), it died, or the run stops. What the tracker publishes before the
+        viewer subscribes is lost (PUB drops it): a short run was over before the viewer listened."""
+        deadline = time.monotonic() + self.cfg.runtime.startup_grace_s
+        while time.monotonic() < deadline and self.stop_reason is None and self.error is None:
+            rec = self.sup.records.get(role)
+            if rec is None or rec.heard or not rec.alive:
+                return
+            self._pump(50)
+            self._check_children()
 
     def _pump(self, timeout_ms: int) -> None:
         if self.hb.poll(timeout_ms):
@@ -211,6 +246,9 @@ class Orchestrator:
     def run(self) -> RunResult:
         t0 = time.monotonic()
         cfg = self.cfg
+        for stale in sweep_stale_runs(cfg.transport):
+            self.log(f"removed what run {stale.run_id} left (its orchestrator, pid {stale.owner_pid}, is gone): "
+                     f"{len(stale.segments)} shared-memory segment(s), {len(stale.folders)} folder(s)")
         self.endpoints = Endpoints.create(cfg.transport)
         # the tracker's keyframe-ack feed: an address of the run's own (manager PUSH -> tracker PULL)
         self.tracker_acks = self.endpoints.worker(-1, "acks")
@@ -235,9 +273,13 @@ class Orchestrator:
             roles = (["viewer"] if cfg.viewer.mode != "none" else []) + ["keyframes", "tracker", "source"]
             for role in roles:
                 self.start(role)
+                if role == "viewer":
+                    self._await_setup(role)
             while True:
                 self._pump(100)
                 self._check_children()
+                if self.log.write_error is not None and self.error is None:
+                    self._fail(str(self.log.write_error))
                 if self.stop_reason is not None or self.error is not None or self._complete():
                     break
             if self.error is None and self.stop_reason is None:

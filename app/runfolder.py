@@ -15,18 +15,25 @@ Layout (``--output``)::
     mesh.ply, mesh_semantic.ply   merged global meshes of the main map
     recording.rrd            the viewer's recording (viewer mode ``save``)
     metrics.json
+
+Every writer here reports a failure (full disk, read-only, permission) as a ``WriteError`` naming
+the file, and leaves no temporary file behind; ``remove_temporary`` sweeps those of processes
+that were killed mid-write.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
+import time
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from semslam.geometry import tum_from_T
+from semslam.writes import WriteError, failure_reason, writing
 
 PROCESSES_JSON = "processes.json"
 RUN_LOG = "run.log"
@@ -48,14 +55,16 @@ def subspace_dir(run: Path, map_id: int, subspace: str) -> Path:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` so a reader sees the old or the new content, never a part."""
+    """Write ``text`` to ``path`` so a reader sees the old or the new content, never a part
+    (``WriteError`` naming ``path`` when it cannot be written; the old content stays)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with writing(path, tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
 
 
 def write_json_atomic(path: Path, obj) -> None:
@@ -79,8 +88,9 @@ def write_tum(path: Path, rows: Iterable[Tuple[float, np.ndarray]]) -> int:
                       np.stack([r[1] for r in rows]) if rows else np.zeros((0, 4, 4)))
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    _write(tmp, traj)
-    os.replace(tmp, path)
+    with writing(path, tmp):
+        _write(tmp, traj)
+        os.replace(tmp, path)
     return len(rows)
 
 
@@ -135,25 +145,35 @@ def run_block(*, frames: int, tracked: int, keyframes: int, maps: int, subspaces
 
 
 class RunLog:
-    """Append-only run.log: one line per event, each flushed (a crash keeps what was logged)."""
+    """Append-only run.log: one line per event, each flushed (a crash keeps what was logged).
+
+    A line that cannot be written (full disk) is still echoed; the first failure is kept as
+    ``write_error`` (a ``WriteError``) for the orchestrator to stop the run on, and nothing more is
+    tried on the file."""
 
     def __init__(self, path: Path, echo=None) -> None:
         self.path = Path(path)
-        self._f = open(self.path, "a", buffering=1)
+        with writing(self.path):
+            self._f = open(self.path, "a", buffering=1)
         self._echo = echo
+        self.write_error: Optional[WriteError] = None
 
     def __call__(self, line: str) -> None:
-        import time
-
-        stamp = time.strftime("%H:%M:%S")
-        self._f.write(f"{stamp} {line}\n")
-        self._f.flush()
+        if self.write_error is None:
+            try:
+                self._f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
+                self._f.flush()
+            except OSError as e:
+                self.write_error = WriteError(self.path, failure_reason(e, self.path))
         if self._echo is not None:
             self._echo(line)
 
     def close(self) -> None:
         if not self._f.closed:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError:
+                pass  # what could not be flushed was reported as write_error already
 
 
 def read_frames(run: Path) -> List[Tuple[int, float, int, str, bool]]:
@@ -168,3 +188,86 @@ def read_frames(run: Path) -> List[Tuple[int, float, int, str, bool]]:
         i, t, m, state, kf = line.split()
         out.append((int(i), float(t), int(m), state, kf == "1"))
     return out
+
+
+class LineFile:
+    """A text file written a line at a time, each line flushed (a crash keeps what was written);
+    a failed write is a ``WriteError`` naming the file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        with writing(self.path):
+            self._f = open(self.path, "w", buffering=1)
+
+    def write(self, line: str) -> None:
+        with writing(self.path):
+            self._f.write(line)
+
+    def close(self) -> None:
+        if not self._f.closed:
+            try:
+                self._f.close()
+            except OSError:
+                pass  # the write that failed was reported; what it held is lost either way
+
+
+def remove_temporary(run: Path) -> List[Path]:
+    """Remove the temporary files of the run folder's writers (``*.tmp``: a process killed while
+    writing leaves one); returns them."""
+    removed = []
+    for p in sorted(Path(run).rglob("*.tmp")):
+        try:
+            if p.is_file():
+                p.unlink()
+                removed.append(p)
+        except OSError:
+            pass
+    return removed
+
+
+CONFIG = "config.yaml"
+#: the tracker's folder of keyframes spilled past the shared-memory budget
+SPILL = "spill"
+MAPS = "maps"
+#: files that mark a folder as holding a run (the first ones each run writes)
+RUN_MARKERS = (CONFIG, RUN_LOG, PROCESSES_JSON, METRICS)
+#: every entry of the run layout: what ``clear_run`` removes (other files in the folder stay)
+RUN_ENTRIES = (CONFIG, PROCESSES_JSON, RUN_LOG, TRAJECTORY, TRAJECTORY_ONLINE, FRAMES, KEYFRAMES, REFERENCE,
+               METRICS, RECORDING, MESH, MESH_SEMANTIC, MAPS, SPILL)
+
+
+def holds_run(folder: Path) -> bool:
+    """Whether ``folder`` holds (part of) a run."""
+    folder = Path(folder)
+    return any((folder / name).exists() for name in RUN_MARKERS) or (folder / MAPS).is_dir()
+
+
+def clear_run(folder: Path) -> None:
+    """Remove the run that ``folder`` holds (``RUN_ENTRIES`` and temporary files; ``WriteError``
+    naming what could not be removed)."""
+    folder = Path(folder)
+    for name in RUN_ENTRIES:
+        p = folder / name
+        with writing(p):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            elif p.exists() or p.is_symlink():
+                p.unlink()
+    remove_temporary(folder)
+
+
+def create_unique(path: Path) -> Path:
+    """Make a new folder ``path``, or ``path-2``, ``path-3``... when that exists: created
+    atomically (``mkdir`` fails on an existing name), so two runs started in the same second
+    never share one. ``WriteError`` when the parent cannot be written."""
+    path = Path(path)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        for n in range(1, 10000):
+            candidate = path if n == 1 else path.with_name(f"{path.name}-{n}")
+            try:
+                candidate.mkdir()
+                return candidate
+            except FileExistsError:
+                continue
+    raise WriteError(path, "every suffix up to -9999 is taken")

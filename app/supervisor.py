@@ -3,13 +3,23 @@
 The orchestrator tells it what happened (a process started, sent a heartbeat, reported done,
 exited) and asks what to do; it answers with decisions. Roles are ``source``, ``tracker``,
 ``keyframes``, ``viewer`` and ``mapper/<map>/<subspace>``.
+
+Silence is not death: a mapper worker under SCHED_IDLE gets no CPU at all while other load takes
+the machine. Before a silent process is killed, the orchestrator hands ``probe`` what Linux says
+of it (``semslam.ipc.procinfo.ProcSample``) at the start and at the end of ``probe_s``: one that
+is runnable, or whose CPU time advanced, is slow and gets another timeout; one that sleeps (or is
+stopped) and spent no CPU is hung and is killed (``judge_liveness``).
 """
 
 from __future__ import annotations
 
 import enum
+import re
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
+
+from semslam.ipc.node import EXIT_WRITE_FAILED
+from semslam.ipc.procinfo import ProcSample
 
 #: roles whose death ends the run (everything stops in order, exit non-zero)
 CRITICAL_ROLES = ("source", "tracker", "keyframes")
@@ -17,6 +27,10 @@ CRITICAL_ROLES = ("source", "tracker", "keyframes")
 #: order in which processes are asked to stop. Mapper workers go first so they checkpoint while the
 #: keyframe store (held by the tracker) still exists; the viewer goes last so it logs the final meshes.
 STOP_ORDER = ("mapper", "keyframes", "tracker", "source", "viewer")
+
+
+#: /proc state letters in words, for the log
+_STATES = {"S": "sleeping", "D": "waiting on I/O", "T": "stopped", "t": "stopped by a debugger", "I": "idle"}
 
 
 def mapper_role(map_id: int, subspace: str) -> str:
@@ -37,6 +51,26 @@ def role_kind(role: str) -> str:
     return "mapper" if role.startswith("mapper/") else role
 
 
+@dataclass(frozen=True)
+class Scheduling:
+    """How a process is scheduled: niceness added, SCHED_IDLE or not, its torch kernel cap."""
+
+    nice: int = 0
+    sched_idle: bool = False
+    cpu_capability: Optional[str] = None
+
+
+def scheduling_for(role: str, runtime) -> Scheduling:
+    """The scheduling of ``role`` under ``runtime`` (a ``RuntimeConfig``). Mapper workers get the
+    idle policy (``worker_nice``, ``worker_sched_idle``) in realtime runs only: in a lossless run
+    the tracker waits for them, and starving them behind other load would stall the whole run."""
+    if role_kind(role) != "mapper":
+        return Scheduling()
+    idle = bool(runtime.realtime)
+    return Scheduling(nice=runtime.worker_nice if idle else 0, sched_idle=idle and runtime.worker_sched_idle,
+                      cpu_capability=runtime.worker_kernels())
+
+
 class Action(enum.Enum):
     """What the orchestrator does after a process exited or fell silent."""
 
@@ -48,6 +82,36 @@ class Action(enum.Enum):
 @dataclass
 class Decision:
     action: Action
+    message: str
+
+
+class Liveness(enum.Enum):
+    """What a silent process is, from its state and CPU time."""
+
+    PROBING = "probing"  # being watched (``probe_s``): no verdict yet
+    SLOW = "slow"  # runnable (starved, or busy) or its CPU time advances: not dead
+    HUNG = "hung"  # sleeping, waiting or stopped, and no CPU time spent: dead for our purposes
+    GONE = "gone"  # no such process any more (its exit is handled as an exit)
+
+
+#: CPU time a silent process must spend during the probe to count as working (2 clock ticks:
+#: more than the noise of its idle threads, e.g. the parent watchdog's wake-ups)
+MIN_PROBE_CPU_S = 0.02
+
+
+def judge_liveness(before: Optional[ProcSample], after: Optional[ProcSample],
+                   min_cpu_s: float = MIN_PROBE_CPU_S) -> Liveness:
+    """The verdict on a silent process sampled ``before`` and ``after`` a probe window."""
+    if before is None or after is None or after.state in ("Z", "X"):
+        return Liveness.GONE
+    if after.runnable or after.cpu_s - before.cpu_s >= min_cpu_s:
+        return Liveness.SLOW
+    return Liveness.HUNG
+
+
+@dataclass
+class Verdict:
+    liveness: Liveness
     message: str
 
 
@@ -63,6 +127,9 @@ class ProcessRecord:
     done: bool = False
     alive: bool = True
     exitcode: Optional[int] = None
+    error: str = ""  # the error it reported before exiting (its done message)
+    probe: Optional[ProcSample] = None  # sample at the start of a liveness probe
+    probe_at: float = 0.0
 
 
 @dataclass
@@ -75,6 +142,8 @@ class Supervisor:
     worker_heartbeat_timeout_s: Optional[float] = None
     #: a process's first heartbeat comes after its setup (imports, model building): allow this long
     startup_grace_s: float = 120.0
+    #: how long a silent process's state and CPU time are watched before it is judged (``probe``)
+    probe_s: float = 5.0
     records: Dict[str, ProcessRecord] = field(default_factory=dict)
     restart_count: int = 0
 
@@ -91,6 +160,7 @@ class Supervisor:
         if rec is not None and rec.alive:
             rec.last_seen = max(rec.last_seen, now)
             rec.heard = True
+            rec.probe = None
 
     def mark_done(self, role: str) -> None:
         """The process finished its work (it may still be alive, waiting for its stop message)."""
@@ -99,7 +169,7 @@ class Supervisor:
             rec.done = True
 
     def silent(self, now: float) -> List[str]:
-        """Live roles without a heartbeat for longer than the timeout (hung: treated as dead)."""
+        """Live roles without a heartbeat for longer than the timeout: slow or hung (see ``probe``)."""
         return [r.role for r in self.records.values()
                 if r.alive and not r.done and not r.killed and now - r.last_seen > self._timeout(r)]
 
@@ -109,6 +179,40 @@ class Supervisor:
         if role_kind(rec.role) == "mapper" and self.worker_heartbeat_timeout_s is not None:
             return self.worker_heartbeat_timeout_s
         return self.heartbeat_timeout_s
+
+    def probe(self, role: str, sample: Optional[ProcSample], now: float) -> Verdict:
+        """Judge a silent process (one of ``silent``) from ``sample``, its state now: the first call
+        starts a probe, the first one ``probe_s`` later gives the verdict. A slow process is
+        given another timeout from now; a hung one is for the orchestrator to kill."""
+        rec = self.records[role]
+        silent_s = now - rec.last_seen
+        if sample is None:
+            return Verdict(Liveness.GONE, f"{role} is gone")
+        if rec.probe is None:
+            rec.probe, rec.probe_at = sample, now
+        if now - rec.probe_at < self.probe_s:
+            return Verdict(Liveness.PROBING, f"{role} silent for {silent_s:.0f} s: watching its CPU time")
+        before, rec.probe = rec.probe, None
+        spent = sample.cpu_s - before.cpu_s
+        verdict = judge_liveness(before, sample)
+        window = now - rec.probe_at
+        if verdict is Liveness.SLOW:
+            rec.last_seen = now
+            if sample.runnable and spent < MIN_PROBE_CPU_S:
+                how = "it is runnable and got no CPU (starved by other load)"
+            else:
+                how = f"it spent {spent:.2f} s of CPU in {window:.0f} s" + (" and is runnable" if sample.runnable else "")
+            return Verdict(Liveness.SLOW, f"{role} sent no heartbeat for {silent_s:.0f} s but {how}: slow, not dead")
+        if verdict is Liveness.HUNG:
+            return Verdict(Liveness.HUNG, f"{role} sent no heartbeat for {silent_s:.0f} s and is "
+                                          f"{_STATES.get(sample.state, sample.state)} with no CPU time in {window:.0f} s: hung")
+        return Verdict(verdict, f"{role} is gone")
+
+    def failed(self, role: str, error: str) -> None:
+        """A process reported an error before exiting (kept for the message of its exit)."""
+        rec = self.records.get(role)
+        if rec is not None and error:
+            rec.error = error
 
     def mark_killed(self, role: str) -> None:
         """The orchestrator killed a silent process (reported once; its exit follows)."""
@@ -128,6 +232,10 @@ class Supervisor:
         if exitcode == 0 and kind == "mapper":
             # a worker that stopped by itself (its map became non-active) is not restarted
             return Decision(Action.NOTHING, f"{role} exited")
+        if exitcode == EXIT_WRITE_FAILED and kind != "viewer":
+            # a restart would fail on the same full or read-only disk: stop the run in order
+            # the message is the error it reported (``WriteError: cannot write PATH: why``) without its type
+            return Decision(Action.FATAL, re.sub(r"^\w+Error: ", "", rec.error) or f"{role} could not write to the run folder")
         if kind in CRITICAL_ROLES:
             return Decision(Action.FATAL, f"the {role} process died ({how})")
         if kind == "viewer":

@@ -42,6 +42,7 @@ from semslam.ipc.messages import (FrameMsg, KeyframeMsg, KeyframeRemovedMsg, Map
                                   PreviewMsg, TrackMsg)
 from semslam.ipc.shm import FrameRing
 from semslam.tracking.base import MapEventKind
+from semslam.writes import WriteError
 from semslam_app import runfolder
 from semslam_app.appnode import AppNode
 from semslam_app.messages import EndOfStreamMsg, KeyframeAckMsg, RunLogMsg
@@ -108,15 +109,15 @@ class TrackerNode(AppNode):
     def setup(self) -> None:
         self.tracker = make_tracker(self.cfg, self.intrinsics, self.run_dir, self.fps)
         self.realtime = self.cfg.runtime.realtime
-        self.store = KeyframeStore.create(self.endpoints.keyframe_prefix, self.run_dir / "spill",
+        self.store = KeyframeStore.create(self.endpoints.keyframe_prefix, self.run_dir / runfolder.SPILL,
                                           self.cfg.transport.keyframe_ram_bytes)
         self.frames_in = self.pull(self.endpoints.frames)
         self.to_manager = self.push(self.endpoints.tracker, bind=True)
         self.acks_in = self.pull(self.spec.tracker_acks, bind=True)
         self.viewer = self.pub(self.endpoints.viewer) if self.cfg.viewer.mode != "none" else None
         self.ring: Optional[FrameRing] = None
-        self.online = open(self.run_dir / runfolder.TRAJECTORY_ONLINE, "w", buffering=1)
-        self.frame_log = open(self.run_dir / runfolder.FRAMES, "w", buffering=1)
+        self.online = runfolder.LineFile(self.run_dir / runfolder.TRAJECTORY_ONLINE)
+        self.frame_log = runfolder.LineFile(self.run_dir / runfolder.FRAMES)
         self.frame_log.write("# index timestamp map_id state keyframe\n")
         self.reference = []  # (timestamp, reference T_world_cam) of every frame that has one
         self.pending_acks: Set[int] = set()
@@ -300,7 +301,10 @@ class TrackerNode(AppNode):
     def teardown(self) -> None:
         try:
             if hasattr(self, "tracker"):
-                self._write_final()
+                try:
+                    self._write_final()
+                except WriteError as e:  # a full disk: trajectory_online.txt holds the poses
+                    self.say(f"final trajectories not written: {e}")
                 self.tracker.close()
         finally:
             if hasattr(self, "online"):

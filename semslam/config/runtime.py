@@ -39,10 +39,17 @@ class RuntimeConfig:
     would hand over decoded frames (decoding a 640x480 PNG pair costs ~40 % of a core at 30 fps
     here); it refuses a sequence that needs more than half of the available memory.
 
+    The idle policy (``worker_nice``, ``worker_sched_idle``) applies in ``realtime`` runs only: in a
+    lossless run the tracker waits for the workers, so starving them would only stall the run
+    behind any other load on the machine.
+
     Supervision: a process silent for ``transport.heartbeat_timeout_s`` (a mapper worker:
-    ``worker_heartbeat_timeout_s``; before its first heartbeat: ``startup_grace_s``) counts as dead
-    and is killed; a dead mapper worker is restarted from its checkpoint at most ``max_restarts`` times; a stop request ends
-    everything within ``stop_timeout_s`` (children still alive then are killed).
+    ``worker_heartbeat_timeout_s``; before its first heartbeat: ``startup_grace_s``) has its state
+    and CPU time watched for ``hang_probe_s``: runnable or spending CPU, it is slow (starved by
+    other load, or busy) and gets another timeout; sleeping or stopped with no CPU spent, it is
+    hung and is killed. A dead mapper worker is restarted from its checkpoint at most
+    ``max_restarts`` times; a stop request ends everything within ``stop_timeout_s`` (children
+    still alive then are killed; children of a killed orchestrator exit within half of it).
     """
 
     realtime: bool = False
@@ -69,6 +76,7 @@ class RuntimeConfig:
     # longer heartbeat timeout (the other processes use transport.heartbeat_timeout_s)
     worker_heartbeat_timeout_s: float = 120.0
     startup_grace_s: float = 120.0
+    hang_probe_s: float = 5.0
     max_restarts: int = 3
     stop_timeout_s: float = 10.0
     # viewer feed: every n-th frame's images go to the viewer, downscaled by this factor
@@ -96,7 +104,7 @@ class RuntimeConfig:
         if self.heldout_max_frames < 0:
             raise ValueError(f"runtime.heldout_max_frames must be >= 0, got {self.heldout_max_frames}")
         for name in ("yield_idle_s", "checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s", "worker_heartbeat_timeout_s", "startup_grace_s",
-                     "live_mesh_voxel", "mesh_voxel"):
+                     "hang_probe_s", "live_mesh_voxel", "mesh_voxel"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"runtime.{name} must be > 0, got {getattr(self, name)}")
         for name in ("preview_scale", "viewer_image_scale", "heldout_scale"):

@@ -17,6 +17,12 @@ exits (``semslam.ipc.control.ControlHub.stop`` is cheap to call on every poll).
 LINGER does not make a closing PUSH lossless (libzmq drops what a full peer queue could not take
 yet): lossless senders stay open until the receiver confirmed or the orchestrator stops them
 (``run(hold_s=...)``).
+
+A node outlives no orchestrator: ``stopping`` is true once the parent is gone, whatever loop asks
+it, and a watchdog thread notices the parent's death even while the node is inside a call that
+never asks (native code, a blocked library call): it requests the stop, and when the node has
+not stopped ``orphan_grace_s`` later it exits the process itself. The last process out of such
+an orphaned run removes the run's segments and ipc folder (``Endpoints.leave_run``).
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from typing import Dict, Iterable, List, Optional
 
@@ -37,8 +44,19 @@ from semslam.ipc.config import TransportConfig
 from semslam.ipc.endpoints import Endpoints
 from semslam.ipc.errors import SendTimeoutError, TransportError
 from semslam.ipc.messages import DoneMsg, HeartbeatMsg, Message, StopMsg
+from semslam.writes import WriteError
 
 log = logging.getLogger(__name__)
+
+#: exit status of a node that stopped on a ``SemslamError`` (bad input, a broken resource)
+EXIT_ERROR = 1
+#: exit status of a node that could not write a file (full disk, read-only, permission): the
+#: orchestrator stops the run in order instead of restarting the node into the same wall
+EXIT_WRITE_FAILED = 3
+#: exit status of a node that its watchdog ended: the parent died and the node did not stop in time
+EXIT_ORPHANED = 4
+#: how often the watchdog looks for the parent (the stop reaches the node this much later at worst)
+PARENT_POLL_S = 0.25
 
 
 def stop_applies(target: str, role: str) -> bool:
@@ -73,6 +91,12 @@ class Node:
         # died while the child was still importing (then getppid() is already someone else)
         parent = multiprocessing.parent_process()
         self._parent_pid = parent.pid if parent is not None else os.getppid()
+        #: how long an orphaned node may take to stop by itself before its watchdog ends the process
+        self.orphan_grace_s = 5.0
+        self.orphaned = False  # the parent died while this node ran
+        self._watchdog_done = threading.Event()
+        self._leave_mutex = threading.Lock()
+        self._run_lock = None  # this node's share of the run while it runs (Endpoints.join_run)
 
     # ---- to override --------------------------------------------------------------------
     def setup(self) -> None:
@@ -92,7 +116,18 @@ class Node:
     # ---- stop handling ------------------------------------------------------------------
     @property
     def stopping(self) -> bool:
+        # every wait loop asks this: a dead parent must end them all, not only those that read
+        # control messages through ``check_stop``
+        if self._stop_reason is None and self._parent_gone():
+            self._on_orphaned()
         return self._stop_reason is not None
+
+    def _parent_gone(self) -> bool:
+        return self.watch_parent and os.getppid() != self._parent_pid
+
+    def _on_orphaned(self) -> None:
+        self.orphaned = True
+        self.request_stop(f"parent process {self._parent_pid} is gone")
 
     @property
     def stop_reason(self) -> Optional[str]:
@@ -115,8 +150,8 @@ class Node:
 
         Also stops the node when its parent died (it was re-parented: ``os.getppid`` changed).
         """
-        if self.watch_parent and os.getppid() != self._parent_pid:
-            self.request_stop(f"parent process {self._parent_pid} is gone")
+        if self._parent_gone():
+            self._on_orphaned()
         if self._control is not None:
             while self._control.poll(0):
                 self._on_control(self._control.recv())
@@ -159,7 +194,48 @@ class Node:
         messages may still be in flight must hold: libzmq can drop queued messages when a
         socket closes while its peer's receive queue is full, whatever LINGER says
         (zeromq/libzmq#4660, #1922).
+
+        A watched node (``watch_parent``) holds its share of the run (``Endpoints.join_run``)
+        from before ``setup``; it does nothing when the run is already over or its parent
+        already gone (nothing made, nothing to undo).
         """
+        self._run_lock = self.endpoints.join_run() if self.watch_parent else None
+        if self.watch_parent and (self._run_lock is None or self._parent_gone()):
+            self.orphaned = True
+            self._leave_run()
+            return
+        if self.watch_parent:
+            threading.Thread(target=self._watch_parent, name="parent-watchdog", daemon=True).start()
+        try:
+            self._run(hold_s)
+        finally:
+            self._watchdog_done.set()
+            self._leave_run()
+
+    def _leave_run(self) -> None:
+        """Give up this node's share of the run, once (the main thread or the watchdog); an
+        orphan that is the last one out removes the run's segments and ipc folder."""
+        with self._leave_mutex:
+            lock, self._run_lock = self._run_lock, None
+            self.endpoints.leave_run(lock, sweep=self.orphaned or self._parent_gone())
+
+    def _watch_parent(self) -> None:
+        """Watchdog thread: stop the node when the parent dies; end the process if it does not stop."""
+        while not self._watchdog_done.wait(PARENT_POLL_S):
+            if self._parent_gone():
+                break
+        else:
+            return
+        self._on_orphaned()
+        _leave_idle_policy()  # a starved orphan would not stop in time
+        if self._watchdog_done.wait(self.orphan_grace_s):
+            return
+        print(f"{self.role}: parent process {self._parent_pid} is gone and the node did not stop within "
+              f"{self.orphan_grace_s:g} s: exiting", file=sys.stderr, flush=True)
+        self._leave_run()
+        os._exit(EXIT_ORPHANED)
+
+    def _run(self, hold_s: float) -> None:
         self.open()
         ok, error, done_sent = True, "", False
         try:
@@ -336,16 +412,37 @@ class Node:
         return False
 
 
+def _leave_idle_policy() -> None:
+    """Put every thread of this process back under the normal scheduling policy (from SCHED_IDLE,
+    where other load can starve it). Best effort: without the right to, nothing changes."""
+    if not hasattr(os, "sched_setscheduler"):
+        return
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) == getattr(os, "SCHED_IDLE", None):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
 def run_node(node: Node) -> int:
     """A child process's body: signal handlers, ``run``, and an exit status.
 
-    0 when done or stopped cleanly; 1 with a one-line ``<role>: error: ...`` on stderr for a
-    ``SemslamError``; other exceptions propagate (a traceback is a bug).
+    0 when done or stopped cleanly; with a one-line ``<role>: error: ...`` on stderr,
+    ``EXIT_WRITE_FAILED`` for a ``WriteError`` and ``EXIT_ERROR`` for any other ``SemslamError``;
+    other exceptions propagate (a traceback is a bug).
     """
     node.install_signal_handlers()
     try:
         node.run()
+    except WriteError as e:
+        print(f"{node.role}: error: {e}", file=sys.stderr)
+        return EXIT_WRITE_FAILED
     except SemslamError as e:
         print(f"{node.role}: error: {e}", file=sys.stderr)
-        return 1
+        return EXIT_ERROR
     return 0

@@ -20,6 +20,7 @@ from semslam.errors import ConfigError, SemslamError
 from semslam.geometry import Intrinsics
 from semslam.mapping.config import MappingConfig
 from semslam.mapping.mapper import Mapper
+from semslam.writes import WriteError, writing
 
 #: Bumped when the file layout changes.
 FORMAT_VERSION = 1
@@ -27,6 +28,11 @@ FORMAT_VERSION = 1
 
 class CheckpointError(SemslamError):
     """A checkpoint cannot be read or does not fit the mapper it is loaded into."""
+
+
+class CheckpointWriteError(CheckpointError, WriteError):
+    """A checkpoint cannot be written (full disk, read-only, permission): ``path`` names it, and the
+    previous checkpoint at that path is left as it was."""
 
 
 @dataclass
@@ -59,7 +65,8 @@ def _weights(mapper: Mapper) -> Dict[str, torch.Tensor]:
 
 
 def save_checkpoint(mapper: Mapper, path: Union[str, Path]) -> CheckpointInfo:
-    """Write ``mapper`` to ``path`` (weights as fp16; bounds and poses as float64)."""
+    """Write ``mapper`` to ``path`` (weights as fp16; bounds and poses as float64), through a
+    temporary file renamed over it; ``CheckpointWriteError`` when it cannot be written."""
     path = Path(path)
     weights = {}
     for k, v in _weights(mapper).items():
@@ -79,14 +86,17 @@ def save_checkpoint(mapper: Mapper, path: Union[str, Path]) -> CheckpointInfo:
         if mapper.keyframe_ids else torch.zeros(0, 4, 4, dtype=torch.float64),
         "weights": weights,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except OSError as e:
-        raise CheckpointError(f"cannot write checkpoint '{path}': {e.strerror or e}") from None
-    return CheckpointInfo(path=path, parameters=mapper.num_parameters, bytes_on_disk=path.stat().st_size)
+        # torch.save reports a full disk or a read-only folder as a RuntimeError
+        with writing(path, tmp, also=(RuntimeError,)):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(payload, tmp)
+            os.replace(tmp, path)
+            size = path.stat().st_size
+    except WriteError as e:
+        raise CheckpointWriteError(e.path, e.reason) from None
+    return CheckpointInfo(path=path, parameters=mapper.num_parameters, bytes_on_disk=size)
 
 
 def _read(path: Path) -> dict:

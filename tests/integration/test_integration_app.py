@@ -244,10 +244,12 @@ def test_killed_worker_is_restarted_and_loses_nothing(main_run):
 
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux-only")
-def test_mapper_workers_run_under_the_idle_policy(main_run):
-    # runtime.worker_sched_idle (default): workers only take CPU that the tracker does not want
+def test_mapper_workers_of_a_lossless_run_keep_the_normal_policy(main_run):
+    # the idle policy (runtime.worker_sched_idle) is for realtime runs: in a lossless run the tracker
+    # waits for the workers, and any other load on the machine would starve them and stall the run
+    # (supervisor.scheduling_for; the realtime case in tests/app/test_app_supervision.py)
     assert main_run["victim"] is not None
-    assert main_run["victim_policy"] == os.SCHED_IDLE
+    assert main_run["victim_policy"] == os.SCHED_OTHER
 
 
 def test_mapper_workers_report_their_cpu_kernels(main_run):
@@ -321,6 +323,7 @@ def test_tracking_loss_gives_two_maps_with_their_checkpoints(atlas_run):
 
 def test_loop_closure_changes_the_workers_keyframe_poses(atlas_run):
     from semslam.eval.trajectory import read_tum
+    from semslam.keyframes.cube import Cube
     from semslam.mapping.checkpoint import load_checkpoint
 
     out = atlas_run["out"]
@@ -330,7 +333,9 @@ def test_loop_closure_changes_the_workers_keyframe_poses(atlas_run):
     online_at = {round(t, 6): T for t, T in zip(online.timestamps, online.poses)}
     moved = 0
     for ck in (out / "maps" / "1").glob("*/checkpoint.pt"):
-        for kf_id, T in load_checkpoint(ck).keyframe_poses.items():
+        cube = Cube.from_dict(json.loads((ck.parent / "worker.json").read_text()))
+        for kf_id, T_grid in load_checkpoint(ck).keyframe_poses.items():
+            T = cube.pose_to_map(T_grid)  # a worker trains in its map's grid frame
             t = round(kf_id / 30.0, 6)  # keyframe id = frame index; small is at 30 Hz
             assert np.allclose(T, final_at[t], atol=1e-5), "worker keyframe pose is not the corrected one"
             moved += np.linalg.norm(T[:3, 3] - online_at[t][:3, 3]) > 1e-3

@@ -16,18 +16,11 @@ ENV PYTHONUNBUFFERED=1 \
 
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
 
-# The ORB-SLAM3 binding links the system's GL and X11 libraries (installed by tools/install.sh too;
-# done here in their own layer so code changes do not reinstall them). Versions follow the base
-# image's Debian release, so they are not pinned.
-# hadolint ignore=DL3008
-RUN apt-get update \
- && apt-get install -y --no-install-recommends libgl1 libglx0 libglu1-mesa libx11-6 libxext6 \
- && rm -rf /var/lib/apt/lists/*
-
 WORKDIR /opt/semslam
 COPY . /opt/semslam
-# The same install step as the README's Quick start.
-RUN bash tools/install.sh
+# The same install step as the README's Quick start; it also installs the Debian libraries that
+# the ORB-SLAM3 binding links, as ldd reports them missing (their versions follow the base image).
+RUN bash tools/install.sh && rm -rf /var/lib/apt/lists/*
 
 VOLUME ["/data", "/runs"]
 WORKDIR /runs

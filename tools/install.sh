@@ -27,23 +27,34 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
   pip_install ${TORCH_SPEC:-torch==2.13.0} ${TORCH_INDEX:+--index-url "$TORCH_INDEX"}
 fi
 
-# The ORB-SLAM3 binding bundles its own OpenCV but links the system's GL and X11 libraries.
-missing=""
-for lib in libGL.so.1 libGLX.so.0 libGLU.so.1 libX11.so.6 libXext.so.6; do
-  ldconfig -p 2>/dev/null | grep -q "$lib" || missing="yes"
-done
-if [ -n "$missing" ]; then
-  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
-    echo "install.sh: installing the system libraries of the ORB-SLAM3 binding" >&2
-    apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-      libgl1 libglx0 libglu1-mesa libx11-6 libxext6 >/dev/null
-  else
-    echo "install.sh: warning: install libgl1 libglx0 libglu1-mesa libx11-6 libxext6 for the orbslam3 tracker" >&2
-  fi
-fi
-
 pip_install -e ".${extras}"
 # Its metadata asks for opencv-python, which clashes with opencv-python-headless: no deps.
 pip_install --no-deps orbslam3-python==2.0.0
+
+# The binding bundles its own OpenCV but links the system's GL, EGL, X11, SM and ICE libraries: ask
+# ldd which are missing (semslam.tracking.syslibs) and install their Debian packages.
+pkgs=$("$PY" -m semslam.tracking.syslibs)
+if [ -n "$pkgs" ]; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    echo "install.sh: installing the system libraries of the ORB-SLAM3 binding:" $pkgs >&2
+    apt-get update -qq
+    resolved=""
+    for p in $pkgs; do
+      if apt-cache show "$p" 2>/dev/null | grep -q "^Package:"; then
+        resolved="$resolved $p"
+      else  # a virtual package (libglu1): its provider
+        resolved="$resolved $(apt-cache showpkg "$p" | sed -n '/^Reverse Provides:/{n;p;q}' | cut -d' ' -f1)"
+      fi
+    done
+    # shellcheck disable=SC2086
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $resolved >/dev/null
+    left=$("$PY" -m semslam.tracking.syslibs --sonames)
+    if [ -n "$left" ]; then
+      echo "install.sh: error: the ORB-SLAM3 binding still misses:" $left >&2
+      exit 1
+    fi
+  else
+    echo "install.sh: warning: the orbslam3 tracker needs these Debian packages:" $pkgs >&2
+  fi
+fi
 echo "install.sh: done" >&2

@@ -63,17 +63,6 @@ def _monocular(run: Path) -> bool:
     return bool(tr.get("backend") == "orbslam3" and (tr.get("orbslam3") or {}).get("monocular", False))
 
 
-def _row(name: str, ref: Trajectory, est: Trajectory, align: str, max_diff: float, delta: int) -> tuple[Row, AteResult]:
-    res = ate(ref, est, align=align, max_diff=max_diff)  # type: ignore[arg-type]
-    rt = rr = None
-    try:
-        r = rpe(ref, est, delta=delta, max_diff=max_diff, align="sim3" if align == "sim3" else "none")
-        rt, rr = r.translation, r.rotation_deg
-    except DatasetError:
-        pass  # too few poses for RPE
-    return Row(name, len(est), len(ref), align, res.stats, rt, rr, res.alignment.scale), res
-
-
 @dataclass
 class RunTrajectories:
     """A run's ``reference`` and final ``estimate``, the map id of each estimated pose ``maps: (N,)``
@@ -194,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delta", type=int, default=1, help="RPE frame step (default 1)")
     p.add_argument("--plot", default=None, help="plot path (default: RUN/trajectory.png)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.add_argument("--map", action="store_true",
+                   help="also score the map again from the run's checkpoints: the held-out renders and, where the "
+                        "dataset has an exact mesh, the merged mesh (metrics.json's heldout and mesh blocks)")
     return p
 
 
@@ -214,7 +206,15 @@ def main(argv: Optional[List[str]] = None) -> int:
                  "rpe_rotation_deg_rmse": r.rpe_r.rmse if r.rpe_r else None}
                 for r in rows
             ]
-            Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        blocks = {}
+        if args.map:
+            from semslam_app.finalize import rescore_map
+
+            blocks = rescore_map(run, per_map, log=lambda line: print(line, file=sys.stderr, flush=True))
+            print(json.dumps(blocks, indent=2))
+        if args.json:
+            # the trajectory rows (a list, as without --map); with --map an object of them and the map's blocks
+            Path(args.json).write_text(json.dumps({"trajectory": out, **blocks} if args.map else out, indent=2) + "\n")
     except SemslamError as e:
         parser.exit(2, f"{PROG}: error: {e}\n")
     return 0

@@ -36,10 +36,11 @@ def map_cubes(run: Path, log) -> Dict[int, List[Tuple[Cube, Path]]]:
     return out
 
 
-def merge_run_meshes(run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log) -> Dict[str, object]:
+def merge_run_meshes(run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log, export: bool = True) -> Dict[str, object]:
     """Merge each map's sub-meshes into map-frame ``maps/<map>/mesh.ply`` (several maps) and the main
-    map's (the one with the largest merged surface) into ``mesh.ply`` / ``mesh_semantic.ply``.
-    Returns ``main_map`` (None without any sub-mesh), ``faces`` and ``mesh`` (its merged mesh)."""
+    map's (the one with the largest merged surface) into ``mesh.ply`` / ``mesh_semantic.ply``
+    (``export`` False: in memory only). Returns ``main_map`` (None without any sub-mesh), ``faces``
+    and ``mesh`` (its merged mesh)."""
     merged: Dict[int, Dict[str, object]] = {}
     parts_of: Dict[int, int] = {}
     for m, entries in sorted(cubes.items()):
@@ -59,7 +60,7 @@ def merge_run_meshes(run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log) 
         log("no sub-mesh to merge")
         return {"main_map": None}
     main = max(merged, key=lambda m: merged[m][runfolder.MESH].area if runfolder.MESH in merged[m] else 0.0)
-    for m, d in merged.items():
+    for m, d in merged.items() if export else ():
         for name, mesh in d.items():
             if len(merged) > 1:
                 mesh.export(run / "maps" / str(m) / name)
@@ -164,6 +165,28 @@ def workers_block(summaries: Dict[str, dict]) -> Dict[str, Dict[str, object]]:
     keys = ("keyframes", "iterations", "train_s")
     return {role: {k: s[k] for k in keys if k in s} for role, s in sorted(summaries.items())
             if role.startswith("mapper") and isinstance(s, dict)}
+
+
+def rescore_map(run: Path, per_map, log) -> Dict[str, object]:
+    """The ``heldout`` and ``mesh`` blocks of a finished run, computed again from its folder (its
+    config, checkpoints and sub-meshes; nothing in it is written): ``semslam-eval RUN --map``.
+    ``per_map``: the run's per-map ATE (``semslam_app.eval_cli.run_ate``)."""
+    from semslam.config.loader import load_config
+    from semslam_app.cli import open_configured_dataset
+
+    run = Path(run)
+    cfg = load_config(run / runfolder.CONFIG)
+    seq = open_configured_dataset(cfg)
+    cubes = map_cubes(run, log)
+    meshes = merge_run_meshes(run, cubes, log, export=False)
+    out: Dict[str, object] = {}
+    h = heldout_block(cfg, run, seq, log, cubes)
+    if h is not None:
+        out["heldout"] = h
+    m = mesh_block(seq, meshes.get("mesh"), per_map, meshes.get("main_map"), log)
+    if m is not None:
+        out["mesh"] = m
+    return out
 
 
 def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -> dict:

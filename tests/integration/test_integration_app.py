@@ -425,3 +425,22 @@ def test_apartment_slice_spans_several_subspaces(tmp_path_factory):
     # one mesh in global coordinates, longer than one 5 m subspace, no larger than its clipped parts
     extent = merged.vertices.max(axis=0) - merged.vertices.min(axis=0)
     assert extent.max() > 5.0 and len(merged.faces) <= sum(len(p.faces) for p in parts)
+
+
+def test_semslam_eval_scores_the_map_again_as_the_run_did(main_run, tmp_path):
+    # `semslam-eval RUN --map`: the held-out and mesh blocks again from the run folder (the same
+    # functions as the run's own final phase), without writing into the folder
+    out = main_run["out"]
+    assert main_run["rc"] == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    before = sorted(p.name for p in out.iterdir())
+    dest = tmp_path / "eval.json"
+    res = subprocess.run([sys.executable, "-m", "semslam_app.eval_cli", str(out), "--map", "--json", str(dest),
+                          "--plot", str(tmp_path / "t.png")], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    again = json.loads(dest.read_text())
+    assert again["heldout"]["frames"] == metrics["heldout"]["frames"]
+    for key in ("depth_l1_cm", "psnr_db"):
+        assert again["heldout"][key] == pytest.approx(metrics["heldout"][key], rel=1e-4), key
+    assert again["mesh"]["completion_ratio"] == pytest.approx(metrics["mesh"]["completion_ratio"], rel=1e-4)
+    assert sorted(p.name for p in out.iterdir()) == before

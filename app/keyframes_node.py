@@ -11,7 +11,7 @@ subspace and the full assignment, so a worker restarted from its checkpoint lose
 
 Lossless mode: a keyframe is acknowledged to the tracker once every worker it went to has spent
 its share on it. At the end of the stream, the active map's workers run their final refinement
-(``runtime.final_iterations`` split by keyframes); the manager reports done when all finished.
+(``runtime.final_iterations`` split by keyframes and to even out iterations per keyframe); the manager reports done when all finished.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from semslam.geometry import Intrinsics
 from semslam.ipc.keyframe_store import KeyframeRef, keyframe_arrays
 from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MapEventMsg, PoseUpdatesMsg,
                                   StatsMsg)
-from semslam.keyframes.grid import budget_split
+from semslam.keyframes.grid import budget_split, final_split
 from semslam.keyframes.manager import KeyframeManagerCore, Routing
 from semslam.keyframes.subspace import key_id, parse_key_id
 from semslam.mapping.worker_core import TurnTable
@@ -56,6 +56,7 @@ class KeyframesNode(AppNode):
         self.assigned: Dict[Tuple[int, str], int] = {}  # (keyframe, role) -> iterations owed on it
         self.told_nearest: Set[int] = set()  # maps whose "no cube saw it" line was said
         self.final_share: Dict[str, int] = {}  # role -> iterations of its final refinement
+        self.worker_iterations: Dict[str, int] = {}  # role -> iterations it last reported
         self.ended = False
         self.finishing: Set[str] = set()
         self.finished: Set[str] = set()
@@ -227,9 +228,11 @@ class KeyframesNode(AppNode):
             self.ended = True
             live = [wk for wk in self.core.workers() if self._role(wk) not in self.retired]
             self.finishing = {self._role(wk) for wk in live}
-            # the final refinement reaches every network, in proportion to its keyframes
-            split = budget_split(self.cfg.runtime.final_iterations,
-                                 {self._role(wk): float(len(self.core.keyframes_of(*wk))) for wk in live})
+            # the final refinement reaches every network, in proportion to its keyframes, and
+            # evens out the iterations per keyframe that the run left them
+            split = final_split(self.cfg.runtime.final_iterations,
+                                {self._role(wk): len(self.core.keyframes_of(*wk)) for wk in live},
+                                self.worker_iterations, self.cfg.runtime.final_balance)
             self.final_share = split
             for r, n in sorted(split.items()):
                 self.turns.owe(r, n)
@@ -259,6 +262,8 @@ class KeyframesNode(AppNode):
                 # restarted during the final phase: it runs its share again
                 self._command(role, "finish", self.final_share.get(role, 0))
         elif isinstance(msg, KeyframeAckMsg):
+            if msg.iterations >= 0:
+                self.worker_iterations[msg.role] = msg.iterations
             done = []
             for k in msg.keyframe_ids:
                 self.turns.paid(msg.role, self.assigned.pop((k, msg.role), 0))

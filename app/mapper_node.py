@@ -118,9 +118,11 @@ class MapperNode(AppNode):
                                            keyframe_ids=self.mapper.keyframe_ids), timeout_s=float("inf"))
 
     # --- messages --------------------------------------------------------------------------------
-    def _ack(self, ids: List[int]) -> None:
-        if ids:
-            self.send(self.out, KeyframeAckMsg(keyframe_ids=ids, role=self.role), timeout_s=float("inf"))
+    def _ack(self, ids: List[int], progress: bool = False) -> None:
+        """Acknowledge ``ids``; ``progress``: report the iteration count even with nothing to ack."""
+        if ids or progress:
+            self.send(self.out, KeyframeAckMsg(keyframe_ids=ids, role=self.role, iterations=self.mapper.iterations),
+                      timeout_s=float("inf"))
 
     def _on(self, msg) -> None:
         m = self.mapper
@@ -286,6 +288,7 @@ class MapperNode(AppNode):
         due = self.sched.due(now)
         if "checkpoint" in due:
             self._checkpoint()
+            self._ack([], progress=True)  # the manager's count for the final refinement's split
         # while yielding to the tracker nothing new was trained: a preview or live mesh would only
         # take the CPU it yields (checkpoints stay on time: they guard what was trained in a pause)
         if not self.sched.finishing and not held:

@@ -41,9 +41,12 @@ class KeyframeAckMsg(Message):
 
     keyframe_ids: List[int] = field(default_factory=list)
     role: str = ""
+    #: a worker's iterations run so far (the final refinement evens them out); -1: not a worker's
+    iterations: int = -1
 
     def __post_init__(self) -> None:
         self.keyframe_ids = [int(k) for k in self.keyframe_ids]
+        self.iterations = int(self.iterations)
 
 
 @register

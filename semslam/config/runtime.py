@@ -14,8 +14,9 @@ class RuntimeConfig:
     mapping. Without it the source runs as fast as tracking goes (lossless backpressure): each
     keyframe buys ``iterations_per_keyframe`` iterations, split over the networks it feeds in
     proportion to its pixels in each, and the tracker hands over the next keyframe once they ran.
-    At the end ``final_iterations`` more are split over the networks in proportion to their
-    keyframes. With ``idle_training`` a worker owed nothing trains on while others work (a lossless
+    At the end ``final_iterations`` more are split over the networks: ``1 - final_balance`` of them
+    in proportion to their keyframes, the rest to those furthest behind in iterations per keyframe
+    (``semslam.keyframes.grid.final_split``). With ``idle_training`` a worker owed nothing trains on while others work (a lossless
     run waits for them anyway; in realtime workers always train on).
 
     Workers: at most ``max_training_workers`` train at once, those owed the most iterations; the
@@ -57,6 +58,7 @@ class RuntimeConfig:
     # 2 cores, 10.5 of them tracking and mapping the frames, 4.5 refining, 1 evaluating
     iterations_per_keyframe: int = 50
     final_iterations: int = 3000
+    final_balance: float = 0.5
     idle_training: bool = True
     max_training_workers: int = 2
     worker_nice: int = 10
@@ -101,6 +103,8 @@ class RuntimeConfig:
         for name in ("max_training_workers", "viewer_frame_every", "heldout_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"runtime.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.final_balance <= 1.0:
+            raise ValueError(f"runtime.final_balance must be in [0, 1], got {self.final_balance}")
         if self.heldout_max_frames < 0:
             raise ValueError(f"runtime.heldout_max_frames must be >= 0, got {self.heldout_max_frames}")
         for name in ("yield_idle_s", "checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s", "worker_heartbeat_timeout_s", "startup_grace_s",

@@ -173,3 +173,29 @@ def budget_split(total: int, shares: Dict[Tuple, float]) -> Dict[Tuple, int]:
             parts[j] -= 1
             parts[i] += 1
     return {k: int(p) for k, p in zip(keys, parts)}
+
+
+def final_split(total: int, keyframes: Dict[Tuple, int], iterations: Dict[Tuple, int],
+                balance: float = 0.5) -> Dict[Tuple, int]:
+    """The final refinement's ``total`` iterations per worker: ``1 - balance`` of it in proportion
+    to each worker's ``keyframes`` (it reaches every network), the rest to the networks furthest
+    behind in iterations per keyframe (``iterations`` each has run so far), filled up to a common
+    level. Networks are trained unevenly before the end (one idles while another's keyframes come
+    in, the last region seen gets the fewest turns); this part evens out what the run leaves."""
+    keys = sorted(keyframes)
+    if not keys or total <= 0:
+        return {k: 0 for k in keys}
+    fill = int(round(total * min(max(balance, 0.0), 1.0)))
+    base = budget_split(total - fill, {k: float(keyframes[k]) for k in keys})
+    kf = np.array([max(keyframes[k], 0) for k in keys], dtype=np.float64)
+    done = np.array([max(iterations.get(k, 0), 0) + base[k] for k in keys], dtype=np.float64)
+    if fill == 0 or kf.sum() == 0:
+        return base
+    # the level L with sum(max(0, L * kf - done)) = fill, by bisection on L (monotone in L)
+    lo, hi = 0.0, float((done.sum() + fill) / kf[kf > 0].min())
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if np.maximum(0.0, mid * kf - done).sum() < fill else (lo, mid)
+    want = {k: float(v) for k, v in zip(keys, np.maximum(0.0, hi * kf - done)) if v > 0}
+    extra = budget_split(fill, want if want else {k: 1.0 for k in keys})
+    return {k: base[k] + extra.get(k, 0) for k in keys}

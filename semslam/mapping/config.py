@@ -133,6 +133,11 @@ class MappingConfig:
     semantic_loss: Literal["l2", "robust"] = "l2"
     semantic_robust_scale: float = 0.25
     semantic_robust_after: int = 500
+    #: a pixel with no depth reading (0: beyond the sensor's range, glass, a black surface):
+    #: ``ignore`` gives its ray no loss at all; ``color`` fits its colour and label anyway. Fitted,
+    #: that colour needs a surface somewhere along the ray and nothing says where, so the network
+    #: grows floaters in front of every view through a door to beyond the range.
+    invalid_depth: Literal["ignore", "color"] = "ignore"
     w_sdf: float = 10.0
     w_free_space: float = 1.0
     w_eikonal: float = 0.0

@@ -532,6 +532,8 @@ def compute_losses(
     # another cube's surface; fitted here, it would paint that wall onto this box's face
     hits = ~batch["exits"] if "exits" in batch else torch.ones_like(depth, dtype=torch.bool)
     valid = (depth > 0) & hits
+    if cfg.invalid_depth == "ignore":
+        hits = valid  # a pixel without depth carries no colour or label either (see MappingConfig)
     n_valid = valid.sum().clamp_min(1)
     if cfg.w_color > 0:
         terms["color"] = cfg.w_color * ((r["rgb"] - batch["rgb"]).abs().mean(-1) * hits).sum() / hits.sum().clamp_min(1)

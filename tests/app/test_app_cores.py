@@ -10,7 +10,7 @@ import pytest
 
 from semslam.eval.trajectory import read_tum
 from semslam.geometry import T_from_tum
-from semslam.keyframes.grid import budget_split
+from semslam.keyframes.grid import budget_split, final_split
 from semslam.mapping.worker_core import StreamGate, TurnTable, WorkerSchedule
 from semslam_app import runfolder
 from semslam.eval.heldout import clip_to_cube, composite_nearest, heldout_indices
@@ -160,6 +160,27 @@ def test_budget_split_adds_up_and_reaches_everyone():
     # the final refinement by keyframes: every network gets its part
     parts = budget_split(600, {"w0": 65.0, "w1": 32.0, "w2": 3.0})
     assert parts == {"w0": 390, "w1": 192, "w2": 18}
+
+
+def test_final_split_reaches_everyone_and_evens_out_iterations_per_keyframe():
+    """The apartment run's three networks (126/129/129 keyframes) left at 6172/10221/4551 iterations:
+    half the final refinement by keyframes, the other half to the one furthest behind."""
+    kf = {"a": 126, "b": 129, "c": 129}
+    parts = final_split(3000, kf, {"a": 6172, "b": 10221, "c": 4551})
+    assert sum(parts.values()) == 3000 and min(parts.values()) > 0
+    assert parts["c"] > parts["a"] > 0 and parts["b"] == budget_split(1500, {k: float(v) for k, v in kf.items()})["b"]
+    # filled to a common level: whoever got more than its part by keyframes ends at that level,
+    # the others are above it
+    base = budget_split(1500, {k: float(v) for k, v in kf.items()})
+    level = {k: (it + parts[k]) / kf[k] for k, it in {"a": 6172, "b": 10221, "c": 4551}.items()}
+    topped = [k for k in kf if parts[k] > base[k]]
+    assert topped == ["c"] and all(level[k] >= level["c"] - 0.01 for k in kf)
+    # balance 0 is the split by keyframes; equal networks split evenly whatever the balance
+    assert final_split(3000, kf, {"a": 6172, "b": 10221, "c": 4551}, balance=0.0) == budget_split(
+        3000, {k: float(v) for k, v in kf.items()})
+    assert final_split(100, {"a": 10, "b": 10}, {"a": 500, "b": 500}) == {"a": 50, "b": 50}
+    # an unknown count (no report yet) counts as 0: that network is behind
+    assert final_split(100, {"a": 10, "b": 10}, {"a": 500}, balance=1.0) == {"a": 0, "b": 100}
 
 
 def test_tum_writer_round_trip(tmp_path):

@@ -7,7 +7,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from semslam.errors import SemslamError
+from semslam.config.typed import from_dict
+from semslam.errors import ConfigError, SemslamError
 from semslam.geometry import Intrinsics, make_T
 from semslam.mapping.config import MappingConfig
 from semslam.mapping.mapper import (Mapper, MapperError, compute_losses, depth_edge_pixels, keyframe_weights, lr_at,
@@ -333,3 +334,35 @@ def test_rays_leaving_the_box_before_their_surface_teach_free_space_only():
     for term in ("color", "depth", "semantic"):
         assert short.get(term, 0.0) == 0.0 and holds[term] > 0.0, (term, short, holds)
     assert short["free_space"] > 0.0
+
+
+def test_pixels_without_depth_give_no_colour_or_label_unless_asked():
+    """Half the keyframe has no depth reading (0: beyond the sensor's range): with the default
+    ``invalid_depth=ignore`` those rays give no loss (their colour would need a surface somewhere
+    along them: floaters), with ``color`` their colour and label are fitted as before."""
+    h, w = INTR.height, INTR.width
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[:, : w // 2] = 0.0
+    rgb = np.full((h, w, 3), 250, np.uint8)
+    rgb[:, : w // 2] = 10  # the far region's own colour: fitted only with 'color'
+    sem = np.zeros((h, w, 3), np.uint8)
+    sem[...] = (200, 10, 10)
+    losses = {}
+    for mode in ("ignore", "color"):
+        m = Mapper(small_cfg(rays_per_step=512, invalid_depth=mode), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+        m.add_keyframe(0, rgb, depth, np.eye(4), semantic_rgb=sem)
+        batch = m.sample_batch()
+        holes = batch["depth"] == 0
+        assert 0.3 < float(holes.float().mean()) < 0.7
+        # the same batch with only the rays that have depth: what 'ignore' must equal
+        kept = {k: (v[~holes] if v.ndim and v.shape[0] == holes.shape[0] else v) for k, v in batch.items()}
+        full = {k: float(v) for k, v in compute_losses(m.field, m.sharpness(), batch, m.cfg).items()}
+        only = {k: float(v) for k, v in compute_losses(m.field, m.sharpness(), kept, m.cfg).items()}
+        losses[mode] = (full, only)
+    full, only = losses["ignore"]
+    for term in ("color", "semantic", "depth"):
+        assert full[term] == pytest.approx(only[term], rel=1e-4), (term, full, only)
+    full, only = losses["color"]
+    assert full["color"] != pytest.approx(only["color"], rel=1e-3)
+    with pytest.raises(ConfigError, match="invalid_depth"):
+        from_dict(MappingConfig, {"invalid_depth": "fill"})

@@ -10,10 +10,12 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
+import numpy as np
+
 from semslam.eval.heldout import HeldoutFrame, HeldoutResult, cube_renderer, evaluate_heldout, heldout_indices
 from semslam.keyframes.cube import Cube
 from semslam_app import runfolder
-from semslam_app.meshes import load_mesh, merged_map_mesh
+from semslam_app.meshes import load_mesh, merged_map_mesh, submesh_in_map
 
 
 def _fmt(value: Optional[float], spec: str) -> str:
@@ -159,6 +161,53 @@ def mesh_block(seq, mesh, per_map, main_map, log) -> Optional[Dict[str, Optional
     return scores
 
 
+def seams_block(seq, entries: List[Tuple[Cube, Path]], per_map, main_map, merged: Dict[str, Optional[float]],
+                log) -> Optional[Dict[str, object]]:
+    """How the main map's sub-meshes join (``semslam-eval RUN --map``): each network's mesh against
+    the observed exact mesh, whole (its grown cube) and cut to what its cube owns, beside the merged
+    mesh's scores ``merged`` (the mesh block): ``seam_cm``, the merged accuracy less the mean of the
+    owned parts' (what merging adds: a double surface, a torn one at a cube face), and
+    ``margin_cm``, the mean of the whole meshes' less that of the owned parts (what the margins that
+    merging cuts away would have added). None without an exact mesh, an alignment or sub-meshes."""
+    from semslam.eval.mesh import dataset_reference_points, scores_against
+
+    if getattr(seq, "mesh_path", None) is None or not per_map or main_map not in per_map:
+        return None
+    cubes = [c for c, _ in entries]
+    parts = [(i, mesh) for i, (_, folder) in enumerate(entries) if (mesh := load_mesh(folder / runfolder.MESH)) is not None]
+    if not parts:
+        return None
+    ref = dataset_reference_points(seq)
+    if ref is None:
+        return None
+    align = per_map[main_map].alignment
+
+    def score(mesh_map) -> Dict[str, Optional[float]]:
+        aligned = mesh_map.copy()
+        aligned.vertices = align.apply_points(np.asarray(mesh_map.vertices))
+        return scores_against(aligned, ref)
+
+    subs: Dict[str, Dict[str, object]] = {}
+    for i, local in parts:
+        whole = local.copy()
+        whole.vertices = cubes[i].local_to_map(np.asarray(local.vertices))
+        owned = submesh_in_map(local, cubes, i)
+        subs[cubes[i].id] = {"whole": score(whole), "owned": score(owned), "faces_owned": len(owned.faces)}
+        log(f"seams: {cubes[i].id}: accuracy {_fmt(subs[cubes[i].id]['whole']['accuracy_cm'], '.2f')} cm whole, "
+            f"{_fmt(subs[cubes[i].id]['owned']['accuracy_cm'], '.2f')} cm owned")
+    def mean_of(part: str) -> Optional[float]:
+        acc = [v[part]["accuracy_cm"] for v in subs.values() if v[part]["accuracy_cm"] is not None]
+        return float(np.mean(acc)) if acc else None
+
+    owned, whole, acc = mean_of("owned"), mean_of("whole"), merged.get("accuracy_cm")
+    log(f"seams: merged accuracy {_fmt(acc, '.2f')} cm; mean of the networks' {_fmt(owned, '.2f')} cm owned, "
+        f"{_fmt(whole, '.2f')} cm whole")
+    return {"subspaces": subs, "merged_accuracy_cm": acc, "mean_owned_accuracy_cm": owned,
+            "mean_whole_accuracy_cm": whole,
+            "seam_cm": None if acc is None or owned is None else acc - owned,
+            "margin_cm": None if whole is None or owned is None else whole - owned}
+
+
 def workers_block(summaries: Dict[str, dict]) -> Dict[str, Dict[str, object]]:
     """``{role: {keyframes, iterations, train_s}}`` of the mapper workers' final summaries (the keys
     each summary has)."""
@@ -186,6 +235,10 @@ def rescore_map(run: Path, per_map, log) -> Dict[str, object]:
     m = mesh_block(seq, meshes.get("mesh"), per_map, meshes.get("main_map"), log)
     if m is not None:
         out["mesh"] = m
+    seams = None if m is None else seams_block(seq, cubes.get(meshes.get("main_map"), []), per_map,
+                                                meshes.get("main_map"), m, log)
+    if seams is not None:
+        out["seams"] = seams
     return out
 
 

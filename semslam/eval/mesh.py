@@ -176,25 +176,42 @@ def observation_indices(num_frames: int, max_frames: int = 100) -> List[int]:
     return list(range(0, int(num_frames), max(1, int(num_frames) // max(1, int(max_frames)))))
 
 
-def dataset_mesh_scores(mesh: trimesh.Trimesh, seq, max_frames: int = 100) -> Optional[Dict[str, Optional[float]]]:
-    """``mesh``'s ``accuracy_cm``, ``completion_cm`` and ``completion_ratio`` against the part of the
-    dataset's exact mesh that its frames observed (``observed_reference_points`` from the frames of
-    ``observation_indices``), or None when the dataset has no exact mesh.
-
-    ``mesh`` must be in the dataset's frame (align a SLAM map first); ``seq`` is a dataset: its
-    ``mesh_path`` (absent or None: no mesh), length, ``intrinsics`` and frames' ``depth`` and
-    ``T_world_cam``. An empty ``mesh`` completes nothing: ratio 0, distances None.
-    """
+def dataset_reference_points(seq, max_frames: int = 100) -> Optional[np.ndarray]:
+    """``(N, 3)`` points of the part of the dataset's exact mesh that its frames observed
+    (``observed_reference_points`` from the frames of ``observation_indices``), or None when the
+    dataset has no exact mesh (``seq.mesh_path`` absent or None)."""
     ref_path = getattr(seq, "mesh_path", None)
     if ref_path is None or not Path(ref_path).is_file():
         return None
-    if len(mesh.faces) == 0:
-        return {"accuracy_cm": None, "completion_cm": None, "completion_ratio": 0.0}
     reference = trimesh.load(ref_path, process=False, force="mesh")
     depths, poses = [], []
     for i in observation_indices(len(seq), max_frames):  # one frame's images at a time
         f = seq[i]
         depths.append(f.depth)
         poses.append(f.T_world_cam)
-    ref_pts = observed_reference_points(reference, depths, np.stack(poses), seq.intrinsics)
+    return observed_reference_points(reference, depths, np.stack(poses), seq.intrinsics)
+
+
+def scores_against(mesh: trimesh.Trimesh, ref_pts: np.ndarray) -> Dict[str, Optional[float]]:
+    """``mesh_scores`` of ``mesh`` against reference points as a dict; an empty ``mesh`` completes
+    nothing: ratio 0, distances None."""
+    if len(mesh.faces) == 0:
+        return {"accuracy_cm": None, "completion_cm": None, "completion_ratio": 0.0}
     return mesh_scores(mesh, ref_pts).to_dict()
+
+
+def dataset_mesh_scores(mesh: trimesh.Trimesh, seq, max_frames: int = 100) -> Optional[Dict[str, Optional[float]]]:
+    """``mesh``'s ``accuracy_cm``, ``completion_cm`` and ``completion_ratio`` against the part of the
+    dataset's exact mesh that its frames observed (``dataset_reference_points``), or None when the
+    dataset has no exact mesh.
+
+    ``mesh`` must be in the dataset's frame (align a SLAM map first); ``seq`` is a dataset: its
+    ``mesh_path`` (absent or None: no mesh), length, ``intrinsics`` and frames' ``depth`` and
+    ``T_world_cam``. An empty ``mesh`` completes nothing: ratio 0, distances None.
+    """
+    if getattr(seq, "mesh_path", None) is None or not Path(seq.mesh_path).is_file():
+        return None
+    if len(mesh.faces) == 0:
+        return scores_against(mesh, np.zeros((0, 3)))
+    ref_pts = dataset_reference_points(seq, max_frames)
+    return None if ref_pts is None else scores_against(mesh, ref_pts)

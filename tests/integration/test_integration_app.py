@@ -443,4 +443,12 @@ def test_semslam_eval_scores_the_map_again_as_the_run_did(main_run, tmp_path):
     for key in ("depth_l1_cm", "psnr_db"):
         assert again["heldout"][key] == pytest.approx(metrics["heldout"][key], rel=1e-4), key
     assert again["mesh"]["completion_ratio"] == pytest.approx(metrics["mesh"]["completion_ratio"], rel=1e-4)
+    # the seams: each network's mesh scored whole and as owned; one network owns all it meshed, so
+    # merging adds nothing and all three accuracies are the merged mesh's of the mesh block
+    seams = again["seams"]
+    assert len(seams["subspaces"]) == metrics["run"]["subspaces"] == 1
+    (sub,) = seams["subspaces"].values()
+    for acc in (sub["whole"]["accuracy_cm"], sub["owned"]["accuracy_cm"], seams["merged_accuracy_cm"]):
+        assert acc == pytest.approx(again["mesh"]["accuracy_cm"], rel=1e-4)
+    assert seams["seam_cm"] == pytest.approx(0.0, abs=1e-4) and seams["margin_cm"] == pytest.approx(0.0, abs=1e-4)
     assert sorted(p.name for p in out.iterdir()) == before

@@ -33,26 +33,68 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Dense semantic RGB-D SLAM: tracking + neural implicit semantic mapping.",
     )
-    p.add_argument("--dataset", default=None, help="name/scene (e.g. synthetic/room0, replica/room0) or a dataset folder (default: synthetic/room0)")
-    p.add_argument("--format", default=None, help="loader for a dataset folder: synthetic, replica, tum, scannet, 7scenes, azure")
-    p.add_argument("--config", default=None, help="config YAML (a path or a name under configs/); default: configs/<dataset>.yaml or configs/base.yaml")
-    p.add_argument("--data-root", default=None, help="root folder of named datasets (default: $SEMSLAM_DATA, then ./data)")
+    p.add_argument(
+        "--dataset",
+        default=None,
+        help="name/scene (e.g. synthetic/room0, replica/room0) or a dataset folder (default: synthetic/room0)",
+    )
+    p.add_argument(
+        "--format", default=None, help="loader for a dataset folder: synthetic, replica, tum, scannet, 7scenes, azure"
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="config YAML (a path or a name under configs/); default: configs/<dataset>.yaml or configs/base.yaml",
+    )
+    p.add_argument(
+        "--data-root", default=None, help="root folder of named datasets (default: $SEMSLAM_DATA, then ./data)"
+    )
     p.add_argument("--output", default=None, help="run folder (default: runs/<dataset>-<time>)")
     again = p.add_mutually_exclusive_group()
-    again.add_argument("--resume", action="store_true",
-                       help="--output holds a run: continue it (same dataset and config; its mapper workers start from their checkpoints)")
-    again.add_argument("--overwrite", action="store_true", help="--output holds a run: remove its files and start afresh")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="compute device for mapping (default from config: auto)")
+    again.add_argument(
+        "--resume",
+        action="store_true",
+        help="--output holds a run: continue it (same dataset and config; its mapper workers start from their "
+             "checkpoints)",
+    )
+    again.add_argument(
+        "--overwrite", action="store_true", help="--output holds a run: remove its files and start afresh"
+    )
+    p.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        default=None,
+        help="compute device for mapping (default from config: auto)",
+    )
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
-    p.add_argument("--tracker", choices=["gt", "orbslam3"], default=None, help="tracking backend (default from config: gt)")
-    p.add_argument("--viewer", choices=["save", "spawn", "connect", "serve", "none"], default=None,
-                   help="rerun viewer: save recording.rrd (default), spawn the native viewer, connect to --rerun-url, serve gRPC + web viewer on 127.0.0.1, or none")
+    p.add_argument(
+        "--tracker", choices=["gt", "orbslam3"], default=None, help="tracking backend (default from config: gt)"
+    )
+    p.add_argument(
+        "--viewer",
+        choices=["save", "spawn", "connect", "serve", "none"],
+        default=None,
+        help="rerun viewer: save recording.rrd (default), spawn the native viewer, connect to --rerun-url, serve "
+             "gRPC + web viewer on 127.0.0.1, or none",
+    )
     p.add_argument("--rerun-url", default=None, help="gRPC URL of a running rerun viewer for --viewer connect")
-    p.add_argument("--realtime", action="store_true", default=None,
-                   help="play the dataset at its frame rate; tracking never waits for mapping (default: lossless, mapping gets an iteration budget per keyframe)")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        default=None,
+        help="play the dataset at its frame rate; tracking never waits for mapping (default: lossless, mapping "
+             "gets an iteration budget per keyframe)",
+    )
     p.add_argument("--preload", action="store_true", default=None,
                    help="read and decode every frame before playing the first (as a camera hands over decoded frames)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a config value (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a config value (repeatable)",
+    )
     return p
 
 
@@ -140,7 +182,9 @@ def prepare_run_folder(output: Optional[str], cfg, resume: bool = False, overwri
             try:
                 old = yaml.safe_load(saved.read_text())
             except (OSError, yaml.YAMLError) as e:
-                raise SemslamError(f"--resume: cannot read {saved} ({getattr(e, 'strerror', None) or type(e).__name__})") from None
+                raise SemslamError(
+                    f"--resume: cannot read {saved} ({getattr(e, 'strerror', None) or type(e).__name__})"
+                ) from None
             # compared as YAML data: the file holds the dict that config.yaml of this run would
             d = first_difference(old, yaml.safe_load(yaml.safe_dump(config_to_dict(cfg), sort_keys=False)))
             if d is not None:
@@ -201,7 +245,9 @@ def run(args: argparse.Namespace) -> int:
                                       overwrite=getattr(args, "overwrite", False))
     with writing(out / runfolder.CONFIG):
         save_config(cfg, out / runfolder.CONFIG)
-    log = runfolder.RunLog(out / runfolder.RUN_LOG, echo=lambda line: print(f"[{PROG}] {line}", file=sys.stderr, flush=True))
+    log = runfolder.RunLog(
+        out / runfolder.RUN_LOG, echo=lambda line: print(f"[{PROG}] {line}", file=sys.stderr, flush=True)
+    )
     try:
         if resumed:
             log(f"resuming the run in {out}: the mapper workers start from their checkpoints")
@@ -222,7 +268,10 @@ def run(args: argparse.Namespace) -> int:
             result.error = result.error or str(WriteError(e.filename or out, e.strerror or str(e)))
         left = runfolder.remove_temporary(out)
         if left:
-            log(f"removed {len(left)} temporary file(s) that stopped writers left: {', '.join(p.name for p in left[:5])}")
+            log(
+                f"removed {len(left)} temporary file(s) that stopped writers left: "
+                f"{', '.join(p.name for p in left[:5])}"
+            )
         if metrics["run"].get("interrupted"):
             result.interrupted = True
         if result.error:

@@ -99,9 +99,8 @@ def child_main(spec: ProcessSpec) -> None:
             pass
     # children never write to the terminal's stdout (the orchestrator's summary lives there)
     sys.stdout = sys.stderr
-    from semslam.ipc.node import run_node
-
     import semslam_app.messages  # noqa: F401  (registers the app's message kinds with the codec)
+    from semslam.ipc.node import run_node
 
     node = _node_for(spec)
     # an orphan (the orchestrator was killed) stops within half the stop timeout, or its watchdog

@@ -21,8 +21,17 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from semslam.errors import DatasetError, SemslamError
-from semslam.eval.trajectory import (AteResult, ErrorStats, Trajectory, ate, ate_per_map, map_ids_at, pooled_stats,
-                                    read_tum, rpe)
+from semslam.eval.trajectory import (
+    AteResult,
+    ErrorStats,
+    Trajectory,
+    ate,
+    ate_per_map,
+    map_ids_at,
+    pooled_stats,
+    read_tum,
+    rpe,
+)
 
 PROG = "semslam-eval"
 
@@ -134,7 +143,8 @@ def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[st
 
 def format_table(rows: List[Row]) -> str:
     """The table printed by ``semslam-eval``."""
-    head = f"{'trajectory':<11} {'poses':>6} {'align':>5} {'ATE rmse':>9} {'mean':>7} {'median':>7} {'max':>7} {'RPE t':>7} {'RPE r':>7}"
+    head = (f"{'trajectory':<11} {'poses':>6} {'align':>5} {'ATE rmse':>9} {'mean':>7} {'median':>7} {'max':>7} "
+            f"{'RPE t':>7} {'RPE r':>7}")
     unit = f"{'':<11} {'':>6} {'':>5} {'[cm]':>9} {'[cm]':>7} {'[cm]':>7} {'[cm]':>7} {'[cm]':>7} {'[deg]':>7}"
     lines = [head, unit]
     for r in rows:
@@ -178,7 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Trajectory errors (ATE, RPE) of a semslam run folder.")
     p.add_argument("run", help="the run folder (holds trajectory.txt)")
     p.add_argument("--reference", default=None, help="reference TUM file (default: RUN/reference.txt)")
-    p.add_argument("--align", choices=["se3", "sim3", "none"], default=None, help="default: sim3 for monocular runs, else se3")
+    p.add_argument(
+        "--align", choices=["se3", "sim3", "none"], default=None, help="default: sim3 for monocular runs, else se3"
+    )
     p.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance in s (default 0.01)")
     p.add_argument("--delta", type=int, default=1, help="RPE frame step (default 1)")
     p.add_argument("--plot", default=None, help="plot path (default: RUN/trajectory.png)")

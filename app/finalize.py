@@ -36,7 +36,9 @@ def map_cubes(run: Path, log) -> Dict[int, List[Tuple[Cube, Path]]]:
     return out
 
 
-def merge_run_meshes(run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log, export: bool = True) -> Dict[str, object]:
+def merge_run_meshes(
+    run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log, export: bool = True
+) -> Dict[str, object]:
     """Merge each map's sub-meshes into map-frame ``maps/<map>/mesh.ply`` (several maps) and the main
     map's (the one with the largest merged surface) into ``mesh.ply`` / ``mesh_semantic.ply``
     (``export`` False: in memory only). Returns ``main_map`` (None without any sub-mesh), ``faces``
@@ -130,8 +132,15 @@ def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Pa
         done[0] += 1
         log(f"held-out {done[0]}/{len(pick)} frames, {time.perf_counter() - t0:.0f} s")
 
-    block = evaluate_heldout(heldout_frames(), renderers, seq.intrinsics, rt.heldout_scale, run_palette(seq, cfg.semantics),
-                             cfg.semantics.max_distance, on_frame=progress)
+    block = evaluate_heldout(
+        heldout_frames(),
+        renderers,
+        seq.intrinsics,
+        rt.heldout_scale,
+        run_palette(seq, cfg.semantics),
+        cfg.semantics.max_distance,
+        on_frame=progress,
+    )
     log(f"held-out: {block['frames']} frames at {block['resolution'][0]}x{block['resolution'][1]}: "
         f"depth L1 {_fmt(block['depth_l1_cm'], '.3f')} cm, PSNR {_fmt(block['psnr_db'], '.2f')} dB"
         + (f", mIoU {_fmt(block['semantic']['miou'], '.1f')} %" if block["semantic"] else ""))

@@ -22,17 +22,30 @@ from typing import Dict, List, Optional, Set, Tuple
 import numpy as np
 
 from semslam.geometry import Intrinsics
-from semslam.ipc.keyframe_store import KeyframeRef, keyframe_arrays
-from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MapEventMsg, PoseUpdatesMsg,
-                                  StatsMsg)
+from semslam.ipc.keyframe_store import keyframe_arrays
+from semslam.ipc.messages import (
+    AssignMsg,
+    DoneMsg,
+    KeyframeMsg,
+    KeyframeRemovedMsg,
+    MapEventMsg,
+    PoseUpdatesMsg,
+    StatsMsg,
+)
 from semslam.keyframes.grid import budget_split
 from semslam.keyframes.manager import KeyframeManagerCore, Routing
 from semslam.keyframes.subspace import key_id, parse_key_id
 from semslam.mapping.worker_core import TurnTable
 from semslam.tracking.base import MapEvent, MapEventKind
 from semslam_app.appnode import AppNode
-from semslam_app.messages import (EndOfStreamMsg, KeyframeAckMsg, RunLogMsg, WorkerControlMsg, WorkerHelloMsg,
-                                  WorkerRequestMsg)
+from semslam_app.messages import (
+    EndOfStreamMsg,
+    KeyframeAckMsg,
+    RunLogMsg,
+    WorkerControlMsg,
+    WorkerHelloMsg,
+    WorkerRequestMsg,
+)
 from semslam_app.supervisor import mapper_role
 
 WorkerKey = Tuple[int, Tuple[int, int, int]]
@@ -235,8 +248,10 @@ class KeyframesNode(AppNode):
                 self.turns.owe(r, n)
                 self._command(r, "finish", n)
             self._take_turns()
-            self._log(f"end of stream: {len(self.core)} keyframes in {len(self.worker_socks)} subspace(s); final "
-                      f"refinement of {len(live)} worker(s): " + ", ".join(f"{r} {n}" for r, n in sorted(split.items())))
+            self._log(
+                f"end of stream: {len(self.core)} keyframes in {len(self.worker_socks)} subspace(s); final "
+                f"refinement of {len(live)} worker(s): " + ", ".join(f"{r} {n}" for r, n in sorted(split.items()))
+            )
 
     # --- worker messages -------------------------------------------------------------------------
     def _on_worker(self, msg) -> None:

@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, Optional
 
 import zmq
 
-from semslam.config.loader import config_to_dict, save_config
+from semslam.config.loader import config_to_dict
 from semslam.errors import SemslamError
 from semslam.ipc import procinfo
 from semslam.ipc.codec import decode, encode
@@ -38,8 +37,15 @@ from semslam.writes import WriteError
 from semslam_app import runfolder
 from semslam_app.entry import ProcessSpec, child_main
 from semslam_app.messages import RunLogMsg, WorkerRequestMsg
-from semslam_app.supervisor import (Action, Liveness, Supervisor, mapper_role, parse_mapper_role, role_kind,
-                                    scheduling_for)
+from semslam_app.supervisor import (
+    Action,
+    Liveness,
+    Supervisor,
+    mapper_role,
+    parse_mapper_role,
+    role_kind,
+    scheduling_for,
+)
 
 
 class RunFailed(SemslamError):
@@ -265,9 +271,11 @@ class Orchestrator:
         if intr:
             t = cfg.transport
             ring = runfolder.shm_bytes(t.ring_slots, intr["height"], intr["width"], 0)
-            self.log(f"shared memory: frame ring {ring / 1e6:.1f} MB + keyframes "
-                     f"{runfolder.keyframe_bytes(intr['height'], intr['width']) / 1e6:.2f} MB each, "
-                     f"at most {t.keyframe_ram_bytes / 1e6:.0f} MB (transport.keyframe_ram_mb; older ones spill to files)")
+            self.log(
+                f"shared memory: frame ring {ring / 1e6:.1f} MB + keyframes "
+                f"{runfolder.keyframe_bytes(intr['height'], intr['width']) / 1e6:.2f} MB each, "
+                f"at most {t.keyframe_ram_bytes / 1e6:.0f} MB (transport.keyframe_ram_mb; older ones spill to files)"
+            )
         old_handlers = self.install_signal_handlers()
         try:
             roles = (["viewer"] if cfg.viewer.mode != "none" else []) + ["keyframes", "tracker", "source"]

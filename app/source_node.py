@@ -7,8 +7,9 @@ is reported and skipped. ``runtime.preload`` reads every frame before the first 
 ``RuntimeConfig``). Each frame carries the labels of the configured label source
 (``semantics.labels``, see ``semslam_app.labels``): applied here, once, every consumer downstream
 sees the same labels; a missing label file fails that frame's load, and a label id outside the
-run's palette stops the run with an error naming the id and the frame. After the last frame an end-of-stream message follows the frames; the
-process then idles, keeping the ring alive, until the orchestrator stops it.
+run's palette stops the run with an error naming the id and the frame. After the last frame an
+end-of-stream message follows the frames; the process then idles, keeping the ring alive, until
+the orchestrator stops it.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from typing import Dict, List, Optional
-
-import zmq
 
 from semslam.errors import DatasetError, SemslamError
 from semslam.ipc.messages import FrameMsg
@@ -148,7 +147,9 @@ class SourceNode(AppNode):
 
 def _frame_bytes(frame) -> int:
     """Bytes of a frame's arrays."""
-    return sum(int(getattr(a, "nbytes", 0)) for a in (frame.rgb, frame.depth, frame.semantic, frame.instance) if a is not None)
+    return sum(
+        int(getattr(a, "nbytes", 0)) for a in (frame.rgb, frame.depth, frame.semantic, frame.instance) if a is not None
+    )
 
 
 def _available_bytes() -> Optional[int]:

@@ -201,11 +201,16 @@ class Supervisor:
             if sample.runnable and spent < MIN_PROBE_CPU_S:
                 how = "it is runnable and got no CPU (starved by other load)"
             else:
-                how = f"it spent {spent:.2f} s of CPU in {window:.0f} s" + (" and is runnable" if sample.runnable else "")
+                how = f"it spent {spent:.2f} s of CPU in {window:.0f} s" + (
+                    " and is runnable" if sample.runnable else ""
+                )
             return Verdict(Liveness.SLOW, f"{role} sent no heartbeat for {silent_s:.0f} s but {how}: slow, not dead")
         if verdict is Liveness.HUNG:
-            return Verdict(Liveness.HUNG, f"{role} sent no heartbeat for {silent_s:.0f} s and is "
-                                          f"{_STATES.get(sample.state, sample.state)} with no CPU time in {window:.0f} s: hung")
+            return Verdict(
+                Liveness.HUNG,
+                f"{role} sent no heartbeat for {silent_s:.0f} s and is "
+                f"{_STATES.get(sample.state, sample.state)} with no CPU time in {window:.0f} s: hung",
+            )
         return Verdict(verdict, f"{role} is gone")
 
     def failed(self, role: str, error: str) -> None:
@@ -235,7 +240,9 @@ class Supervisor:
         if exitcode == EXIT_WRITE_FAILED and kind != "viewer":
             # a restart would fail on the same full or read-only disk: stop the run in order
             # the message is the error it reported (``WriteError: cannot write PATH: why``) without its type
-            return Decision(Action.FATAL, re.sub(r"^\w+Error: ", "", rec.error) or f"{role} could not write to the run folder")
+            return Decision(
+                Action.FATAL, re.sub(r"^\w+Error: ", "", rec.error) or f"{role} could not write to the run folder"
+            )
         if kind in CRITICAL_ROLES:
             return Decision(Action.FATAL, f"the {role} process died ({how})")
         if kind == "viewer":

@@ -38,8 +38,15 @@ from semslam.geometry import Intrinsics
 from semslam.ipc.arrays import to_array
 from semslam.ipc.errors import StaleSlotError
 from semslam.ipc.keyframe_store import KeyframeStore
-from semslam.ipc.messages import (FrameMsg, KeyframeMsg, KeyframeRemovedMsg, MapEventMsg, PoseUpdatesMsg,
-                                  PreviewMsg, TrackMsg)
+from semslam.ipc.messages import (
+    FrameMsg,
+    KeyframeMsg,
+    KeyframeRemovedMsg,
+    MapEventMsg,
+    PoseUpdatesMsg,
+    PreviewMsg,
+    TrackMsg,
+)
 from semslam.ipc.shm import FrameRing
 from semslam.tracking.base import MapEventKind
 from semslam.writes import WriteError

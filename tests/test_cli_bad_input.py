@@ -8,7 +8,9 @@ import yaml
 
 
 def run_app(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "semslam_app", *args], capture_output=True, text=True, cwd=cwd, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "semslam_app", *args], capture_output=True, text=True, cwd=cwd, timeout=120
+    )
 
 
 def assert_one_line_error(res, *fragments):
@@ -43,4 +45,6 @@ def test_bad_input(args, fragments, tmp_path):
 def test_unknown_key_in_a_config_file_names_the_file(tmp_path):
     cfg = tmp_path / "mine.yaml"
     cfg.write_text(yaml.safe_dump({"inherit_from": "base", "tracking": {"backend": "gt", "speed": 3}}))
-    assert_one_line_error(run_app("--config", str(cfg), "--output", str(tmp_path / "run")), "tracking.speed", "mine.yaml")
+    assert_one_line_error(
+        run_app("--config", str(cfg), "--output", str(tmp_path / "run")), "tracking.speed", "mine.yaml"
+    )

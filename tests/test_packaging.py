@@ -33,6 +33,13 @@ def test_quick_start_is_two_commands_run_then_test():
     assert not any(line.lstrip().startswith("$") for b in blocks for line in b.splitlines())
 
 
+def test_the_test_command_lints_before_it_tests():
+    test = quick_start_blocks()[1]
+    assert "ruff check" in test and test.index("ruff check") < test.index("pytest")
+    test_extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]["test"]
+    assert any(req.startswith("ruff") for req in test_extras)  # what install.sh --test installs
+
+
 def test_ci_runs_the_readme_test_command():
     ci = (REPO / ".ci" / "run").read_text()
     assert "README.md" in ci and "Quick start" in ci

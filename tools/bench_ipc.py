@@ -141,7 +141,9 @@ class _TrackerNode(Node):
 
         self.inp = self.pull(self.endpoints.frames)
         self.out = self.push(self.endpoints.tracker, bind=True)
-        self.store = KeyframeStore.create(self.endpoints.keyframe_prefix, self.spill_dir, self.config.keyframe_ram_bytes)
+        self.store = KeyframeStore.create(
+            self.endpoints.keyframe_prefix, self.spill_dir, self.config.keyframe_ram_bytes
+        )
         self.tracker = GtTracker()
         self.seen = 0
 
@@ -210,7 +212,9 @@ class _Session:
         if drain_output:
             self._drain = threading.Thread(target=self._drain_loop, daemon=True)
             self._drain.start()
-        self.proc = mp.get_context("spawn").Process(target=_child_main, args=(kind, self.ep.to_dict(), cfg_dict, kwargs))
+        self.proc = mp.get_context("spawn").Process(
+            target=_child_main, args=(kind, self.ep.to_dict(), cfg_dict, kwargs)
+        )
         self.proc.start()
         self._wait(HeartbeatMsg, 120)  # the child is set up and connected
 
@@ -260,7 +264,9 @@ class _Session:
         return done.summary
 
 
-def bench_frame_path(frames: List[RGBDFrame], warmup: int, inline: bool, rate_hz: Optional[float] = None) -> Dict[str, Any]:
+def bench_frame_path(
+    frames: List[RGBDFrame], warmup: int, inline: bool, rate_hz: Optional[float] = None
+) -> Dict[str, Any]:
     """Frames/s and latency of source -> reader for ``frames`` (after ``warmup`` extra ones).
 
     Unpaced (``rate_hz`` None) the source writes as fast as the reader releases slots, so latency
@@ -271,7 +277,9 @@ def bench_frame_path(frames: List[RGBDFrame], warmup: int, inline: bool, rate_hz
     n = len(frames)
     s = _Session("reader", cfg, cfg_dict, {"n": n, "warmup": warmup}, drain_output=False)
     h, w = frames[0].height, frames[0].width
-    ring = None if inline else FrameRing.create(s.ep.ring_name(), cfg.ring_slots, h, w, policy="wait", wait_timeout_s=60)
+    ring = (
+        None if inline else FrameRing.create(s.ep.ring_name(), cfg.ring_slots, h, w, policy="wait", wait_timeout_s=60)
+    )
     try:
         t_next = time.monotonic()
         for f in frames[:warmup] + frames:
@@ -298,7 +306,8 @@ def bench_tracker(frames: List[RGBDFrame], warmup: int, spill_dir: str) -> Dict[
 
     # warm-up frames first, then the measured ones (renumbered: a tracker wants increasing indices)
     all_frames = frames[:warmup] + [
-        RGBDFrame(f.index + warmup, f.timestamp + warmup / 30, f.rgb, f.depth, T_world_cam=f.T_world_cam) for f in frames
+        RGBDFrame(f.index + warmup, f.timestamp + warmup / 30, f.rgb, f.depth, T_world_cam=f.T_world_cam)
+        for f in frames
     ]
     tracker = GtTracker()
     for f in all_frames[:warmup]:

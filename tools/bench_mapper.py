@@ -198,12 +198,16 @@ def main(argv=None) -> int:
         results = {}
         for prof in args.profiles:
             iters = args.iters or (2 if (prof == "paper" and dev.type == "cpu") else 10)
-            print(f"[bench] {prof} profile on {dev} ({args.rounds} x {iters} iterations each, alternating)...", file=sys.stderr)
+            print(
+                f"[bench] {prof} profile on {dev} ({args.rounds} x {iters} iterations each, alternating)...",
+                file=sys.stderr,
+            )
             results[prof] = bench_profile(prof, str(dev), args.rounds, iters)
     except SemslamError as e:
         print(f"bench_mapper: error: {e}", file=sys.stderr)
         return 2
-    head = f"{'profile':8} {'samples/s':>12} {'ref samples/s':>14} {'speedup':>8} {'rays/s':>9} {'ms/iter':>8} {'render rays/s':>14} {'ref render':>11} {'params':>10}"
+    head = (f"{'profile':8} {'samples/s':>12} {'ref samples/s':>14} {'speedup':>8} {'rays/s':>9} {'ms/iter':>8} "
+            f"{'render rays/s':>14} {'ref render':>11} {'params':>10}")
     print(f"device: {dev}, threads: {args.threads}")
     print(head)
     for prof, r in results.items():

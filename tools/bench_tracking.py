@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -122,7 +121,11 @@ def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_fra
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:
         return {"app_command": " ".join(cmd), "app_error": f"the app did not finish within {timeout_s:.0f} s"}
-    res: Dict[str, Any] = {"app_command": " ".join(cmd), "app_returncode": proc.returncode, "app_wall_s": time.time() - t}
+    res: Dict[str, Any] = {
+        "app_command": " ".join(cmd),
+        "app_returncode": proc.returncode,
+        "app_wall_s": time.time() - t,
+    }
     if proc.returncode != 0:
         res["app_error"] = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
         return res
@@ -176,8 +179,18 @@ def main(argv=None) -> int:
         res["app_dropped_frames"] = None
         if not args.no_app:
             with tempfile.TemporaryDirectory() as tmp:
-                res.update(app_run(args.dataset, fmt, args.vocabulary, args.max_frames, Path(tmp) / "run", args.app_timeout,
-                                   preload=not args.no_preload, overrides=args.app_set))
+                res.update(
+                    app_run(
+                        args.dataset,
+                        fmt,
+                        args.vocabulary,
+                        args.max_frames,
+                        Path(tmp) / "run",
+                        args.app_timeout,
+                        preload=not args.no_preload,
+                        overrides=args.app_set,
+                    )
+                )
                 res["app_preload"] = not args.no_preload
             if res.get("app_ms_per_frame"):
                 res["ratio"] = res["bare_ms_per_frame"] / float(res["app_ms_per_frame"])

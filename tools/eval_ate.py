@@ -23,7 +23,9 @@ def main(argv=None) -> int:
         from semslam_app.eval_cli import main as run_main
 
         return run_main(argv)
-    ap = argparse.ArgumentParser(prog="eval_ate.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="eval_ate.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("reference")
     ap.add_argument("estimate")
     ap.add_argument("--align", choices=["se3", "sim3", "none"], default="se3")
@@ -36,9 +38,15 @@ def main(argv=None) -> int:
         res = ate(ref, est, align=args.align, max_diff=args.max_diff)
         s = res.stats
         print(f"poses {s.n} of {len(est)} (reference {len(ref)}), align {args.align}, scale {res.alignment.scale:.4f}")
-        print(f"ATE  rmse {s.rmse * 100:.3f} cm  mean {s.mean * 100:.3f}  median {s.median * 100:.3f}  max {s.max * 100:.3f}")
+        print(
+            f"ATE  rmse {s.rmse * 100:.3f} cm  mean {s.mean * 100:.3f}  median {s.median * 100:.3f}  max "
+            f"{s.max * 100:.3f}"
+        )
         r = rpe(ref, est, delta=args.delta, max_diff=args.max_diff, align="sim3" if args.align == "sim3" else "none")
-        print(f"RPE  delta {r.delta}: translation rmse {r.translation.rmse * 100:.3f} cm, rotation rmse {r.rotation_deg.rmse:.3f} deg")
+        print(
+            f"RPE  delta {r.delta}: translation rmse {r.translation.rmse * 100:.3f} cm, rotation rmse "
+            f"{r.rotation_deg.rmse:.3f} deg"
+        )
         if args.plot:
             from semslam_app.eval_cli import plot_top_view
 

@@ -2,7 +2,7 @@
 # Install semslam and what it needs, on a fresh machine or in the Docker image.
 #
 #   bash tools/install.sh          # the application
-#   bash tools/install.sh --test   # the application and the test tools
+#   bash tools/install.sh --test   # the application and the test tools (pytest, ruff, ...)
 #
 # torch is installed first and explicitly: a bare `torch` requirement resolved on a machine without
 # it pulls a CUDA build of several GB. The default is the CPU build (TORCH_SPEC=torch==2.13.0). A

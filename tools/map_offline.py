@@ -48,7 +48,9 @@ PROG = "map_offline"
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", required=True, help="name/scene (synthetic/room0, replica/room0) or a dataset folder")
-    p.add_argument("--format", default=None, help="loader of a dataset folder (7scenes, replica, tum, scannet, azure, synthetic)")
+    p.add_argument(
+        "--format", default=None, help="loader of a dataset folder (7scenes, replica, tum, scannet, azure, synthetic)"
+    )
     p.add_argument("--data-root", default=None, help="root of named datasets (default $SEMSLAM_DATA, then ./data)")
     p.add_argument("--dataset-option", action="append", default=[], metavar="KEY=VALUE",
                    help="loader option (YAML value), e.g. register_color=true; repeatable")
@@ -58,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
     p.add_argument("--output", required=True, help="output folder")
     p.add_argument("--labels", default="dataset", help="dataset, inconsistent or folder:PATH (default dataset)")
-    p.add_argument("--profile", default="auto", choices=["auto", "cpu", "paper"], help="network size (default auto: paper on CUDA)")
+    p.add_argument(
+        "--profile", default="auto", choices=["auto", "cpu", "paper"], help="network size (default auto: paper on CUDA)"
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--mapping", action="append", default=[], metavar="KEY=VALUE",
@@ -256,7 +260,9 @@ def run(args) -> Dict:
     # --- checkpoint -------------------------------------------------------------------------
     info = save_checkpoint(mapper, out_dir / "checkpoint.pt")
     # what --from-checkpoint reports for this map
-    (out_dir / "train.json").write_text(json.dumps({"iterations": mapper.iterations, "seconds": round(train_seconds, 1)}) + "\n")
+    (out_dir / "train.json").write_text(
+        json.dumps({"iterations": mapper.iterations, "seconds": round(train_seconds, 1)}) + "\n"
+    )
 
     # --- held-out evaluation ----------------------------------------------------------------
     heldout = heldout_metrics(mapper, ds, held, palette, source, has_sem=has_sem, has_gt_labels=has_gt_labels,

@@ -69,7 +69,9 @@ def procedural_images(n: int, seed: int, width: int = 640, height: int = 480) ->
         for octave in range(rng.integers(1, 4)):
             s = int(rng.integers(4, 64))
             small = rng.random((height // s + 2, width // s + 2)).astype(np.float32)
-            img += cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)[:height, :width] * rng.uniform(20, 90)
+            img += cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)[:height, :width] * rng.uniform(
+                20, 90
+            )
         img = (img - img.min()) / max(1e-6, img.max() - img.min()) * 255
         canvas = img.astype(np.uint8)
         for _ in range(int(rng.integers(10, 60))):
@@ -81,10 +83,18 @@ def procedural_images(n: int, seed: int, width: int = 640, height: int = 480) ->
             elif kind == 1:
                 cv2.circle(canvas, (x, y), int(rng.integers(3, 60)), c, int(rng.choice([-1, 2, 4])))
             elif kind == 2:
-                cv2.line(canvas, (x, y), (int(rng.integers(0, width)), int(rng.integers(0, height))), c, int(rng.integers(1, 6)))
+                cv2.line(
+                    canvas,
+                    (x, y),
+                    (int(rng.integers(0, width)), int(rng.integers(0, height))),
+                    c,
+                    int(rng.integers(1, 6)),
+                )
             elif kind == 3:
                 txt = "".join(chr(int(rng.integers(33, 127))) for _ in range(int(rng.integers(2, 8))))
-                cv2.putText(canvas, txt, (x, y), int(rng.integers(0, 8)), rng.uniform(0.5, 2.5), c, int(rng.integers(1, 4)))
+                cv2.putText(
+                    canvas, txt, (x, y), int(rng.integers(0, 8)), rng.uniform(0.5, 2.5), c, int(rng.integers(1, 4))
+                )
             else:
                 period = int(rng.integers(4, 30))
                 w, h = int(rng.integers(30, 200)), int(rng.integers(30, 200))

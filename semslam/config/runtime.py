@@ -103,8 +103,18 @@ class RuntimeConfig:
                 raise ValueError(f"runtime.{name} must be >= 1, got {getattr(self, name)}")
         if self.heldout_max_frames < 0:
             raise ValueError(f"runtime.heldout_max_frames must be >= 0, got {self.heldout_max_frames}")
-        for name in ("yield_idle_s", "checkpoint_every_s", "preview_every_s", "mesh_every_s", "stop_timeout_s", "worker_heartbeat_timeout_s", "startup_grace_s",
-                     "hang_probe_s", "live_mesh_voxel", "mesh_voxel"):
+        for name in (
+            "yield_idle_s",
+            "checkpoint_every_s",
+            "preview_every_s",
+            "mesh_every_s",
+            "stop_timeout_s",
+            "worker_heartbeat_timeout_s",
+            "startup_grace_s",
+            "hang_probe_s",
+            "live_mesh_voxel",
+            "mesh_voxel",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"runtime.{name} must be > 0, got {getattr(self, name)}")
         for name in ("preview_scale", "viewer_image_scale", "heldout_scale"):

@@ -9,7 +9,7 @@ import dataclasses
 import enum
 import types
 import typing
-from typing import Any, Callable, Dict, Optional, Tuple, Type, TypeVar
+from typing import Any, Dict, Optional, Type, TypeVar
 
 from semslam.errors import ConfigError
 
@@ -60,13 +60,17 @@ def _convert(value: Any, tp: Any, path: str, origins: Origins) -> Any:
             return tp(value)
         except ValueError:
             choices = ", ".join(repr(m.value) for m in tp)
-            raise ConfigError(f"config key '{path}' must be one of {choices}, got {value!r}{_where(path, origins)}") from None
+            raise ConfigError(
+                f"config key '{path}' must be one of {choices}, got {value!r}{_where(path, origins)}"
+            ) from None
     if origin in (list, tuple) or tp in (list, tuple):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"config key '{path}' must be a list, got {value!r}{_where(path, origins)}")
         if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
             if len(value) != len(args):
-                raise ConfigError(f"config key '{path}' must have {len(args)} items, got {len(value)}{_where(path, origins)}")
+                raise ConfigError(
+                    f"config key '{path}' must have {len(args)} items, got {len(value)}{_where(path, origins)}"
+                )
             return tuple(_convert(v, a, f"{path}[{i}]", origins) for i, (v, a) in enumerate(zip(value, args)))
         item = args[0] if args else Any
         out = [_convert(v, item, f"{path}[{i}]", origins) for i, v in enumerate(value)]

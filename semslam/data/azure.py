@@ -24,13 +24,15 @@ import numpy as np
 from semslam.data.base import FrameSequence
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.registry import register_format
 from semslam.data.loader_utils import check_frame_sizes, check_options, intrinsics_override, numbered_files
+from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
 
 DEPTH_SCALE = 1000.0
-AZURE_DEFAULT = Intrinsics(fx=607.4694213867188, fy=607.4534912109375, cx=636.9967041015625, cy=369.2689514160156, width=1280, height=720)
+AZURE_DEFAULT = Intrinsics(
+    fx=607.4694213867188, fy=607.4534912109375, cx=636.9967041015625, cy=369.2689514160156, width=1280, height=720
+)
 
 
 def T_world_cam_from_log(M: np.ndarray, what: str) -> np.ndarray:
@@ -49,12 +51,16 @@ def read_trajectory_log(path: Path) -> np.ndarray:
     except (OSError, UnicodeDecodeError) as e:
         raise DatasetError(f"cannot read '{path}': {e.__class__.__name__}") from None
     if len(lines) % 5 != 0:
-        raise DatasetError(f"'{path}' has {len(lines)} non-empty lines, not a multiple of 5 (metadata line + 4 matrix rows per frame)")
+        raise DatasetError(
+            f"'{path}' has {len(lines)} non-empty lines, not a multiple of 5 (metadata line + 4 matrix rows per frame)"
+        )
     poses: List[np.ndarray] = []
     for b in range(0, len(lines), 5):
         lineno, meta = lines[b]
         if len(meta) != 3 or not all(_is_int(x) for x in meta):
-            raise DatasetError(f"{path}:{lineno}: expected a metadata line of 3 integers 'id id frame', got {' '.join(meta)!r}")
+            raise DatasetError(
+                f"{path}:{lineno}: expected a metadata line of 3 integers 'id id frame', got {' '.join(meta)!r}"
+            )
         M = np.empty((4, 4))
         for r in range(4):
             rl, fields = lines[b + 1 + r]
@@ -84,7 +90,9 @@ def read_open3d_intrinsics(path: Path) -> Intrinsics:
 class AzureSequence(FrameSequence):
     """An Azure Kinect / Apartment sequence (see the module docstring)."""
 
-    def __init__(self, folder: Path, name: str, *, intrinsics: Optional[Mapping[str, Any]] = None, **base_options: Any) -> None:
+    def __init__(
+        self, folder: Path, name: str, *, intrinsics: Optional[Mapping[str, Any]] = None, **base_options: Any
+    ) -> None:
         folder = Path(folder)
         if not folder.is_dir():
             raise DatasetError(f"dataset folder '{folder}' does not exist")
@@ -99,7 +107,8 @@ class AzureSequence(FrameSequence):
             lacking = sorted(set(colors) - set(depths))
             culprit = colors[lacking[0]] if lacking else depths[sorted(set(depths) - set(colors))[0]]
             raise DatasetError(
-                f"Azure/Apartment folder '{folder}': {len(colors)} colour but {len(depths)} depth images ('{culprit}' has no partner)"
+                f"Azure/Apartment folder '{folder}': {len(colors)} colour but {len(depths)} depth images ('{culprit}' "
+                "has no partner)"
             )
         self.frame_numbers = sorted(colors)
         self._color_paths = [colors[n] for n in self.frame_numbers]

@@ -99,7 +99,8 @@ class FrameSequence:
         return np.stack([self[i].T_world_cam for i in range(len(self))])
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(name={self.name!r}, frames={len(self)}, {self.intrinsics.width}x{self.intrinsics.height})"
+        size = f"{self.intrinsics.width}x{self.intrinsics.height}"
+        return f"{type(self).__name__}(name={self.name!r}, frames={len(self)}, {size})"
 
 
 def sparsify_depth(depth: np.ndarray, fraction: float, seed: Sequence[int]) -> np.ndarray:

@@ -32,7 +32,9 @@ class RGBDFrame:
         from semslam.errors import DatasetError
 
         if self.rgb.dtype != np.uint8 or self.rgb.ndim != 3 or self.rgb.shape[2] != 3:
-            raise DatasetError(f"frame {self.index}: rgb must be (H, W, 3) uint8, got {self.rgb.shape} {self.rgb.dtype}")
+            raise DatasetError(
+                f"frame {self.index}: rgb must be (H, W, 3) uint8, got {self.rgb.shape} {self.rgb.dtype}"
+            )
         if self.depth.ndim != 2:
             raise DatasetError(f"frame {self.index}: depth must be (H, W), got {self.depth.shape}")
         if self.depth.shape != self.rgb.shape[:2]:

@@ -28,11 +28,13 @@ def check_frame_sizes(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_
     and the intrinsics do."""
     if rgb.shape[:2] != depth.shape:
         raise DatasetError(
-            f"colour '{rgb_path}' is {rgb.shape[1]}x{rgb.shape[0]} but depth '{depth_path}' is {depth.shape[1]}x{depth.shape[0]}"
+            f"colour '{rgb_path}' is {rgb.shape[1]}x{rgb.shape[0]} but depth '{depth_path}' is "
+            f"{depth.shape[1]}x{depth.shape[0]}"
         )
     if depth.shape != (intr.height, intr.width):
         raise DatasetError(
-            f"depth '{depth_path}' is {depth.shape[1]}x{depth.shape[0]} but the intrinsics say {intr.width}x{intr.height}"
+            f"depth '{depth_path}' is {depth.shape[1]}x{depth.shape[0]} but the intrinsics say "
+            f"{intr.width}x{intr.height}"
         )
 
 

@@ -97,10 +97,14 @@ def _scene_folder(name: str, scene: str, root: Path) -> Path:
             tried.append(cand)
             if cand.is_dir():
                 return cand
-    raise DatasetError(f"dataset folder '{tried[0]}' does not exist (data root '{root}'; set --data-root or $SEMSLAM_DATA)")
+    raise DatasetError(
+        f"dataset folder '{tried[0]}' does not exist (data root '{root}'; set --data-root or $SEMSLAM_DATA)"
+    )
 
 
-def open_dataset(spec: str | Path, root: Optional[str | Path] = None, format: Optional[str] = None, **options) -> FrameSequence:
+def open_dataset(
+    spec: str | Path, root: Optional[str | Path] = None, format: Optional[str] = None, **options
+) -> FrameSequence:
     """Open a dataset by ``name/scene`` or folder path. Options: ``stride``, ``max_frames``,
     ``depth_sparsity`` (every loader) and loader-specific ones. Prints nothing on stdout."""
     spec_str = str(spec)
@@ -124,6 +128,8 @@ def open_dataset(spec: str | Path, root: Optional[str | Path] = None, format: Op
         raise DatasetError(f"dataset folder '{path}' needs --format (one of: {', '.join(_MODULES)})")
     if len(parts) == 2 or path.is_absolute() or spec_str.startswith("."):
         if parts[0] not in _MODULES and len(parts) == 2 and not path.is_absolute() and not spec_str.startswith("."):
-            raise DatasetError(f"unknown dataset '{spec_str}' (known names: {', '.join(n + '/<scene>' for n in _MODULES)})")
+            raise DatasetError(
+                f"unknown dataset '{spec_str}' (known names: {', '.join(n + '/<scene>' for n in _MODULES)})"
+            )
         raise DatasetError(f"dataset folder '{path}' does not exist")
     raise DatasetError(f"unknown dataset '{spec_str}' (known names: {', '.join(n + '/<scene>' for n in _MODULES)})")

@@ -28,8 +28,8 @@ import numpy as np
 from semslam.data.base import FrameSequence
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_labels, read_rgb
-from semslam.data.registry import register_format
 from semslam.data.loader_utils import check_frame_sizes, check_options, intrinsics_override
+from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, is_rigid
 
@@ -50,10 +50,14 @@ def read_cam_params(folder: Path) -> Tuple[Intrinsics, float, Optional[Path]]:
             vals = {k: float(cam[k]) for k in ("w", "h", "fx", "fy", "cx", "cy")}
             scale = float(cam.get("scale", DEFAULT_CAMERA["scale"]))
         except (OSError, ValueError, KeyError, TypeError) as e:
-            raise DatasetError(f"camera file '{cand}' is not a valid cam_params.json ({type(e).__name__}: {e})") from None
+            raise DatasetError(
+                f"camera file '{cand}' is not a valid cam_params.json ({type(e).__name__}: {e})"
+            ) from None
         if not scale > 0:
             raise DatasetError(f"camera file '{cand}': depth scale must be positive, got {scale}")
-        intr = Intrinsics(fx=vals["fx"], fy=vals["fy"], cx=vals["cx"], cy=vals["cy"], width=int(vals["w"]), height=int(vals["h"]))
+        intr = Intrinsics(
+            fx=vals["fx"], fy=vals["fy"], cx=vals["cx"], cy=vals["cy"], width=int(vals["w"]), height=int(vals["h"])
+        )
         return intr, scale, cand
     d = DEFAULT_CAMERA
     return Intrinsics(fx=d["fx"], fy=d["fy"], cx=d["cx"], cy=d["cy"], width=d["w"], height=d["h"]), d["scale"], None
@@ -149,7 +153,8 @@ class ReplicaSequence(FrameSequence):
             poses = read_replica_traj(traj)
             if len(poses) != len(self.frame_numbers):
                 raise DatasetError(
-                    f"trajectory '{traj}' has {len(poses)} poses but '{folder / 'results'}' has {len(self.frame_numbers)} frames"
+                    f"trajectory '{traj}' has {len(poses)} poses but '{folder / 'results'}' has "
+                    f"{len(self.frame_numbers)} frames"
                 )
             self._poses = poses
         self._class_dir = folder / "semantic_class"
@@ -181,7 +186,8 @@ class ReplicaSequence(FrameSequence):
                 arr = read_labels(lpath)
                 if arr.shape != depth.shape:
                     raise DatasetError(
-                        f"label image '{lpath}' is {arr.shape[1]}x{arr.shape[0]} but depth '{dpath}' is {depth.shape[1]}x{depth.shape[0]}"
+                        f"label image '{lpath}' is {arr.shape[1]}x{arr.shape[0]} but depth '{dpath}' is "
+                        f"{depth.shape[1]}x{depth.shape[0]}"
                     )
                 labels[kind] = arr
         semantic, instance = labels["semantic_class"], labels["semantic_instance"]

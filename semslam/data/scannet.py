@@ -115,7 +115,9 @@ class ScanNetSequence(FrameSequence):
             raise DatasetError(f"'{k_path}' is not finite")
         w, h = image_size(self._depth_paths[0])
         intr = intrinsics_override(
-            Intrinsics(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), width=w, height=h), intrinsics, f"ScanNet scene '{folder}'"
+            Intrinsics(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), width=w, height=h),
+            intrinsics,
+            f"ScanNet scene '{folder}'",
         )
         super().__init__(name, intr, has_poses=True, **base_options)
 
@@ -129,7 +131,8 @@ class ScanNetSequence(FrameSequence):
         h, w = depth.shape
         if abs(rgb.shape[1] / rgb.shape[0] - w / h) > 0.02 * (w / h):
             raise DatasetError(
-                f"colour '{cpath}' is {rgb.shape[1]}x{rgb.shape[0]} but depth '{dpath}' is {w}x{h} (aspect ratios differ)"
+                f"colour '{cpath}' is {rgb.shape[1]}x{rgb.shape[0]} but depth '{dpath}' is {w}x{h} (aspect ratios "
+                "differ)"
             )
         rgb = resize_to(rgb, w, h)
         check_frame_sizes(rgb, depth, cpath, dpath, self.intrinsics)

@@ -26,8 +26,8 @@ import numpy as np
 from semslam.data.base import FrameSequence
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.registry import register_format
 from semslam.data.loader_utils import check_frame_sizes, check_options, image_size, intrinsics_override, read_matrix_txt
+from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
 
@@ -126,7 +126,9 @@ class SevenScenesSequence(FrameSequence):
         intr = intrinsics_override(Intrinsics(width=w, height=h, **k), intrinsics, what)
         self._color_maps = None
         if color_intrinsics:
-            self._color_maps = color_to_depth_maps(intr.K, _color_K(color_intrinsics, intr, what), intr.width, intr.height)
+            self._color_maps = color_to_depth_maps(
+                intr.K, _color_K(color_intrinsics, intr, what), intr.width, intr.height
+            )
         super().__init__(name, intr, has_poses=True, **base_options)
 
     def _num_raw(self) -> int:

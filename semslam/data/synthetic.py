@@ -45,9 +45,9 @@ import numpy as np
 import trimesh
 
 from semslam.data.io import write_depth, write_labels, write_rgb
+from semslam.data.loader_utils import check_options
 from semslam.data.registry import register_format
 from semslam.data.replica import ReplicaSequence
-from semslam.data.loader_utils import check_options
 from semslam.data.synthetic_camera import corridor_loop_path, orbit_path, path_length
 from semslam.data.synthetic_layouts import CLASS_NAMES, LAYOUTS, Layout
 from semslam.data.synthetic_primitives import primitive_mesh
@@ -226,11 +226,18 @@ class SyntheticScene:
         lo = np.min([p.aabb()[0] for p in self.primitives], axis=0)
         hi = np.max([p.aabb()[1] for p in self.primitives], axis=0)
         return {
-            "generator": "semslam.data.synthetic", "generator_version": GENERATOR_VERSION,
-            "scene": self.name, "variant": asdict(self.variant), "seed": self.seed,
+            "generator": "semslam.data.synthetic",
+            "generator_version": GENERATOR_VERSION,
+            "scene": self.name,
+            "variant": asdict(self.variant),
+            "seed": self.seed,
             "class_names": list(self.classes),
-            "instances": {str(k): {"class_id": c, "class": self.classes[c], "name": n} for k, (c, n) in sorted(self.instances.items())},
-            "bounds": [lo.tolist(), hi.tolist()], "depth_scale": DEPTH_SCALE,
+            "instances": {
+                str(k): {"class_id": c, "class": self.classes[c], "name": n}
+                for k, (c, n) in sorted(self.instances.items())
+            },
+            "bounds": [lo.tolist(), hi.tolist()],
+            "depth_scale": DEPTH_SCALE,
             "primitives": [p.to_dict() for p in self.primitives],
         }
 
@@ -254,7 +261,11 @@ def load_class_mesh(path: Path) -> Tuple[trimesh.Trimesh, np.ndarray, np.ndarray
     try:
         mesh = trimesh.load(str(path), file_type="ply", process=False)
         data = mesh.metadata["_ply_raw"]["vertex"]["data"]
-        return mesh, np.asarray(data["class_id"]).astype(np.int32).ravel(), np.asarray(data["instance_id"]).astype(np.int32).ravel()
+        return (
+            mesh,
+            np.asarray(data["class_id"]).astype(np.int32).ravel(),
+            np.asarray(data["instance_id"]).astype(np.int32).ravel(),
+        )
     except (OSError, KeyError, ValueError) as e:
         raise DatasetError(f"cannot read synthetic mesh '{path}' ({type(e).__name__}: {e})") from None
 
@@ -280,7 +291,9 @@ def cache_root() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "semslam"
 
 
-def _render_frames(sc: SyntheticScene, poses: np.ndarray, noise: DepthNoise, folder: str, indices: Sequence[int]) -> int:
+def _render_frames(
+    sc: SyntheticScene, poses: np.ndarray, noise: DepthNoise, folder: str, indices: Sequence[int]
+) -> int:
     """Render and write frames ``indices`` into ``folder``; returns how many."""
     seed = sc.seed
     out = Path(folder)
@@ -301,7 +314,9 @@ def _write_static(sc: SyntheticScene, poses: np.ndarray, folder: Path, noise: De
         for T in poses:
             f.write(" ".join(f"{x:.17g}" for x in T.ravel()) + "\n")
     v = sc.variant
-    cam = {"camera": {"w": v.width, "h": v.height, "fx": v.fx, "fy": v.fy, "cx": v.cx, "cy": v.cy, "scale": DEPTH_SCALE}}
+    cam = {
+        "camera": {"w": v.width, "h": v.height, "fx": v.fx, "fy": v.fy, "cx": v.cx, "cy": v.cy, "scale": DEPTH_SCALE}
+    }
     (folder / "cam_params.json").write_text(json.dumps(cam, indent=2) + "\n")
     desc = sc.description()
     desc["depth_noise"] = asdict(noise)
@@ -346,7 +361,9 @@ def generate(scene: str, output: Path, seed: int = 0, noise: DepthNoise = DepthN
     return output
 
 
-def _run_workers(scene: str, seed: int, noise: DepthNoise, folder: Path, n: int, workers: int, bar: "_Progress") -> None:
+def _run_workers(
+    scene: str, seed: int, noise: DepthNoise, folder: Path, n: int, workers: int, bar: "_Progress"
+) -> None:
     """Render frames ``k::workers`` in ``workers`` child processes (plain subprocesses: no
     multiprocessing semaphores in /dev/shm), each printing one line per finished frame."""
     env = dict(os.environ)
@@ -358,7 +375,9 @@ def _run_workers(scene: str, seed: int, noise: DepthNoise, folder: Path, n: int,
         for k in range(workers):
             log = tempfile.TemporaryFile()
             args = [scene, str(seed), repr(noise.sigma), repr(noise.holes), str(folder), str(k), str(workers), str(n)]
-            procs.append(subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, stderr=log, env=env))
+            procs.append(
+                subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, stderr=log, env=env)
+            )
             logs.append(log)
         sel = selectors.DefaultSelector()
         for p in procs:
@@ -465,7 +484,9 @@ def load_synthetic(folder: Optional[Path], name: str, **options) -> SyntheticSeq
             desc = json.loads(meta.read_text())
             scene, scene_seed = desc["scene"], int(desc["seed"])
         except (OSError, ValueError, KeyError) as e:
-            raise DatasetError(f"'{folder}' is not a generated synthetic scene (cannot read '{meta}': {type(e).__name__})") from None
+            raise DatasetError(
+                f"'{folder}' is not a generated synthetic scene (cannot read '{meta}': {type(e).__name__})"
+            ) from None
         return SyntheticSequence(Path(folder), SyntheticScene(scene, scene_seed), **options)
     sc = SyntheticScene(name, scene_seed)
     return SyntheticSequence(ensure_scene(name, scene_seed, noise, workers=workers), sc, **options)
@@ -474,19 +495,35 @@ def load_synthetic(folder: Optional[Path], name: str, **options) -> SyntheticSeq
 # --- command line -----------------------------------------------------------------------------
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``make_synthetic --scene room0 --output DIR [--seed S] [--depth-noise M] [--depth-holes F]``."""
-    ap = argparse.ArgumentParser(prog="make_synthetic", description="Generate an embedded synthetic RGB-D scene (Replica layout).")
+    ap = argparse.ArgumentParser(
+        prog="make_synthetic", description="Generate an embedded synthetic RGB-D scene (Replica layout)."
+    )
     ap.add_argument("--scene", default="room0", help=f"variant ({', '.join(VARIANTS)}; default room0)")
     ap.add_argument("--output", help="new folder to write (default: the cache folder used by open_dataset)")
     ap.add_argument("--seed", type=int, default=0, help="texture seed (default 0)")
-    ap.add_argument("--depth-noise", type=float, default=0.0, help="depth noise sigma in m at 1 m, grows with depth^2 (default 0: off)")
-    ap.add_argument("--depth-holes", type=float, default=0.0, help="fraction of depth pixels dropped in 8x8 blobs (default 0: off)")
+    ap.add_argument(
+        "--depth-noise",
+        type=float,
+        default=0.0,
+        help="depth noise sigma in m at 1 m, grows with depth^2 (default 0: off)",
+    )
+    ap.add_argument(
+        "--depth-holes", type=float, default=0.0, help="fraction of depth pixels dropped in 8x8 blobs (default 0: off)"
+    )
     ap.add_argument("--workers", type=int, default=None, help="rendering processes (default: up to 2)")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
     args = ap.parse_args(argv)
     try:
         noise = DepthNoise(args.depth_noise, args.depth_holes)
         if args.output:
-            out = generate(args.scene, Path(args.output), seed=args.seed, noise=noise, workers=args.workers, progress=not args.quiet)
+            out = generate(
+                args.scene,
+                Path(args.output),
+                seed=args.seed,
+                noise=noise,
+                workers=args.workers,
+                progress=not args.quiet,
+            )
         else:
             out = ensure_scene(args.scene, args.seed, noise, workers=args.workers, progress=not args.quiet)
     except DatasetError as e:

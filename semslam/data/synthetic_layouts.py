@@ -12,7 +12,7 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 
 from semslam.data.synthetic_primitives import NUM_FACES, Primitive, primitive_sdf
-from semslam.data.synthetic_texture import Texture, make_texture
+from semslam.data.synthetic_texture import make_texture
 
 #: class id -> name (0 = unknown); shared by every synthetic scene
 CLASS_NAMES: Tuple[str, ...] = (
@@ -72,8 +72,12 @@ class _Builder:
             circ = 2 * np.pi * size[0]
         elif kind == "sphere":
             circ = 2 * np.pi * size[0]
-        texs = tuple(make_texture(self.rng, base, cell_range, wrap_circumference=circ if (kind != "cylinder" or f == 0) else None)
-                     for f in range(n))
+        texs = tuple(
+            make_texture(
+                self.rng, base, cell_range, wrap_circumference=circ if (kind != "cylinder" or f == 0) else None
+            )
+            for f in range(n)
+        )
         self.layout.primitives.append(Primitive(kind=kind, center=tuple(float(c) for c in center),
                                                 size=tuple(float(s) for s in size), classes=(CLASS_ID[cls],) * n,
                                                 instances=(iid,) * n, textures=texs, yaw=float(yaw), name=name))
@@ -113,11 +117,15 @@ class _Builder:
         for sx in (-1, 1):
             for sy in (-1, 1):
                 c = self._at(xy, yaw, (sx * 0.18, sy * 0.18))
-                self.add("box", "chair", iid, (*c, (seat_h - t) / 2), (0.025, 0.025, (seat_h - t) / 2), yaw, "chair leg")
+                self.add(
+                    "box", "chair", iid, (*c, (seat_h - t) / 2), (0.025, 0.025, (seat_h - t) / 2), yaw, "chair leg"
+                )
         c = self._at(xy, yaw, (0.0, -0.2))
         self.add("box", "chair", iid, (*c, seat_h + 0.22), (0.22, 0.02, 0.22), yaw, "chair back")
 
-    def block(self, cls: str, xy, half: Tuple[float, float, float], yaw: float = 0.0, z0: float = 0.0, name: str = "") -> int:
+    def block(
+        self, cls: str, xy, half: Tuple[float, float, float], yaw: float = 0.0, z0: float = 0.0, name: str = ""
+    ) -> int:
         iid = self.instance(cls, name or cls)
         self.add("box", cls, iid, (*xy, z0 + half[2]), half, yaw, name or cls)
         return iid
@@ -220,7 +228,14 @@ def apartment_layout(seed: int = 0) -> Layout:
     t = WALL_HALF_THICKNESS
     for k, xw in enumerate((-PARTITION_X, PARTITION_X)):
         iid = b.instance("wall", f"partition {k}")
-        y_edges = [-Y, -DOOR_Y - DOOR_HALF_WIDTH, -DOOR_Y + DOOR_HALF_WIDTH, DOOR_Y - DOOR_HALF_WIDTH, DOOR_Y + DOOR_HALF_WIDTH, Y]
+        y_edges = [
+            -Y,
+            -DOOR_Y - DOOR_HALF_WIDTH,
+            -DOOR_Y + DOOR_HALF_WIDTH,
+            DOOR_Y - DOOR_HALF_WIDTH,
+            DOOR_Y + DOOR_HALF_WIDTH,
+            Y,
+        ]
         for s in range(5):
             y0, y1 = y_edges[s], y_edges[s + 1]
             if s % 2 == 0:  # a full-height wall piece

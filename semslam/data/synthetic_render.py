@@ -7,7 +7,7 @@ anti-aliased while depth and labels stay the exact values at the pixel centre.""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -34,7 +34,9 @@ class Hits:
     face: np.ndarray
 
 
-def _screen_rect(p: Primitive, T_cam_world: np.ndarray, intr: Intrinsics) -> Optional[Tuple[float, float, float, float]]:
+def _screen_rect(
+    p: Primitive, T_cam_world: np.ndarray, intr: Intrinsics
+) -> Optional[Tuple[float, float, float, float]]:
     """Conservative pixel rectangle ``(u0, u1, v0, v1)`` the primitive can cover, ``()`` when it
     is entirely behind the camera, None when it straddles the image plane (no culling)."""
     lo, hi = p.aabb()
@@ -89,7 +91,9 @@ def cast_rays(prims: Sequence[Primitive], origin: np.ndarray, dirs: np.ndarray, 
     return Hits(best_t, best_p, best_f)
 
 
-def shade(prims: Sequence[Primitive], origin: np.ndarray, dirs: np.ndarray, hits: Hits, pixel_angle: float) -> np.ndarray:
+def shade(
+    prims: Sequence[Primitive], origin: np.ndarray, dirs: np.ndarray, hits: Hits, pixel_angle: float
+) -> np.ndarray:
     """Linear colour ``(N, 3)`` in [0, 1] of the hits: texture albedo (box-filtered over the
     pixel footprint) times ambient plus Lambert terms. Misses are black."""
     out = np.zeros((len(dirs), 3))
@@ -138,7 +142,9 @@ def label_tables(prims: Sequence[Primitive]) -> Tuple[np.ndarray, np.ndarray]:
     return cls, inst
 
 
-def render_view(prims: Sequence[Primitive], intr: Intrinsics, T_world_cam: np.ndarray, supersample: bool = True) -> Dict[str, np.ndarray]:
+def render_view(
+    prims: Sequence[Primitive], intr: Intrinsics, T_world_cam: np.ndarray, supersample: bool = True
+) -> Dict[str, np.ndarray]:
     """Render one view: ``rgb (H, W, 3) uint8``, ``depth (H, W) float32`` z-depth in metres (0 where
     nothing is hit), ``semantic`` and ``instance`` ``(H, W) int32``."""
     H, W = intr.height, intr.width

@@ -53,7 +53,9 @@ def _hash(i: np.ndarray, j: np.ndarray, seed: int) -> np.ndarray:
     return h
 
 
-def sample_texture(tex: Texture, uv: np.ndarray, footprint: np.ndarray, u_scale: Optional[np.ndarray] = None) -> np.ndarray:
+def sample_texture(
+    tex: Texture, uv: np.ndarray, footprint: np.ndarray, u_scale: Optional[np.ndarray] = None
+) -> np.ndarray:
     """Albedo ``(N, 3)`` float64 of ``tex`` at ``uv: (N, 2)`` metres, box-filtered over
     ``footprint: (N,)`` metres. ``u_scale: (N,)`` (> 0) widens the filter where the
     parameterisation compresses u (a sphere towards its poles)."""

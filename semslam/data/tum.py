@@ -11,10 +11,10 @@ every frame of the sequence has a pose (``has_poses`` True); without it the sequ
 Intrinsics: TUM's published colour-camera calibration of freiburg1/2/3 (640x480), picked from the
 folder name (``freiburg1`` / ``fr1`` ...) or the ``camera`` option, scaled to the stored image size
 when that is a same-aspect downsample, overridable with ``intrinsics={fx, fy, cx, cy[, width,
-height, distortion]}`` (width/height default to the image size). TUM depth is already registered to colour by the driver. By default
-images are used as given and the distortion coefficients are reported in ``Intrinsics.distortion``;
-``undistort=True`` remaps colour (bilinear) and depth (nearest) to the same K without distortion
-and returns intrinsics without distortion.
+height, distortion]}`` (width/height default to the image size). TUM depth is already registered
+to colour by the driver. By default images are used as given and the distortion coefficients are
+reported in ``Intrinsics.distortion``; ``undistort=True`` remaps colour (bilinear) and depth
+(nearest) to the same K without distortion and returns intrinsics without distortion.
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ import numpy as np
 from semslam.data.base import FrameSequence
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
+from semslam.data.loader_utils import check_frame_sizes, check_options, image_size
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
-from semslam.data.loader_utils import check_frame_sizes, check_options, image_size
 from semslam.geometry import Intrinsics, T_from_tum, check_rigid
 
 DEPTH_SCALE = 5000.0
@@ -116,7 +116,9 @@ def T_world_cam_from_tum(row: np.ndarray) -> np.ndarray:
     return T_from_tum(row)
 
 
-def interpolate_poses(t_gt: np.ndarray, rows: np.ndarray, t_query: np.ndarray, max_dt: float) -> List[Optional[np.ndarray]]:
+def interpolate_poses(
+    t_gt: np.ndarray, rows: np.ndarray, t_query: np.ndarray, max_dt: float
+) -> List[Optional[np.ndarray]]:
     """Ground-truth ``T_world_cam`` at each ``t_query: (N,)`` (None where no sample is close enough).
 
     Interpolates between the bracketing samples when both lie within ``max_dt`` of the query,
@@ -179,7 +181,8 @@ def tum_intrinsics(camera: Optional[str], override: Optional[Mapping[str, Any]],
     missing = [k for k in ("fx", "fy", "cx", "cy") if k not in base]
     if missing:
         raise DatasetError(
-            f"{what}: cannot tell the TUM camera from the folder name; pass camera='fr1'|'fr2'|'fr3' or intrinsics={{fx, fy, cx, cy}}"
+            f"{what}: cannot tell the TUM camera from the folder name; "
+            "pass camera='fr1'|'fr2'|'fr3' or intrinsics={fx, fy, cx, cy}"
         )
     return Intrinsics.from_dict(base)
 
@@ -191,7 +194,10 @@ def _fit_to_image(intr: Intrinsics, depth_path: Path, what: str) -> Intrinsics:
     if (w, h) == (intr.width, intr.height):
         return intr
     if w * intr.height != h * intr.width:
-        raise DatasetError(f"{what}: depth '{depth_path}' is {w}x{h}, not the {intr.width}x{intr.height} of the camera; pass intrinsics=")
+        raise DatasetError(
+            f"{what}: depth '{depth_path}' is {w}x{h}, not the {intr.width}x{intr.height} of the camera; pass "
+            "intrinsics="
+        )
     return intr.scaled(w / intr.width)
 
 

@@ -70,7 +70,9 @@ def read_tum(path: str | Path) -> Trajectory:
             continue
         parts = line.replace(",", " ").split()
         if len(parts) != 8:
-            raise DatasetError(f"trajectory file '{path}' line {n}: expected 8 numbers 't tx ty tz qx qy qz qw', got {len(parts)}")
+            raise DatasetError(
+                f"trajectory file '{path}' line {n}: expected 8 numbers 't tx ty tz qx qy qz qw', got {len(parts)}"
+            )
         try:
             rows.append([float(p) for p in parts])
         except ValueError:
@@ -94,7 +96,9 @@ def write_tum(path: str | Path, traj: Trajectory) -> Path:
     return path
 
 
-def associate(ref_t: np.ndarray, est_t: np.ndarray, max_diff: float = 0.01, offset: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
+def associate(
+    ref_t: np.ndarray, est_t: np.ndarray, max_diff: float = 0.01, offset: float = 0.0
+) -> Tuple[np.ndarray, np.ndarray]:
     """Index pairs ``(i_ref, i_est)`` of nearest timestamps within ``max_diff`` (``offset`` added to
     the estimate's times), matched from the shorter list as evo does."""
     ref_t = np.asarray(ref_t, np.float64)
@@ -218,7 +222,8 @@ def _associated(ref: Trajectory, est: Trajectory, max_diff: float) -> Tuple[Traj
     if len(ir) == 0:
         raise DatasetError(
             f"no estimated pose matches a reference timestamp within {max_diff} s "
-            f"(estimate {est.timestamps[0]:.3f}..{est.timestamps[-1]:.3f}, reference {ref.timestamps[0]:.3f}..{ref.timestamps[-1]:.3f})"
+            f"(estimate {est.timestamps[0]:.3f}..{est.timestamps[-1]:.3f}, reference "
+            f"{ref.timestamps[0]:.3f}..{ref.timestamps[-1]:.3f})"
         )
     return ref.subset(ir), est.subset(ie)
 
@@ -293,7 +298,9 @@ def rpe(ref: Trajectory, est: Trajectory, delta: int = 1, max_diff: float = 0.01
     Q_rel = np.linalg.inv(Q[i]) @ Q[j]
     P_rel = np.linalg.inv(P[i]) @ P[j]
     E = np.linalg.inv(Q_rel) @ P_rel
-    return RpeResult(ErrorStats.of(np.linalg.norm(E[:, :3, 3], axis=1)), ErrorStats.of(rotation_angle_deg(E[:, :3, :3])), delta)
+    return RpeResult(
+        ErrorStats.of(np.linalg.norm(E[:, :3, 3], axis=1)), ErrorStats.of(rotation_angle_deg(E[:, :3, :3])), delta
+    )
 
 
 def from_tracker(entries: Sequence[Tuple[float, np.ndarray, int]], map_id: Optional[int] = None) -> Trajectory:

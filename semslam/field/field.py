@@ -53,7 +53,9 @@ class SemanticSDFField(nn.Module):
         self.register_buffer("bounds_max", bmax)
         self.register_buffer("inv_extent", torch.tensor(1.0 / extent))
         self.encoding = HashGridEncoding(spec.grid)
-        self.sdf_net = make_mlp(self.encoding.output_dim, spec.sdf_hidden, spec.sdf_hidden_layers, 1 + spec.geo_feature_dim)
+        self.sdf_net = make_mlp(
+            self.encoding.output_dim, spec.sdf_hidden, spec.sdf_hidden_layers, 1 + spec.geo_feature_dim
+        )
         self.color_net = make_mlp(spec.geo_feature_dim, spec.color_hidden, spec.color_hidden_layers, 3)
         self.semantic_net = make_mlp(spec.geo_feature_dim, spec.semantic_hidden, spec.semantic_hidden_layers, 3)
         with torch.no_grad():
@@ -95,7 +97,9 @@ class SemanticSDFField(nn.Module):
         metres should be about a finest-level cell.
         """
         offs = torch.eye(3, device=points.device, dtype=points.dtype) * eps
-        p = torch.cat([points + offs[0], points - offs[0], points + offs[1], points - offs[1], points + offs[2], points - offs[2]])
+        p = torch.cat(
+            [points + offs[0], points - offs[0], points + offs[1], points - offs[1], points + offs[2], points - offs[2]]
+        )
         s = self.sdf(p).view(6, -1)
         return torch.stack([s[0] - s[1], s[2] - s[3], s[4] - s[5]], dim=-1) / (2 * eps)
 

@@ -60,7 +60,7 @@ class HashGridSpec:
             return [self.base_resolution]
         b = math.exp((math.log(self.finest_resolution) - math.log(self.base_resolution)) / (self.levels - 1))
         # The tiny epsilon keeps exact powers (e.g. 16 * 2^k) from flooring one below.
-        return [int(math.floor(self.base_resolution * b**l + 1e-6)) for l in range(self.levels)]
+        return [int(math.floor(self.base_resolution * b**level + 1e-6)) for level in range(self.levels)]
 
     def level_layout(self) -> List[Tuple[int, bool, int]]:
         """Per level ``(resolution, dense, entries)``; dense levels hold ``(res + 1)^3`` entries."""

@@ -2,6 +2,7 @@
 
 from semslam.geometry.camera import Intrinsics
 from semslam.geometry.se3 import (
+    T_from_tum,
     check_rigid,
     invert_T,
     is_rigid,
@@ -9,7 +10,6 @@ from semslam.geometry.se3 import (
     quat_to_rot,
     rot_to_quat,
     rotation_angle_deg,
-    T_from_tum,
     transform_points,
     tum_from_T,
 )

@@ -113,7 +113,9 @@ def copy_from_segment(seg: Segment, ref: ArrayRef) -> np.ndarray:
     writer bumps it to an odd value before writing, so a read racing a write is caught too).
     """
     if ref.offset < 0 or ref.offset + ref.nbytes > seg.size:
-        raise ProtocolError(f"array reference {ref.offset}+{ref.nbytes} bytes overruns segment '{ref.name}' ({seg.size} bytes)")
+        raise ProtocolError(
+            f"array reference {ref.offset}+{ref.nbytes} bytes overruns segment '{ref.name}' ({seg.size} bytes)"
+        )
     if ref.gen_offset >= 0 and seg.read_u64(ref.gen_offset) != ref.generation:
         raise StaleSlotError(
             f"segment '{ref.name}' slot at {ref.gen_offset} was overwritten "

@@ -54,7 +54,9 @@ def _unpack_array(data: bytes) -> np.ndarray:
     shape = tuple(int(s) for s in shape)
     count = int(np.prod(shape, dtype=np.int64))
     if len(data) - 4 - hlen != count * dt.itemsize:
-        raise ProtocolError(f"inline array {dt.str}{list(shape)} needs {count * dt.itemsize} bytes, got {len(data) - 4 - hlen}")
+        raise ProtocolError(
+            f"inline array {dt.str}{list(shape)} needs {count * dt.itemsize} bytes, got {len(data) - 4 - hlen}"
+        )
     return np.frombuffer(data, dtype=dt, count=count, offset=4 + hlen).reshape(shape).copy()
 
 
@@ -71,7 +73,9 @@ def _default(obj: Any) -> Any:
     if STRUCT_TYPES.get(name) is type(obj):
         fields = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
         return msgpack.ExtType(EXT_STRUCT, msgpack.packb([name, fields], default=_default, use_bin_type=True))
-    raise TypeError(f"cannot encode {type(obj).__name__} in a message (numbers, strings, bytes, lists, dicts, arrays, references)")
+    raise TypeError(
+        f"cannot encode {type(obj).__name__} in a message (numbers, strings, bytes, lists, dicts, arrays, references)"
+    )
 
 
 def _unpack(data: bytes) -> Any:
@@ -99,7 +103,13 @@ def encode(msg: Message) -> bytes:
     if MESSAGE_TYPES.get(cls.KIND) is not cls:
         raise TypeError(f"{cls.__name__} is not a registered message type")
     payload = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg) if f.name not in _BASE_FIELDS}
-    envelope = {"kind": cls.KIND, "v": cls.VERSION, "seq": int(msg.seq), "stamp_ns": int(msg.stamp_ns), "payload": payload}
+    envelope = {
+        "kind": cls.KIND,
+        "v": cls.VERSION,
+        "seq": int(msg.seq),
+        "stamp_ns": int(msg.stamp_ns),
+        "payload": payload,
+    }
     return msgpack.packb(envelope, default=_default, use_bin_type=True)
 
 

@@ -85,7 +85,11 @@ class TransportConfig:
                 f"transport.heartbeat_timeout_s ({self.heartbeat_timeout_s}) must exceed "
                 f"transport.heartbeat_period_s ({self.heartbeat_period_s})"
             )
-        if not self.shm_prefix or not all(c.isalnum() or c in "_-" for c in self.shm_prefix) or len(self.shm_prefix) > 24:
+        if (
+            not self.shm_prefix
+            or not all(c.isalnum() or c in "_-" for c in self.shm_prefix)
+            or len(self.shm_prefix) > 24
+        ):
             raise ConfigError(f"transport.shm_prefix must be 1-24 letters, digits, '_' or '-', got {self.shm_prefix!r}")
 
     @property

@@ -37,7 +37,9 @@ class ControlHub:
             self.reports.bind(endpoints.heartbeat)
         except zmq.ZMQError as e:
             self.close()
-            raise TransportError(f"orchestrator: cannot bind the control channels ({endpoints.control}, {endpoints.heartbeat}): {e}") from None
+            raise TransportError(
+                f"orchestrator: cannot bind the control channels ({endpoints.control}, {endpoints.heartbeat}): {e}"
+            ) from None
 
     def stop(self, reason: str = "", role: str = "") -> None:
         """Ask ``role`` (empty: every child; a prefix such as ``mapper``: a group) to stop.

@@ -46,7 +46,9 @@ def frame_to_message(
     )
 
 
-def frame_from_message(msg: FrameMsg, ring: Optional[FrameRing] = None, cache: Optional[SegmentCache] = None, ack: bool = True) -> RGBDFrame:
+def frame_from_message(
+    msg: FrameMsg, ring: Optional[FrameRing] = None, cache: Optional[SegmentCache] = None, ack: bool = True
+) -> RGBDFrame:
     """The ``RGBDFrame`` a ``FrameMsg`` describes (private copies of its arrays).
 
     With ``ring`` (attached by the reader) and a slot reference, reads the slot in one checked

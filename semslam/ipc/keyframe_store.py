@@ -104,7 +104,9 @@ def read_keyframe(ref: KeyframeRef) -> Dict[str, np.ndarray]:
     planes = tuple(ref.arrays) or ("rgb", "depth")
     arrays = _read_spilled(ref.spill_dir, ref.kf_id, planes)
     if arrays is None:
-        raise KeyframeMissingError(f"keyframe {ref.kf_id} is neither in shared memory nor in '{ref.spill_dir}' (removed?)")
+        raise KeyframeMissingError(
+            f"keyframe {ref.kf_id} is neither in shared memory nor in '{ref.spill_dir}' (removed?)"
+        )
     return arrays
 
 

@@ -355,7 +355,9 @@ class Node:
             if self.check_stop():
                 return False
             if time.monotonic() >= deadline:
-                raise SendTimeoutError(f"{self.role}: no room to send '{msg.KIND}' for {timeout_s:.1f} s (peer not reading)")
+                raise SendTimeoutError(
+                    f"{self.role}: no room to send '{msg.KIND}' for {timeout_s:.1f} s (peer not reading)"
+                )
             self.heartbeat()  # a long wait for a slow peer must not look like a hang
             sock.poll(poll_ms, zmq.POLLOUT)
 

@@ -8,6 +8,7 @@ crash safety comes from run-specific name prefixes swept by the orchestrator (``
 
 from __future__ import annotations
 
+import _posixshmem  # CPython's shm_open/shm_unlink (the module multiprocessing uses)
 import errno
 import mmap
 import os
@@ -15,8 +16,6 @@ import re
 import struct
 from pathlib import Path
 from typing import List, Optional
-
-import _posixshmem  # CPython's shm_open/shm_unlink (the module multiprocessing uses)
 
 from semslam.ipc.errors import SegmentMissingError, ShmFullError, TransportError
 
@@ -28,7 +27,9 @@ SHM_DIR = Path("/dev/shm")
 def check_segment_name(name: str) -> str:
     """A segment name: letters, digits, ``_ . -``; no slash (it is added for shm_open)."""
     if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise TransportError(f"invalid shared-memory segment name {name!r} (letters, digits, '_', '.', '-'; at most 200)")
+        raise TransportError(
+            f"invalid shared-memory segment name {name!r} (letters, digits, '_', '.', '-'; at most 200)"
+        )
     return name
 
 
@@ -54,7 +55,9 @@ class Segment:
         try:
             fd = _posixshmem.shm_open("/" + name, os.O_CREAT | os.O_EXCL | os.O_RDWR, mode=0o600)
         except FileExistsError:
-            raise TransportError(f"shared-memory segment '{name}' already exists (another run, or a leak: sweep it)") from None
+            raise TransportError(
+                f"shared-memory segment '{name}' already exists (another run, or a leak: sweep it)"
+            ) from None
         try:
             os.ftruncate(fd, size)
             _reserve(fd, size)

@@ -195,9 +195,13 @@ class FrameRing:
         if rgb is None or depth is None:
             raise TransportError("a ring frame needs 'rgb' and 'depth' arrays")
         if rgb.shape != (h, w, 3) or rgb.dtype != np.uint8:
-            raise TransportError(f"ring '{self.name}' holds {w}x{h} frames: rgb must be ({h}, {w}, 3) uint8, got {rgb.shape} {rgb.dtype}")
+            raise TransportError(
+                f"ring '{self.name}' holds {w}x{h} frames: rgb must be ({h}, {w}, 3) uint8, got {rgb.shape} {rgb.dtype}"
+            )
         if depth.shape != (h, w):
-            raise TransportError(f"ring '{self.name}' holds {w}x{h} frames: depth must be ({h}, {w}), got {depth.shape}")
+            raise TransportError(
+                f"ring '{self.name}' holds {w}x{h} frames: depth must be ({h}, {w}), got {depth.shape}"
+            )
         for key in ("semantic", "instance"):
             a = arrays.get(key)
             if a is None:
@@ -285,7 +289,8 @@ class FrameRing:
         gen_before = self._seg.read_u64(ctrl + _GEN)
         if gen_before != ref.generation:
             raise StaleSlotError(
-                f"ring '{self.name}' slot {ref.slot} now holds generation {gen_before}, not {ref.generation}: the frame was overwritten"
+                f"ring '{self.name}' slot {ref.slot} now holds generation {gen_before}, not {ref.generation}: the "
+                "frame was overwritten"
             )
         flags = self._seg.read_u64(ctrl + _FLAGS)
         views = self._slot_views(ref.slot)

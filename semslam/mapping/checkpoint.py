@@ -139,7 +139,9 @@ def _load_into(mapper: Mapper, payload: dict, path: Path) -> None:
     for name in ("bounds_min", "bounds_max", "centre"):
         saved = payload[name].numpy()
         if not np.allclose(saved, getattr(mapper, name), atol=1e-6):
-            raise CheckpointError(f"checkpoint '{path}' has {name} {saved.tolist()}, this mapper {getattr(mapper, name).tolist()}")
+            raise CheckpointError(
+                f"checkpoint '{path}' has {name} {saved.tolist()}, this mapper {getattr(mapper, name).tolist()}"
+            )
     with torch.no_grad():
         sd = {k: weights[k].to(dtype=v.dtype) for k, v in own.items() if k != "log_sharpness"}
         mapper.field.load_state_dict(sd, strict=False)

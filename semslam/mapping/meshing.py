@@ -92,7 +92,9 @@ def observed_bounds(
     for k, (depth, T_wc) in enumerate(zip(depth_list, T)):
         depth = np.asarray(depth, dtype=np.float64)
         if depth.shape != (intrinsics.height, intrinsics.width):
-            raise MeshingError(f"depth map {k} is {depth.shape}, intrinsics say {intrinsics.height}x{intrinsics.width} (H x W)")
+            raise MeshingError(
+                f"depth map {k} is {depth.shape}, intrinsics say {intrinsics.height}x{intrinsics.width} (H x W)"
+            )
         pts = backproject_depth(depth, intrinsics)[::pixel_stride, ::pixel_stride].reshape(-1, 3)
         pts = pts[(pts[:, 2] > 0) & (pts[:, 2] <= max_depth)]
         if len(pts):

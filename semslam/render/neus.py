@@ -9,7 +9,7 @@ the half-spacing bias of using the front sample.
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict
 
 import torch
 

@@ -13,7 +13,9 @@ from typing import Callable, Optional, Tuple
 import torch
 
 
-def ray_box_exit(origins: torch.Tensor, dirs: torch.Tensor, bmin: torch.Tensor, bmax: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+def ray_box_exit(
+    origins: torch.Tensor, dirs: torch.Tensor, bmin: torch.Tensor, bmax: torch.Tensor
+) -> Tuple[torch.Tensor, torch.Tensor]:
     """Ray parameters ``(t_enter, t_exit): (N,)`` of the box ``[bmin, bmax]`` (t_enter >= 0).
 
     Rays that miss the box get ``t_exit <= t_enter``.
@@ -26,7 +28,9 @@ def ray_box_exit(origins: torch.Tensor, dirs: torch.Tensor, bmin: torch.Tensor, 
     return t_enter, t_exit
 
 
-def stratified(t0: torch.Tensor, t1: torch.Tensor, n: int, perturb: bool, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+def stratified(
+    t0: torch.Tensor, t1: torch.Tensor, n: int, perturb: bool, generator: Optional[torch.Generator] = None
+) -> torch.Tensor:
     """``n`` samples ``(N, n)`` per ray in ``[t0, t1]``: bin centres, or one random point per bin."""
     base = torch.arange(n, dtype=t0.dtype, device=t0.device)
     if perturb:
@@ -119,7 +123,9 @@ def march(
     return torch.cat(t_out), torch.cat(h_out)
 
 
-def band_samples(t_hit: torch.Tensor, hit: torch.Tensor, near: torch.Tensor, far: torch.Tensor, n: int, band: float) -> torch.Tensor:
+def band_samples(
+    t_hit: torch.Tensor, hit: torch.Tensor, near: torch.Tensor, far: torch.Tensor, n: int, band: float
+) -> torch.Tensor:
     """``n`` evenly spaced samples ``(N, n)`` in ``[t_hit - band, t_hit + band]``, or over
     ``[near, far]`` where ``hit`` is False."""
     lo = torch.where(hit, (t_hit - band).clamp_min(0.0), near)

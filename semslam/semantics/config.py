@@ -61,7 +61,9 @@ class SemanticsConfig:
     inconsistency: InconsistencyConfig = field(default_factory=InconsistencyConfig)
 
     def __post_init__(self) -> None:
-        if not (self.labels in ("dataset", "inconsistent") or (self.labels.startswith("folder:") and len(self.labels) > 7)):
+        if not (
+            self.labels in ("dataset", "inconsistent") or (self.labels.startswith("folder:") and len(self.labels) > 7)
+        ):
             raise ConfigError(
                 f"semantics.labels must be dataset, inconsistent or folder:PATH, got {self.labels!r}"
             )
@@ -76,5 +78,6 @@ class SemanticsConfig:
             raise ConfigError(f"semantics.max_distance must be in (0, 1.8], got {self.max_distance}")
         if self.num_classes != 0 and not 2 <= self.num_classes <= MAX_CLASSES:
             raise ConfigError(
-                f"semantics.num_classes must be 0 (the dataset's classes) or in [2, {MAX_CLASSES}], got {self.num_classes}"
+                f"semantics.num_classes must be 0 (the dataset's classes) or in [2, {MAX_CLASSES}], got "
+                f"{self.num_classes}"
             )

@@ -137,8 +137,9 @@ _TRAILING_INT = re.compile(r"(\d+)(?!.*\d)")
 class FolderLabels:
     """Label PNGs from a folder, one per frame, single-channel 8- or 16-bit ids (0 = unknown).
 
-    A frame's file is found by the colour image's file stem when ``stems`` is given (``stems[frame.index]``:
-    ``<stem>.png``, else the PNG numbered like the stem's last integer), else by frame number: the last integer in a file's name (``000042.png``,
+    A frame's file is found by the colour image's file stem when ``stems`` is given
+    (``stems[frame.index]``: ``<stem>.png``, else the PNG numbered like the stem's last integer),
+    else by frame number: the last integer in a file's name (``000042.png``,
     ``frame-000042.label.png``...). The frame number is ``raw_indices[frame.index]`` when given (the
     dataset's own frame numbering under a stride), else ``frame.index``.
     """
@@ -163,7 +164,8 @@ class FolderLabels:
                 k = int(m.group(1))
                 if k in self._by_number:
                     raise DatasetError(
-                        f"label folder '{self.folder}': '{self._by_number[k].name}' and '{p.name}' both number frame {k}"
+                        f"label folder '{self.folder}': '{self._by_number[k].name}' and '{p.name}' both number frame "
+                        f"{k}"
                     )
                 self._by_number[k] = p
         if not self._by_stem:

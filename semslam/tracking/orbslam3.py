@@ -102,7 +102,7 @@ class StdoutTap:
 def import_binding():
     """The ``orbslam3`` module, or a one-line SemslamError saying how to install it."""
     try:
-        import orbslam3  # noqa: F401
+        import orbslam3
     except ImportError as exc:
         raise SemslamError(f"{INSTALL_HINT} ({exc})") from None
     if getattr(orbslam3, "System", None) is None or getattr(orbslam3, "TrackingResult", None) is None:
@@ -131,7 +131,9 @@ def check_depth_scale(depth: np.ndarray, frame_index: int) -> None:
             f"frame {frame_index}: depth looks like millimetres (median {med:.0f}); the tracker needs float32 metres"
         )
     if med < lo:
-        raise DatasetError(f"frame {frame_index}: depth median is {med:.4f} m, too small for metres (wrong depth scale?)")
+        raise DatasetError(
+            f"frame {frame_index}: depth median is {med:.4f} m, too small for metres (wrong depth scale?)"
+        )
 
 
 def orb_settings(cfg: OrbSlam3Config, fps: float) -> OrbSettings:
@@ -201,7 +203,8 @@ class OrbSlam3Tracker:
             self._system.set_use_viewer(False)
             if not self._system.initialize():
                 raise SemslamError(
-                    f"ORB-SLAM3 rejected its inputs (vocabulary '{self.vocabulary_path}', settings '{self.settings_path}')"
+                    f"ORB-SLAM3 rejected its inputs (vocabulary '{self.vocabulary_path}', settings "
+                    f"'{self.settings_path}')"
                 )
         except BaseException:
             self._release()
@@ -266,7 +269,9 @@ class OrbSlam3Tracker:
                 quiet_since = now
             outs.append(out)
             if now - quiet_since >= cfg.settle_s or now - start >= cfg.finish_timeout_s:
-                outs.append(self._core.refresh(keyframes, None if self._tap is None else 0, final=True))  # reports an announced loop
+                outs.append(
+                    self._core.refresh(keyframes, None if self._tap is None else 0, final=True)
+                )  # reports an announced loop
                 break
         merged = outs[0]
         for o in outs[1:]:

@@ -19,9 +19,9 @@ snapshots (``BindingStep``) into the tracker interface's outputs, so it can be t
   reported loop is the same revisit matched again from a later keyframe, not a new loop. Without
   signals, a batch is a loop closure when at least ``loop_min_keyframes`` keyframes moved by more
   than ``loop_min_translation`` each at once (local BA usually moves a window by millimetres; a loop
-  correction moves the drifted part of the map by the drift) -- a guess that a bad local BA can fool. The event's ``detail`` says how many
-  keyframes it moved. A global BA after a loop closure within ``loop_cooldown_frames`` is not
-  counted as a second loop.
+  correction moves the drifted part of the map by the drift) -- a guess that a bad local BA can
+  fool. The event's ``detail`` says how many keyframes it moved. A global BA after a loop closure
+  within ``loop_cooldown_frames`` is not counted as a second loop.
 - Culled keyframes: a keyframe that leaves the active map's list while the map stays is reported in
   ``removed_keyframes``; its pose is kept relative to the nearest remaining keyframe (as ORB-SLAM keeps
   a culled keyframe's pose relative to its parent), so frames referring to it still get final poses.
@@ -210,7 +210,10 @@ class OrbSlam3Core:
         loop_now = False
         if s.loop_signals is not None:
             # ORB-SLAM3 may detect the same revisit again a few keyframes later: one loop closure
-            again = self._last_loop_frame is not None and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
+            again = (
+                self._last_loop_frame is not None
+                and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
+            )
             if s.loop_signals > 0 and self._pending_loop is None and not again:
                 self._pending_loop = s.frame_index
             if self._pending_loop is not None and (
@@ -221,7 +224,10 @@ class OrbSlam3Core:
                 loop_now, self._pending_loop = True, None
                 self._last_loop_frame = s.frame_index
         elif moved_big >= self.params.loop_min_keyframes:
-            cool = self._last_loop_frame is not None and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
+            cool = (
+                self._last_loop_frame is not None
+                and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
+            )
             loop_now = not cool
             self._last_loop_frame = s.frame_index
         if loop_now:
@@ -362,6 +368,14 @@ def load_steps(path) -> List[BindingStep]:
             hist = [T for step, T in pose_at[t] if step <= i]
             kfs.append((t, hist[-1]))
         sig = int(z["loop_signals"][i]) if "loop_signals" in z.files else -1
-        steps.append(BindingStep(int(z["frame_index"][i]), float(z["timestamp"][i]), codes[int(z["state"][i])], T_cw, kfs,
-                                 None if sig < 0 else sig))
+        steps.append(
+            BindingStep(
+                int(z["frame_index"][i]),
+                float(z["timestamp"][i]),
+                codes[int(z["state"][i])],
+                T_cw,
+                kfs,
+                None if sig < 0 else sig,
+            )
+        )
     return steps

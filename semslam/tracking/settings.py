@@ -150,7 +150,9 @@ def read_settings(path: str | Path) -> Dict[str, object]:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except cv2.error as exc:
-        raise ConfigError(f"ORB-SLAM3 settings file '{path}' cannot be parsed: {str(exc).strip().splitlines()[-1]}") from None
+        raise ConfigError(
+            f"ORB-SLAM3 settings file '{path}' cannot be parsed: {str(exc).strip().splitlines()[-1]}"
+        ) from None
     if not fs.isOpened():
         raise ConfigError(f"ORB-SLAM3 settings file '{path}' cannot be parsed")
     out: Dict[str, object] = {}
@@ -169,12 +171,16 @@ def read_settings(path: str | Path) -> Dict[str, object]:
     return out
 
 
-def validate_settings(path: str | Path, monocular: bool = False, intrinsics: Optional[Intrinsics] = None) -> Dict[str, object]:
+def validate_settings(
+    path: str | Path, monocular: bool = False, intrinsics: Optional[Intrinsics] = None
+) -> Dict[str, object]:
     """Check a v1.0 settings file the way ORB-SLAM3 will read it (required keys and their types,
     and the image size against ``intrinsics``); raises ConfigError naming the culprit."""
     params = read_settings(path)
     if params.get("File.version") != "1.0":
-        raise ConfigError(f"ORB-SLAM3 settings file '{path}': only the v1.0 format is supported (File.version: \"1.0\")")
+        raise ConfigError(
+            f"ORB-SLAM3 settings file '{path}': only the v1.0 format is supported (File.version: \"1.0\")"
+        )
     for key, kind in _REQUIRED + ([] if monocular else _REQUIRED_DEPTH):
         if key not in params:
             raise ConfigError(f"ORB-SLAM3 settings file '{path}' lacks the required parameter {key}")
@@ -184,11 +190,16 @@ def validate_settings(path: str | Path, monocular: bool = False, intrinsics: Opt
             want = {"string": "a string", "int": "an integer", "real": "a real number (write 1.0, not 1)"}[kind]
             raise ConfigError(f"ORB-SLAM3 settings file '{path}': {key} must be {want}, got {v!r}")
     if params["Camera.type"] != "PinHole":
-        raise ConfigError(f"ORB-SLAM3 settings file '{path}': Camera.type must be \"PinHole\", got {params['Camera.type']!r}")
+        raise ConfigError(
+            f"ORB-SLAM3 settings file '{path}': Camera.type must be \"PinHole\", got {params['Camera.type']!r}"
+        )
     for key in ("Camera1.fx", "Camera1.fy", "Camera.width", "Camera.height", "ORBextractor.nFeatures"):
         if not params[key] > 0:  # type: ignore[operator]
             raise ConfigError(f"ORB-SLAM3 settings file '{path}': {key} must be positive, got {params[key]}")
-    if intrinsics is not None and (params["Camera.width"], params["Camera.height"]) != (intrinsics.width, intrinsics.height):
+    if intrinsics is not None and (params["Camera.width"], params["Camera.height"]) != (
+        intrinsics.width,
+        intrinsics.height,
+    ):
         raise ConfigError(
             f"ORB-SLAM3 settings file '{path}' is for {params['Camera.width']}x{params['Camera.height']} images "
             f"but the dataset's are {intrinsics.width}x{intrinsics.height}"

@@ -218,7 +218,9 @@ def train_vocabulary(
 # --- ORB features -----------------------------------------------------------------------------
 
 
-def orb_descriptors(gray: np.ndarray, n_features: int = 1000, scale_factor: float = 1.2, n_levels: int = 8) -> np.ndarray:
+def orb_descriptors(
+    gray: np.ndarray, n_features: int = 1000, scale_factor: float = 1.2, n_levels: int = 8
+) -> np.ndarray:
     """ORB descriptors ``(n, 32) uint8`` of a ``gray: (H, W) uint8`` image (ORB-SLAM's default pyramid)."""
     import cv2
 
@@ -307,7 +309,9 @@ def _check_header(path: Path) -> None:
         k, levels, scoring, weighting = (int(f) for f in first)
         ok = 0 <= k <= 20 and 1 <= levels <= 10 and 0 <= scoring <= 5 and 0 <= weighting <= 3
     if not ok:
-        raise ConfigError(f"vocabulary file '{path}' is not a DBoW2 text vocabulary (first line must be 'k L scoring weighting')")
+        raise ConfigError(
+            f"vocabulary file '{path}' is not a DBoW2 text vocabulary (first line must be 'k L scoring weighting')"
+        )
 
 
 def images_descriptors(images: Iterable[np.ndarray], n_features: int = 1000) -> List[np.ndarray]:

@@ -36,7 +36,7 @@ import sys
 import urllib.parse
 import warnings
 from pathlib import Path
-from typing import Dict, Iterable, Mapping, Optional, Sequence, Union
+from typing import Dict, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import rerun as rr
@@ -341,7 +341,9 @@ class Viewer:
             return
         static = self._time_or_static(frame_index)
         keys = sorted(cubes)
-        centres = np.array([cubes[wk].local_to_map(np.zeros((1, 3)))[0] for wk in keys], dtype=np.float32).reshape(-1, 3)
+        centres = np.array([cubes[wk].local_to_map(np.zeros((1, 3)))[0] for wk in keys], dtype=np.float32).reshape(
+            -1, 3
+        )
         quats = [rr.Quaternion(xyzw=rot_to_quat(cubes[wk].T_map_grid[:3, :3])) for wk in keys]
         colours = [_map_colour(m) if active_map is None or m == active_map else np.array([128, 128, 128], np.uint8)
                    for m, _ in keys]

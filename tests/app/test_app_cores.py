@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
+from semslam.eval.heldout import clip_to_cube, composite_nearest, heldout_indices
 from semslam.eval.trajectory import read_tum
 from semslam.geometry import T_from_tum
 from semslam.keyframes.grid import budget_split
 from semslam.mapping.worker_core import StreamGate, TurnTable, WorkerSchedule
 from semslam_app import runfolder
-from semslam.eval.heldout import clip_to_cube, composite_nearest, heldout_indices
 from semslam_app.supervisor import Action, Supervisor, mapper_role, parse_mapper_role
 
 

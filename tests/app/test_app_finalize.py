@@ -170,7 +170,9 @@ def test_one_map_gives_the_same_heldout_figures_through_the_app_and_map_offline(
     _write_worker(folder, cube)
     save_checkpoint(mapper, folder / runfolder.CHECKPOINT)
     runfolder.write_tum(run / runfolder.TRAJECTORY, [(i / 30.0, T_map_grid @ seq.poses[i]) for i in range(len(seq))])
-    (run / runfolder.FRAMES).write_text("".join(f"{i} {i / 30.0:.6f} 0 ok {int(i in keyframes)}\n" for i in range(len(seq))))
+    (run / runfolder.FRAMES).write_text(
+        "".join(f"{i} {i / 30.0:.6f} 0 ok {int(i in keyframes)}\n" for i in range(len(seq)))
+    )
 
     app_cfg = load_config(overrides=["device=cpu", "runtime.heldout_scale=1.0", "runtime.heldout_every=1",
                                      "runtime.heldout_max_frames=3"])

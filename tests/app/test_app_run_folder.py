@@ -51,7 +51,9 @@ def test_resume_checks_the_dataset_and_config(tmp_path):
     out = _a_run(tmp_path / "run", cfg)
     assert prepare_run_folder(str(out), cfg, resume=True) == (out, True)
     assert (runfolder.subspace_dir(out, 0, "0_0_0") / runfolder.CHECKPOINT).is_file()  # what resumes
-    with pytest.raises(SemslamError, match=r"--resume: the run in .* has dataset.spec='synthetic/small', this one 'synthetic/room0'"):
+    with pytest.raises(
+        SemslamError, match=r"--resume: the run in .* has dataset.spec='synthetic/small', this one 'synthetic/room0'"
+    ):
         prepare_run_folder(str(out), resolve(build_parser().parse_args([])), resume=True)
     with pytest.raises(SemslamError, match=r"has mapping.rays_per_step=.*this one 333"):
         prepare_run_folder(str(out), _cfg("--set", "mapping.rays_per_step=333"), resume=True)

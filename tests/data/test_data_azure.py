@@ -105,13 +105,28 @@ def _not_rigid(s):
     [
         (lambda s: (s / "depth").rename(s / "d"), "has no depth/ folder"),
         (lambda s: [p.unlink() for p in (s / "color").iterdir()], "no frames in"),
-        (lambda s: (s / "depth" / "00002.png").unlink(), r"4 colour but 3 depth images \('.*color/00002\.png' has no partner\)"),
-        (lambda s: write_log(s / "scene" / "trajectory.log", [_pose(i) for i in range(N - 1)]), r"trajectory\.log' has 3 poses but there are 4 frames"),
+        (
+            lambda s: (s / "depth" / "00002.png").unlink(),
+            r"4 colour but 3 depth images \('.*color/00002\.png' has no partner\)",
+        ),
+        (
+            lambda s: write_log(s / "scene" / "trajectory.log", [_pose(i) for i in range(N - 1)]),
+            r"trajectory\.log' has 3 poses but there are 4 frames",
+        ),
         (lambda s: (s / "scene" / "trajectory.log").write_text("0 0 1\n1 0 0 0\n0 1 0 0\n"), "not a multiple of 5"),
-        (lambda s: (s / "scene" / "trajectory.log").write_text("0 0\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"), r"trajectory\.log:1: expected a metadata line"),
-        (lambda s: (s / "scene" / "trajectory.log").write_text("0 0 1\n1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n"), r"trajectory\.log:3: expected 4 numbers"),
+        (
+            lambda s: (s / "scene" / "trajectory.log").write_text("0 0\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"),
+            r"trajectory\.log:1: expected a metadata line",
+        ),
+        (
+            lambda s: (s / "scene" / "trajectory.log").write_text("0 0 1\n1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n"),
+            r"trajectory\.log:3: expected 4 numbers",
+        ),
         (_not_rigid, r"trajectory\.log:12: matrix is not a rigid"),
-        (lambda s: (s / "intrinsic.json").write_text("{\"width\": 32}"), r"intrinsic\.json' is not an Open3D intrinsic JSON"),
+        (
+            lambda s: (s / "intrinsic.json").write_text("{\"width\": 32}"),
+            r"intrinsic\.json' is not an Open3D intrinsic JSON",
+        ),
     ],
 )
 def test_bad_input(scene, corrupt, match):
@@ -126,7 +141,9 @@ def test_bad_images(scene):
     with pytest.raises(DatasetError, match=r"cannot read image '.*00001\.png'"):
         seq[1]
     write_depth(scene / "depth" / "00002.png", np.ones((H, W - 4), np.float32), 1000.0)
-    with pytest.raises(DatasetError, match=r"colour '.*color/00002\.png' is 32x24 but depth '.*depth/00002\.png' is 28x24"):
+    with pytest.raises(
+        DatasetError, match=r"colour '.*color/00002\.png' is 32x24 but depth '.*depth/00002\.png' is 28x24"
+    ):
         seq[2]
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from semslam.data import get_loader, known_formats, open_dataset
-from semslam.data.io import write_depth, write_rgb
 from semslam.data.azure import AzureSequence
+from semslam.data.io import write_depth, write_rgb
 from semslam.data.scannet import ScanNetSequence
 from semslam.data.sevenscenes import SevenScenesSequence
 from semslam.data.tum import TUMSequence
@@ -129,8 +129,12 @@ def test_dataset_configs_load_and_name_valid_options(path):
     cfg = load_config(path)
     fmt = cfg.dataset.format or cfg.dataset.spec.split("/")[0]
     assert fmt == path.parent.name
-    extra = {"tum": ("max_dt", "max_pose_dt", "camera", "intrinsics", "undistort"), "scannet": ("intrinsics", "invalid_poses"),
-             "7scenes": ("intrinsics", "color_intrinsics"), "azure": ("intrinsics",)}[fmt]
+    extra = {
+        "tum": ("max_dt", "max_pose_dt", "camera", "intrinsics", "undistort"),
+        "scannet": ("intrinsics", "invalid_poses"),
+        "7scenes": ("intrinsics", "color_intrinsics"),
+        "azure": ("intrinsics",),
+    }[fmt]
     check_options(fmt, cfg.dataset.options, extra)
     if path.stem != "default" and cfg.dataset.format is None:
         assert cfg.dataset.spec == f"{fmt}/{path.stem}"  # so default_config_for(spec) finds this file

@@ -85,7 +85,7 @@ def test_depth_sparsity_zeroes_a_seeded_fraction(tmp_path):
 
 
 def test_cam_params_one_level_up_defaults_and_override(tmp_path):
-    folder = write_scene(tmp_path / "Replica" / "office0", cam=False)
+    write_scene(tmp_path / "Replica" / "office0", cam=False)
     (tmp_path / "Replica" / "cam_params.json").write_text(json.dumps(
         {"camera": {"w": W, "h": H, "fx": 9.0, "fy": 9.0, "cx": 3.5, "cy": 2.5, "scale": 6553.5}}))
     seq = open_dataset("replica/office0", root=tmp_path)
@@ -96,7 +96,9 @@ def test_cam_params_one_level_up_defaults_and_override(tmp_path):
     assert src is None and scale == DEFAULT_CAMERA["scale"]
     assert (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy) == (1200, 680, 600.0, 600.0, 599.5, 339.5)
     other = write_scene(tmp_path / "nocam", cam=False)
-    seq = open_dataset(other, format="replica", intrinsics={"fx": 5.0, "fy": 5.0, "cx": 3.5, "cy": 2.5, "width": W, "height": H})
+    seq = open_dataset(
+        other, format="replica", intrinsics={"fx": 5.0, "fy": 5.0, "cx": 3.5, "cy": 2.5, "width": W, "height": H}
+    )
     assert seq.intrinsics.fx == 5.0 and seq[0].rgb.shape == (H, W, 3)
     with pytest.raises(DatasetError, match="intrinsics say 1200x680"):
         open_dataset(other, format="replica")[0]
@@ -206,7 +208,9 @@ def test_traj_malformed_lines(tmp_path):
     (folder / "traj.txt").write_text("\n".join([lines[0], " ".join(lines[1].split()[:12]), lines[2]]) + "\n")
     with pytest.raises(DatasetError, match=r"traj.txt:2: expected 16 numbers .* got 12"):
         open_dataset(folder, format="replica")
-    (folder / "traj.txt").write_text("\n".join([lines[0], lines[1], lines[2].replace(lines[2].split()[3], "abc", 1)]) + "\n")
+    (folder / "traj.txt").write_text(
+        "\n".join([lines[0], lines[1], lines[2].replace(lines[2].split()[3], "abc", 1)]) + "\n"
+    )
     with pytest.raises(DatasetError, match=r"traj.txt:3: not a number"):
         open_dataset(folder, format="replica")
 

@@ -105,11 +105,20 @@ def _not_rigid(scene):
     "corrupt, match",
     [
         (lambda s: [p.unlink() for p in (s / "frames" / "color").iterdir()], "no frames in"),
-        (lambda s: (s / "frames" / "depth" / "10.png").unlink(), r"5 colour but 4 depth files \('.*10\.jpg' has no matching depth"),
+        (
+            lambda s: (s / "frames" / "depth" / "10.png").unlink(),
+            r"5 colour but 4 depth files \('.*10\.jpg' has no matching depth",
+        ),
         (lambda s: (s / "frames" / "pose" / "11.txt").unlink(), r"5 colour but 4 pose files"),
-        (lambda s: (s / "frames" / "pose" / "1.txt").write_text("1 0 0\n0 1 0\n0 0 1\n0 0 0\n"), r"1\.txt:1: expected 4 numbers"),
+        (
+            lambda s: (s / "frames" / "pose" / "1.txt").write_text("1 0 0\n0 1 0\n0 0 1\n0 0 0\n"),
+            r"1\.txt:1: expected 4 numbers",
+        ),
         (lambda s: (s / "frames" / "pose" / "1.txt").write_text("1 0 0 0\n0 1 0 0\n"), r"1\.txt' has 2 rows"),
-        (lambda s: (s / "frames" / "pose" / "1.txt").write_text("1 0 0 x\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"), r"1\.txt:1: 'x' is not a number"),
+        (
+            lambda s: (s / "frames" / "pose" / "1.txt").write_text("1 0 0 x\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"),
+            r"1\.txt:1: 'x' is not a number",
+        ),
         (_not_rigid, r"pose '.*1\.txt' is not a rigid"),
         (lambda s: (s / "intrinsic" / "intrinsic_depth.txt").unlink(), "has no intrinsic/intrinsic_depth.txt"),
         (lambda s: (s / "frames" / "pose").rename(s / "frames" / "poses"), "has no frames/pose folder"),

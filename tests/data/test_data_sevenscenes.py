@@ -123,12 +123,24 @@ def _not_rigid(s):
         (lambda s: [p.unlink() for p in s.glob("*.color.png")], "has no frame-NNNNNN.color.png/jpg files"),
         (lambda s: (s / "frame-000006.depth.png").unlink(), r"colour '.*frame-000006\.color\.png' has no depth image"),
         (lambda s: (s / "frame-000008.pose.txt").unlink(), r"colour '.*frame-000008\.color\.png' has no pose file"),
-        (lambda s: cv2.imwrite(str(s / "frame-000042.depth.png"), np.zeros((H, W), np.uint16)), "5 colour images but 6 depth"),
-        (lambda s: (s / "frame-000007.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n"), r"frame-000007\.pose\.txt' has 3 rows"),
-        (lambda s: (s / "frame-000007.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 nope\n"), r"pose\.txt:4: 'nope' is not a number"),
+        (
+            lambda s: cv2.imwrite(str(s / "frame-000042.depth.png"), np.zeros((H, W), np.uint16)),
+            "5 colour images but 6 depth",
+        ),
+        (
+            lambda s: (s / "frame-000007.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n"),
+            r"frame-000007\.pose\.txt' has 3 rows",
+        ),
+        (
+            lambda s: (s / "frame-000007.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 nope\n"),
+            r"pose\.txt:4: 'nope' is not a number",
+        ),
         (_not_rigid, r"pose '.*frame-000007\.pose\.txt' is not a rigid"),
         (lambda s: (s / "camera-intrinsics.txt").write_text("1 2\n"), r"camera-intrinsics\.txt' has 1 rows"),
-        (lambda s: write_rgb(s / "frame-000005.color.jpg", np.zeros((H, W, 3), np.uint8)), "frame 5 has two colour images"),
+        (
+            lambda s: write_rgb(s / "frame-000005.color.jpg", np.zeros((H, W, 3), np.uint8)),
+            "frame 5 has two colour images",
+        ),
     ],
 )
 def test_bad_input(scene, corrupt, match):
@@ -143,7 +155,9 @@ def test_bad_images(scene):
     with pytest.raises(DatasetError, match=r"cannot read image '.*frame-000006\.color\.png'"):
         seq[1]
     cv2.imwrite(str(scene / "frame-000007.depth.png"), np.zeros((H, W + 8), np.uint16))
-    with pytest.raises(DatasetError, match=r"colour '.*000007\.color\.png' is 32x24 but depth '.*000007\.depth\.png' is 40x24"):
+    with pytest.raises(
+        DatasetError, match=r"colour '.*000007\.color\.png' is 32x24 but depth '.*000007\.depth\.png' is 40x24"
+    ):
         seq[2]
     (scene / "frame-000008.depth.png").unlink()
     with pytest.raises(DatasetError, match=r"cannot read image '.*frame-000008\.depth\.png' \(missing\)"):
@@ -159,7 +173,12 @@ def test_unknown_option(scene):
 def test_real_redkitchen_loads(redkitchen_dir):
     seq = open_dataset(redkitchen_dir, format="7scenes")
     assert len(seq) == 300 and seq.has_poses
-    assert (seq.intrinsics.fx, seq.intrinsics.cx, seq.intrinsics.width, seq.intrinsics.height) == (585.0, 320.0, 640, 480)
+    assert (seq.intrinsics.fx, seq.intrinsics.cx, seq.intrinsics.width, seq.intrinsics.height) == (
+        585.0,
+        320.0,
+        640,
+        480,
+    )
     f = seq[0]
     valid = f.depth > 0
     assert f.rgb.shape == (480, 640, 3)
@@ -190,7 +209,9 @@ def depth_reprojection_errors(seq, i: int, j: int, T_world_i: np.ndarray, T_worl
 def test_real_redkitchen_multiview_consistency(redkitchen_dir):
     seq = open_dataset(redkitchen_dir, format="7scenes")
     poses = seq.reference_poses()
-    errs = np.concatenate([depth_reprojection_errors(seq, i, i + 7, poses[i], poses[i + 7]) for i in (0, 100, 200, 290)])
+    errs = np.concatenate(
+        [depth_reprojection_errors(seq, i, i + 7, poses[i], poses[i + 7]) for i in (0, 100, 200, 290)]
+    )
     assert errs.size > 500_000
     assert np.median(errs) < 0.03  # measured 6.4 mm over 12 pairs (see the loaders report)
     assert np.mean(errs < 0.05) > 0.5  # measured 98.8 %

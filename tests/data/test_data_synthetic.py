@@ -12,7 +12,14 @@ import trimesh
 
 from semslam.data import open_dataset
 from semslam.data.synthetic import (
-    DepthNoise, SyntheticScene, SyntheticSequence, cache_root, generate, known_scenes, load_class_mesh, scene_sdf,
+    DepthNoise,
+    SyntheticScene,
+    SyntheticSequence,
+    cache_root,
+    generate,
+    known_scenes,
+    load_class_mesh,
+    scene_sdf,
 )
 from semslam.data.synthetic_camera import loop_return_index, orbit_path, path_length
 from semslam.data.synthetic_primitives import primitive_mesh, primitive_sdf
@@ -227,7 +234,11 @@ def test_render_is_deterministic_and_seeded(scene):
 
 
 def _digest(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_generation_is_byte_identical_and_worker_independent(small, tmp_path):

@@ -78,7 +78,9 @@ def test_values_units_and_poses(seq_dir):
     # the 640x480 calibration scaled to the 32x24 fixture
     fx, fy, cx, cy, _ = TUM_CAMERAS["fr1"]
     assert (intr.width, intr.height) == (W, H)
-    np.testing.assert_allclose([intr.fx, intr.fy, intr.cx, intr.cy], [fx / 20, fy / 20, (cx + 0.5) / 20 - 0.5, (cy + 0.5) / 20 - 0.5])
+    np.testing.assert_allclose(
+        [intr.fx, intr.fy, intr.cx, intr.cy], [fx / 20, fy / 20, (cx + 0.5) / 20 - 0.5, (cy + 0.5) / 20 - 0.5]
+    )
     assert intr.distortion == TUM_CAMERAS["fr1"][4]
     for i, f in enumerate(seq):
         assert f.index == i
@@ -157,7 +159,9 @@ def test_intrinsics_override_and_unknown_camera(tmp_path):
         open_dataset(d, format="tum")
     seq = open_dataset(d, format="tum", camera="fr2")
     assert seq.intrinsics.fx == pytest.approx(520.9 / 20)
-    seq = open_dataset(d, format="tum", intrinsics={"fx": 100.0, "fy": 101.0, "cx": 15.5, "cy": 11.5, "width": W, "height": H})
+    seq = open_dataset(
+        d, format="tum", intrinsics={"fx": 100.0, "fy": 101.0, "cx": 15.5, "cy": 11.5, "width": W, "height": H}
+    )
     assert (seq.intrinsics.fx, seq.intrinsics.width) == (100.0, W)
     assert seq[0].depth.shape == (H, W)
 
@@ -169,8 +173,14 @@ def test_intrinsics_override_and_unknown_camera(tmp_path):
         (lambda d: (d / "rgb.txt").write_text("# nothing\n"), "lists no frames"),
         (lambda d: (d / "rgb.txt").write_text("1305031102.17 \n"), r"rgb.txt:1: expected 'timestamp filename'"),
         (lambda d: (d / "rgb.txt").write_text("abc rgb/x.png\n"), r"rgb.txt:1: 'abc' is not a number"),
-        (lambda d: _edit_line(d / "groundtruth.txt", 4, "1305031102.2 1 2 3 0 0 0"), r"groundtruth.txt:4: expected 8 numbers"),
-        (lambda d: _edit_line(d / "groundtruth.txt", 4, "1305031102.2 1 2 3 0 0 0.5 0.5"), r"groundtruth.txt:4: quaternion norm"),
+        (
+            lambda d: _edit_line(d / "groundtruth.txt", 4, "1305031102.2 1 2 3 0 0 0"),
+            r"groundtruth.txt:4: expected 8 numbers",
+        ),
+        (
+            lambda d: _edit_line(d / "groundtruth.txt", 4, "1305031102.2 1 2 3 0 0 0.5 0.5"),
+            r"groundtruth.txt:4: quaternion norm",
+        ),
         (lambda d: next((d / "rgb").iterdir()).unlink(), r"cannot read image '.*rgb.*\.png' \(missing\)"),
     ],
 )
@@ -239,7 +249,9 @@ def test_undistort_moves_pixels_as_opencv_predicts(tmp_path):
     intr = Intrinsics(fx, fy, cx, cy, 640, 480, dist).scaled(w / 640)
     ideal = np.array([[8.0, 6.0]])  # near a corner, where fr1's distortion is large
     norm = (ideal - [intr.cx, intr.cy]) / [intr.fx, intr.fy]
-    distorted, _ = cv2.projectPoints(np.array([[norm[0, 0], norm[0, 1], 1.0]]), np.zeros(3), np.zeros(3), intr.K, np.array(intr.distortion))
+    distorted, _ = cv2.projectPoints(
+        np.array([[norm[0, 0], norm[0, 1], 1.0]]), np.zeros(3), np.zeros(3), intr.K, np.array(intr.distortion)
+    )
     ud, vd = np.round(distorted.reshape(2)).astype(int)
     assert abs(ud - 8) + abs(vd - 6) >= 2  # the test would be empty without a visible shift
     rgb = np.zeros((h, w, 3), np.uint8)

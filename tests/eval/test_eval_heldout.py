@@ -48,8 +48,11 @@ def test_depth_l1_is_pixel_weighted_over_all_frames():
 
 def test_frames_no_network_renders_are_skipped():
     gt = np.full((INTR.height, INTR.width), 2.0, np.float32)
-    block = evaluate_heldout([_frame(0, gt), _frame(1, gt)],
-                             lambda fr: [lambda T, intr: None] if fr.index == 0 else [lambda T, intr: _render(2.0)], INTR)
+    block = evaluate_heldout(
+        [_frame(0, gt), _frame(1, gt)],
+        lambda fr: [lambda T, intr: None] if fr.index == 0 else [lambda T, intr: _render(2.0)],
+        INTR,
+    )
     assert block["frames"] == 1 and block["depth_l1_cm"] == pytest.approx(0.0, abs=1e-4)
 
 
@@ -74,7 +77,7 @@ def test_labels_beyond_the_palette_are_unknown_and_the_decode_distance_is_honour
 class _FakeMapper:
     """Records what it was asked to render; its surface is a plane at grid-frame z = 2."""
 
-    class cfg:  # noqa: N801 (a stand-in for MappingConfig)
+    class cfg:
         near = 0.05
 
     def __init__(self):
@@ -133,8 +136,18 @@ def test_reference_depth_is_sampled_at_the_pixel_centres_the_render_uses():
     u_full = (u + 0.5) * 4 - 0.5  # where each low-resolution pixel's ray goes through
     rendered = np.broadcast_to(np.where(u_full < 21, 1.0, 2.0).astype(np.float32), (intr.height, intr.width)).copy()
     fr = HeldoutFrame(index=0, map_id=0, T_world_cam=np.eye(4), rgb=np.zeros((120, 160, 3), np.uint8), depth=depth)
-    block = evaluate_heldout([fr], lambda f: [lambda T, i: {"rgb": np.zeros((i.height, i.width, 3), np.float32),
-                                                             "depth": rendered, "acc": np.ones_like(rendered)}], full, 0.25)
+    block = evaluate_heldout(
+        [fr],
+        lambda f: [
+            lambda T, i: {
+                "rgb": np.zeros((i.height, i.width, 3), np.float32),
+                "depth": rendered,
+                "acc": np.ones_like(rendered),
+            }
+        ],
+        full,
+        0.25,
+    )
     assert block["depth_l1_cm"] == pytest.approx(0.0, abs=1e-6)
 
 

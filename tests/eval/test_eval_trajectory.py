@@ -7,8 +7,18 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from semslam.errors import DatasetError
-from semslam.eval.trajectory import (Trajectory, associate, ate, ate_per_map, map_ids_at, pooled_stats, read_tum, rpe,
-                                    umeyama, write_tum)
+from semslam.eval.trajectory import (
+    Trajectory,
+    associate,
+    ate,
+    ate_per_map,
+    map_ids_at,
+    pooled_stats,
+    read_tum,
+    rpe,
+    umeyama,
+    write_tum,
+)
 from semslam.geometry import make_T
 
 evo_sync = pytest.importorskip("evo.core.sync")

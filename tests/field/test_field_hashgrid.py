@@ -22,7 +22,7 @@ def reference_encoding(spec: HashGridSpec, table: np.ndarray, x: np.ndarray) -> 
         offset += entries
     T = spec.table_size
     for n, p in enumerate(x.astype(np.float64)):
-        for l, (res, dense, _) in enumerate(layout):
+        for level, (res, dense, _) in enumerate(layout):
             pos = np.clip(p, 0.0, 1.0) * res
             lo = np.minimum(np.floor(pos), res - 1).astype(int)
             fr = pos - lo
@@ -36,8 +36,8 @@ def reference_encoding(spec: HashGridSpec, table: np.ndarray, x: np.ndarray) -> 
                 w = 1.0
                 for a in range(3):
                     w *= fr[a] if (bits >> (2 - a)) & 1 else 1.0 - fr[a]
-                acc += w * table[offsets[l] + idx]
-            out[n, l] = acc
+                acc += w * table[offsets[level] + idx]
+            out[n, level] = acc
     return out.reshape(x.shape[0], -1)
 
 
@@ -58,7 +58,9 @@ def test_layout_dense_then_hashed():
 @pytest.mark.parametrize("features", [2, 1, 3])
 def test_encoding_matches_float64_recomputation(features):
     # Finest resolution 4096 makes coordinate * prime exceed 2^32 (the int32 wrap must still be right).
-    spec = HashGridSpec(levels=6, log2_table_size=10, features_per_level=features, base_resolution=4, finest_resolution=4096)
+    spec = HashGridSpec(
+        levels=6, log2_table_size=10, features_per_level=features, base_resolution=4, finest_resolution=4096
+    )
     torch.manual_seed(0)
     enc = HashGridEncoding(spec)
     with torch.no_grad():
@@ -76,7 +78,9 @@ def test_encoding_matches_float64_recomputation(features):
 
 
 def test_hash_of_large_coordinates_wraps_like_uint32():
-    spec = HashGridSpec(levels=1, log2_table_size=12, features_per_level=2, base_resolution=8192, finest_resolution=8192)
+    spec = HashGridSpec(
+        levels=1, log2_table_size=12, features_per_level=2, base_resolution=8192, finest_resolution=8192
+    )
     enc = HashGridEncoding(spec)
     x = torch.tensor([[0.9, 0.7, 0.95], [0.5, 0.99, 0.3]])
     idx, _ = enc.indices_and_weights(x)

@@ -60,5 +60,8 @@ def test_finite_difference_gradient_of_a_linear_sdf():
 
 def test_bad_bounds():
     with pytest.raises(ValueError, match="max > min"):
-        SemanticSDFField(FieldSpec(grid=HashGridSpec(levels=2, log2_table_size=8, base_resolution=2, finest_resolution=4)),
-                         [0, 0, 0], [1, 0, 1])
+        SemanticSDFField(
+            FieldSpec(grid=HashGridSpec(levels=2, log2_table_size=8, base_resolution=2, finest_resolution=4)),
+            [0, 0, 0],
+            [1, 0, 1],
+        )

@@ -2,7 +2,18 @@ import numpy as np
 import pytest
 
 from semslam.errors import DatasetError
-from semslam.geometry import Intrinsics, check_rigid, invert_T, is_rigid, make_T, quat_to_rot, rot_to_quat, T_from_tum, transform_points, tum_from_T
+from semslam.geometry import (
+    Intrinsics,
+    T_from_tum,
+    check_rigid,
+    invert_T,
+    is_rigid,
+    make_T,
+    quat_to_rot,
+    rot_to_quat,
+    transform_points,
+    tum_from_T,
+)
 from semslam.geometry.camera import backproject_depth, project_points
 
 

@@ -12,9 +12,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_integration_app import FAST, _alive, _processes, _shm_prefix, _start, _wait_for  # noqa: E402
+from test_integration_app import FAST, _alive, _processes, _shm_prefix, _start, _wait_for
 
-from semslam.ipc.segment import Segment, segment_exists, unlink_segment  # noqa: E402
+from semslam.ipc.segment import Segment, segment_exists, unlink_segment
 
 #: the bar: every process of the run gone and its shared memory removed this long after the kill
 GONE_WITHIN_S = 10.0
@@ -106,8 +106,15 @@ def test_sigkill_during_start_up(tmp_path_factory):
 
 def test_sigkill_mid_sequence(tmp_path_factory):
     out, proc = _run(tmp_path_factory)
-    mid = _wait_for(lambda: _data_lines(out / "frames.txt") >= 5 and any(r.startswith("mapper/") for r in _processes(out))
-                    and not (out / "trajectory.txt").exists(), proc, timeout=300)
+    mid = _wait_for(
+        lambda: (
+            _data_lines(out / "frames.txt") >= 5
+            and any(r.startswith("mapper/") for r in _processes(out))
+            and not (out / "trajectory.txt").exists()
+        ),
+        proc,
+        timeout=300,
+    )
     assert mid, "the run never reached mid-sequence"
     _check(_kill_and_watch(out, proc))
     assert _data_lines(out / "trajectory_online.txt") >= 5  # what was written stays
@@ -116,7 +123,9 @@ def test_sigkill_mid_sequence(tmp_path_factory):
 def test_sigkill_in_the_final_phase(tmp_path_factory):
     # a long final refinement, so the kill lands while the workers train after the last frame
     out, proc = _run(tmp_path_factory, ["--set", "runtime.final_iterations=400"])
-    final = _wait_for(lambda: (out / "trajectory.txt").exists() and not (out / "metrics.json").exists(), proc, timeout=400)
+    final = _wait_for(
+        lambda: (out / "trajectory.txt").exists() and not (out / "metrics.json").exists(), proc, timeout=400
+    )
     assert final, "the run never reached its final phase"
     time.sleep(1.0)
     assert not (out / "metrics.json").exists(), "the final phase was over before the kill"

@@ -12,13 +12,13 @@ import pytest
 import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import ipc_child_procs as child  # noqa: E402
+import ipc_child_procs as child
 
-from semslam.ipc.codec import decode, encode  # noqa: E402
-from semslam.ipc.errors import KeyframeMissingError, TransportError  # noqa: E402
-from semslam.ipc.keyframe_store import KeyframeStore, keyframe_arrays, read_keyframe  # noqa: E402
-from semslam.ipc.messages import KeyframeMsg  # noqa: E402
-from semslam.ipc.segment import list_segments, sweep_segments  # noqa: E402
+from semslam.ipc.codec import decode, encode
+from semslam.ipc.errors import KeyframeMissingError, TransportError
+from semslam.ipc.keyframe_store import KeyframeStore, keyframe_arrays, read_keyframe
+from semslam.ipc.messages import KeyframeMsg
+from semslam.ipc.segment import list_segments, sweep_segments
 
 H, W = 480, 640
 KF_BYTES = 1024 + H * W * (3 + 4 + 4)  # header + rgb + depth + semantic (all 64-aligned at this size)

@@ -13,14 +13,14 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import ipc_child_procs as child  # noqa: E402
+import ipc_child_procs as child
 
-from semslam.ipc.config import TransportConfig  # noqa: E402
-from semslam.ipc.control import ControlHub  # noqa: E402
-from semslam.ipc.endpoints import Endpoints  # noqa: E402
-from semslam.ipc.errors import SendTimeoutError  # noqa: E402
-from semslam.ipc.messages import DoneMsg, HeartbeatMsg, StatsMsg  # noqa: E402
-from semslam.ipc.node import Node, stop_applies  # noqa: E402
+from semslam.ipc.config import TransportConfig
+from semslam.ipc.control import ControlHub
+from semslam.ipc.endpoints import Endpoints
+from semslam.ipc.errors import SendTimeoutError
+from semslam.ipc.messages import DoneMsg, HeartbeatMsg, StatsMsg
+from semslam.ipc.node import Node, stop_applies
 
 
 @pytest.fixture(params=["ipc", "tcp"])
@@ -75,7 +75,10 @@ def test_child_ignores_sigint_and_stops_on_sigterm(endpoints):
     cfg = TransportConfig(scheme=endpoints.scheme, heartbeat_period_s=0.2)
     with ControlHub(endpoints, cfg) as hub:
         ctx = mp.get_context("spawn")
-        p = ctx.Process(target=child.counting_node_main, args=(endpoints.to_dict(), {"scheme": endpoints.scheme, "heartbeat_period_s": 0.2}))
+        p = ctx.Process(
+            target=child.counting_node_main,
+            args=(endpoints.to_dict(), {"scheme": endpoints.scheme, "heartbeat_period_s": 0.2}),
+        )
         p.start()
         try:
             first = _wait_for(hub, HeartbeatMsg, timeout_s=60)

@@ -15,12 +15,12 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import ipc_child_procs as child  # noqa: E402
-import orphan_child_procs as orphan  # noqa: E402
+import ipc_child_procs as child
+import orphan_child_procs as orphan
 
-from semslam.ipc.config import TransportConfig  # noqa: E402
-from semslam.ipc.endpoints import Endpoints, find_stale_runs, make_run_id, sweep_stale_runs  # noqa: E402
-from semslam.ipc.segment import Segment, list_segments, segment_exists, unlink_segment  # noqa: E402
+from semslam.ipc.config import TransportConfig
+from semslam.ipc.endpoints import Endpoints, find_stale_runs, make_run_id, sweep_stale_runs
+from semslam.ipc.segment import Segment, list_segments, segment_exists, unlink_segment
 
 PREFIX = "sstest"  # a transport.shm_prefix of the tests' own: other runs on the machine are never touched
 DEAD, LIVE = 999_999_001, 999_999_002
@@ -66,7 +66,11 @@ def test_stale_runs_are_found_by_prefix_and_dead_owner(tmp_path):
         assert swept[0].folders == [str(tmp_path / f"ss-0123abcd-p{DEAD}-x1y2")]
         assert not segment_exists(f"{PREFIX}-0123abcd-p{DEAD}-ring-frames")
         assert not (tmp_path / f"ss-0123abcd-p{DEAD}-x1y2").exists()
-        for name in (f"{PREFIX}-0123abcd-p{LIVE}-ring-frames", f"{PREFIX}-handmade-kf1", f"{PREFIX}-4567cdef-p{DEAD}-kf3"):
+        for name in (
+            f"{PREFIX}-0123abcd-p{LIVE}-ring-frames",
+            f"{PREFIX}-handmade-kf1",
+            f"{PREFIX}-4567cdef-p{DEAD}-kf3",
+        ):
             assert segment_exists(name), name
         assert (tmp_path / f"ss-0123abcd-p{LIVE}-x1y2").is_dir() and held.is_dir()
         # once the orphans are gone (the lock is free) the run is stale too

@@ -17,15 +17,15 @@ import pytest
 import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import ipc_child_procs as child  # noqa: E402
+import ipc_child_procs as child
 
-from semslam.data.frame import RGBDFrame  # noqa: E402
-from semslam.ipc.arrays import to_array  # noqa: E402
-from semslam.ipc.codec import decode, encode  # noqa: E402
-from semslam.ipc.convert import frame_from_message, frame_to_message  # noqa: E402
-from semslam.ipc.errors import RingTimeoutError, SegmentMissingError, StaleSlotError, TransportError  # noqa: E402
-from semslam.ipc.segment import Segment, list_segments, segment_exists, sweep_segments  # noqa: E402
-from semslam.ipc.shm import FrameRing  # noqa: E402
+from semslam.data.frame import RGBDFrame
+from semslam.ipc.arrays import to_array
+from semslam.ipc.codec import decode, encode
+from semslam.ipc.convert import frame_from_message, frame_to_message
+from semslam.ipc.errors import RingTimeoutError, SegmentMissingError, StaleSlotError, TransportError
+from semslam.ipc.segment import Segment, list_segments, segment_exists, sweep_segments
+from semslam.ipc.shm import FrameRing
 
 H, W = 480, 640
 

@@ -114,7 +114,9 @@ def test_user_cubes_stay_where_given_and_the_lost_keyframe_goes_to_the_nearest()
     T = _look([0.5, 0.0, 1.4], 0.0, pitch=0.0)
     r = m.add_keyframe(0, 0, 0.0, T, INTR, _box_depth(T, (-2.4, -2.0, 0.0), (7.4, 2.0, 2.8)))
     assert r.start_workers and not r.deferred  # placed from the start
-    assert np.allclose(m.cube(0, (1, 0, 0)).center, [5.0, 0.0, 1.4]) and np.allclose(m.cube(0, (1, 0, 0)).T_map_grid, np.eye(4))
+    assert np.allclose(m.cube(0, (1, 0, 0)).center, [5.0, 0.0, 1.4]) and np.allclose(
+        m.cube(0, (1, 0, 0)).T_map_grid, np.eye(4)
+    )
     far = _look([30.0, 0.0, 1.4], 0.0, pitch=0.0)
     r = m.add_keyframe(1, 0, 1.0, far, INTR, _box_depth(far, (25.0, -2.0, 0.0), (35.0, 2.0, 2.8)))
     assert r.nearest == [1] and m.subspaces_of(1) == [(1, 0, 0)]

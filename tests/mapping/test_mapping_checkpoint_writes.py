@@ -9,10 +9,10 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_mapping_checkpoint import trained_mapper  # noqa: E402
+from test_mapping_checkpoint import trained_mapper
 
-from semslam.mapping.checkpoint import CheckpointError, CheckpointWriteError, save_checkpoint  # noqa: E402
-from semslam.writes import WriteError  # noqa: E402
+from semslam.mapping.checkpoint import CheckpointError, CheckpointWriteError, save_checkpoint
+from semslam.writes import WriteError
 
 
 def test_torch_save_failure_is_typed_and_leaves_the_last_good_checkpoint(tmp_path, monkeypatch):

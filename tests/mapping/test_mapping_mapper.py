@@ -10,8 +10,15 @@ from scipy.spatial.transform import Rotation
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics, make_T
 from semslam.mapping.config import MappingConfig
-from semslam.mapping.mapper import (Mapper, MapperError, compute_losses, depth_edge_pixels, keyframe_weights, lr_at,
-                                    pose_correction)
+from semslam.mapping.mapper import (
+    Mapper,
+    MapperError,
+    compute_losses,
+    depth_edge_pixels,
+    keyframe_weights,
+    lr_at,
+    pose_correction,
+)
 
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
 
@@ -49,12 +56,26 @@ def cast(T, half=1.0, c=np.zeros(3), r=0.35):
 
 
 def poses(n=6):
-    return [look_at(np.array([0.7 * np.cos(a), 0.1, 0.7 * np.sin(a)]), np.zeros(3)) for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]
+    return [
+        look_at(np.array([0.7 * np.cos(a), 0.1, 0.7 * np.sin(a)]), np.zeros(3))
+        for a in np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ]
 
 
 def small_cfg(**kw) -> MappingConfig:
-    base = dict(profile="cpu", rays_per_step=256, hash_levels=8, hash_log2_table_size=12, hash_finest_resolution=96,
-                n_uniform=8, n_band=12, lr_warmup_iters=10, recent_fraction=0.0, render_coarse_samples=48, render_fine_samples=16)
+    base = dict(
+        profile="cpu",
+        rays_per_step=256,
+        hash_levels=8,
+        hash_log2_table_size=12,
+        hash_finest_resolution=96,
+        n_uniform=8,
+        n_band=12,
+        lr_warmup_iters=10,
+        recent_fraction=0.0,
+        render_coarse_samples=48,
+        render_fine_samples=16,
+    )
     base.update(kw)
     return MappingConfig(**base)
 
@@ -113,7 +134,11 @@ def test_profiles_resolve():
     cpu = MappingConfig().resolved("cpu")
     assert cpu.profile == "cpu" and cpu.hash_log2_table_size == 16
     paper = MappingConfig().resolved("cuda")
-    assert paper.profile == "paper" and (paper.hash_levels, paper.hash_log2_table_size, paper.hash_features_per_level) == (16, 19, 2)
+    assert paper.profile == "paper" and (
+        paper.hash_levels,
+        paper.hash_log2_table_size,
+        paper.hash_features_per_level,
+    ) == (16, 19, 2)
     # explicit values win over the profile
     assert MappingConfig(profile="paper", rays_per_step=7).resolved("cpu").rays_per_step == 7
 

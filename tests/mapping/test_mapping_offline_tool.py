@@ -54,10 +54,19 @@ def test_map_offline_writes_every_output(tmp_path):
     assert m2["heldout"]["depth_l1_cm"] == pytest.approx(m["heldout"]["depth_l1_cm"], rel=1e-3)
     assert m2["heldout"]["semantic"]["miou"] == pytest.approx(m["heldout"]["semantic"]["miou"], abs=0.5)
     # a checkpoint of another network size is a one-line error
-    rc = tool.main([
-        "--dataset", "synthetic/small", "--output", str(tmp_path / "bad"), "--from-checkpoint", str(out / "checkpoint.pt"),
-        "--mapping", "hash_log2_table_size=10", "--no-progress",
-    ])
+    rc = tool.main(
+        [
+            "--dataset",
+            "synthetic/small",
+            "--output",
+            str(tmp_path / "bad"),
+            "--from-checkpoint",
+            str(out / "checkpoint.pt"),
+            "--mapping",
+            "hash_log2_table_size=10",
+            "--no-progress",
+        ]
+    )
     assert rc == 2
 
 
@@ -67,6 +76,8 @@ def test_map_offline_bad_input_is_one_line(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("map_offline: error: ") and len(err) == 1
-    rc = tool.main(["--dataset", "synthetic/small", "--output", str(tmp_path / "y"), "--mapping", "nokey=1", "--no-progress"])
+    rc = tool.main(
+        ["--dataset", "synthetic/small", "--output", str(tmp_path / "y"), "--mapping", "nokey=1", "--no-progress"]
+    )
     assert rc == 2
     assert "unknown config key 'mapping.nokey'" in capsys.readouterr().err

@@ -9,10 +9,9 @@ from scipy.spatial.transform import Rotation
 from semslam.config.typed import from_dict
 from semslam.data.frame import RGBDFrame
 from semslam.errors import ConfigError, DatasetError
-from semslam.geometry import invert_T, is_rigid, make_T
+from semslam.geometry import invert_T, is_rigid, make_T, rotation_angle_deg
 from semslam.tracking.base import MapEventKind, TrackState
 from semslam.tracking.config import GtTrackerConfig, TrackingConfig
-from semslam.geometry import rotation_angle_deg
 from semslam.tracking.gt import GtTracker
 
 

@@ -175,7 +175,7 @@ def test_end_to_end_7scenes(tmp_path, redkitchen_dir):
     proc = subprocess.run([sys.executable, "-c", _SEVEN_SCENES_RUN, str(redkitchen_dir), str(tmp_path)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    res = json.loads(next(l for l in proc.stdout.splitlines() if l.startswith("RESULT "))[7:])
+    res = json.loads(next(line for line in proc.stdout.splitlines() if line.startswith("RESULT "))[7:])
     assert res["tracked"] == res["frames"] == 90 == res["traj"]
     assert res["keyframes"][0] == 0 and len(res["keyframes"]) >= 5 and res["keyframes"] == res["kf_poses"]
     assert res["events"] == 0

@@ -43,7 +43,9 @@ def test_integer_where_real_is_needed(tmp_path):
 
 def test_missing_parameter_and_bad_files(tmp_path):
     bad = tmp_path / "missing.yaml"
-    bad.write_text("\n".join(l for l in settings_text(KINECT, OrbSettings()).splitlines() if "nFeatures" not in l) + "\n")
+    bad.write_text(
+        "\n".join(line for line in settings_text(KINECT, OrbSettings()).splitlines() if "nFeatures" not in line) + "\n"
+    )
     with pytest.raises(ConfigError, match="lacks the required parameter ORBextractor.nFeatures"):
         validate_settings(bad)
     with pytest.raises(ConfigError, match="does not exist"):

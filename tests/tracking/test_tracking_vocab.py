@@ -122,7 +122,13 @@ def test_orb_descriptors_on_a_drawn_image():
     rng = np.random.default_rng(0)
     for _ in range(40):
         x, y = rng.integers(0, 300), rng.integers(0, 220)
-        cv2.rectangle(img, (int(x), int(y)), (int(x + rng.integers(5, 40)), int(y + rng.integers(5, 40))), int(rng.integers(60, 255)), -1)
+        cv2.rectangle(
+            img,
+            (int(x), int(y)),
+            (int(x + rng.integers(5, 40)), int(y + rng.integers(5, 40))),
+            int(rng.integers(60, 255)),
+            -1,
+        )
     d = orb_descriptors(img, n_features=300)
     assert d.dtype == np.uint8 and d.shape[1] == 32 and 50 < len(d) <= 300
 

@@ -16,8 +16,8 @@ import rerun as rr
 
 from semslam.config.typed import from_dict
 from semslam.errors import ConfigError
-from semslam.keyframes.cube import Cube
 from semslam.geometry import Intrinsics, make_T
+from semslam.keyframes.cube import Cube
 from semslam.semantics.palette import Palette
 from semslam.viz import paths
 from semslam.viz.config import ViewerConfig

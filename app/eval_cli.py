@@ -32,6 +32,7 @@ from semslam.eval.trajectory import (
     read_tum,
     rpe,
 )
+from semslam_app import runfolder
 
 PROG = "semslam-eval"
 
@@ -52,14 +53,12 @@ class Row:
 
 def map_ids(run: Path, traj: Trajectory) -> np.ndarray:
     """Map id ``(N,)`` of each pose of ``traj``: the nearest-in-time frame's in frames.txt (all 0 without it)."""
-    from semslam_app import runfolder
-
     rows = runfolder.read_frames(run)
     return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), np.array([r[2] for r in rows], dtype=np.int64))
 
 
 def _monocular(run: Path) -> bool:
-    cfg = run / "config.yaml"
+    cfg = run / runfolder.CONFIG
     if not cfg.is_file():
         return False
     import yaml
@@ -88,10 +87,10 @@ def load_run(run: Path, reference: Optional[Path] = None, align: Optional[str] =
     run = Path(run)
     if not run.is_dir():
         raise DatasetError(f"run folder '{run}' does not exist")
-    traj_path = run / "trajectory.txt"
+    traj_path = run / runfolder.TRAJECTORY
     if not traj_path.is_file():
-        raise DatasetError(f"run folder '{run}' has no trajectory.txt")
-    ref_path = Path(reference) if reference is not None else run / "reference.txt"
+        raise DatasetError(f"run folder '{run}' has no {runfolder.TRAJECTORY}")
+    ref_path = Path(reference) if reference is not None else run / runfolder.REFERENCE
     if not ref_path.is_file():
         raise DatasetError(f"reference trajectory '{ref_path}' does not exist (give --reference PATH)")
     est = read_tum(traj_path)
@@ -124,14 +123,14 @@ def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[st
     ref, est, maps = t.reference, t.estimate, t.maps
     per_map = ate_per_map(ref, est, maps, t.align, max_diff)  # type: ignore[arg-type]
     if not per_map:
-        raise DatasetError(f"'{run / 'trajectory.txt'}' has fewer than 3 poses per map: nothing to evaluate")
+        raise DatasetError(f"'{run / runfolder.TRAJECTORY}' has fewer than 3 poses per map: nothing to evaluate")
     several = len(np.unique(maps)) > 1
     rows = [_row(f"map {m}" if several else "frames", ref, est.subset(np.flatnonzero(maps == m)), res, max_diff, delta)
             for m, res in per_map.items()]
     if len(rows) > 1:
         s = pooled_stats(per_map)
         rows.append(Row("all maps", s.n, len(ref), t.align, s, None, None, float("nan")))
-    for name, fname in (("keyframes", "keyframes.txt"), ("online", "trajectory_online.txt")):
+    for name, fname in (("keyframes", runfolder.KEYFRAMES), ("online", runfolder.TRAJECTORY_ONLINE)):
         p = run / fname
         if p.is_file() and not several:
             other = read_tum(p)
@@ -208,7 +207,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         run = Path(args.run)
         rows, per_map = evaluate_run(run, args.reference, args.align, args.max_diff, args.delta)
         print(format_table(rows))
-        plot = plot_top_view(Path(args.plot) if args.plot else run / "trajectory.png", per_map, run.name)
+        plot = plot_top_view(Path(args.plot) if args.plot else run / runfolder.TRAJECTORY_PLOT, per_map, run.name)
         print(f"plot: {plot}")
         if args.json:
             out = [

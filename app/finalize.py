@@ -26,11 +26,11 @@ def map_cubes(run: Path, log) -> Dict[int, List[Tuple[Cube, Path]]]:
     said in run.log and left out."""
     out: Dict[int, List[Tuple[Cube, Path]]] = {}
     for map_id, sub, folder in runfolder.subspace_folders(run):
-        state = folder / "worker.json"
+        state = folder / runfolder.WORKER_STATE
         try:
             cube = Cube.from_dict(json.loads(state.read_text()))
         except (OSError, ValueError, KeyError, TypeError) as e:
-            log(f"subspace {map_id}/{sub}: no usable worker.json ({type(e).__name__}: {e}): left out")
+            log(f"subspace {map_id}/{sub}: no usable {runfolder.WORKER_STATE} ({type(e).__name__}: {e}): left out")
             continue
         out.setdefault(map_id, []).append((cube, folder))
     return out
@@ -65,7 +65,7 @@ def merge_run_meshes(
     for m, d in merged.items() if export else ():
         for name, mesh in d.items():
             if len(merged) > 1:
-                mesh.export(run / "maps" / str(m) / name)
+                mesh.export(runfolder.map_dir(run, m) / name)
             if m == main:
                 mesh.export(run / name)
     mesh = merged[main].get(runfolder.MESH)

@@ -12,9 +12,17 @@ Layout (``--output``)::
     reference.txt            the dataset's reference poses (TUM), when it has them
     maps/<map>/<subspace>/{checkpoint.pt, mesh.ply, mesh_semantic.ply}
                              sub-meshes in the subspace's local frame (t_S = t_G - c)
+    maps/<map>/<subspace>/worker.json
+                             the worker's cube (centre, edge, margin, grid frame)
+    maps/<map>/{mesh.ply, mesh_semantic.ply}
+                             a map's merged meshes (runs with several maps)
     mesh.ply, mesh_semantic.ply   merged global meshes of the main map
+    spill/                   keyframes spilled past the shared-memory budget
     recording.rrd            the viewer's recording (viewer mode ``save``)
     metrics.json
+    trajectory.png           the top view ``semslam-eval`` plots (not part of a run)
+
+Every file name above is a constant here; the app and the tools name them through these.
 
 Every writer here reports a failure (full disk, read-only, permission) as a ``WriteError`` naming
 the file, and leaves no temporary file behind; ``remove_temporary`` sweeps those of processes
@@ -35,6 +43,7 @@ import numpy as np
 from semslam.geometry import tum_from_T
 from semslam.writes import WriteError, failure_reason, writing
 
+CONFIG = "config.yaml"
 PROCESSES_JSON = "processes.json"
 RUN_LOG = "run.log"
 TRAJECTORY = "trajectory.txt"
@@ -47,11 +56,23 @@ RECORDING = "recording.rrd"
 MESH = "mesh.ply"
 MESH_SEMANTIC = "mesh_semantic.ply"
 CHECKPOINT = "checkpoint.pt"
+#: a mapper worker's state in its subspace folder: its cube, read by the final phase
+WORKER_STATE = "worker.json"
+#: the tracker's folder of keyframes spilled past the shared-memory budget
+SPILL = "spill"
+MAPS = "maps"
+#: what ``semslam-eval`` plots by default
+TRAJECTORY_PLOT = "trajectory.png"
+
+
+def map_dir(run: Path, map_id: int) -> Path:
+    """``maps/<map>`` of a run folder."""
+    return Path(run) / MAPS / str(int(map_id))
 
 
 def subspace_dir(run: Path, map_id: int, subspace: str) -> Path:
     """``maps/<map>/<subspace>`` of a run folder."""
-    return Path(run) / "maps" / str(int(map_id)) / subspace
+    return map_dir(run, map_id) / subspace
 
 
 def write_atomic(path: Path, text: str) -> None:
@@ -96,14 +117,14 @@ def write_tum(path: Path, rows: Iterable[Tuple[float, np.ndarray]]) -> int:
 
 def map_megabytes(run: Path) -> float:
     """Size on disk of every checkpoint of the run, in MB (10^6 bytes)."""
-    total = sum(p.stat().st_size for p in (Path(run) / "maps").glob(f"*/*/{CHECKPOINT}"))
+    total = sum(p.stat().st_size for p in (Path(run) / MAPS).glob(f"*/*/{CHECKPOINT}"))
     return total / 1e6
 
 
 def subspace_folders(run: Path) -> List[Tuple[int, str, Path]]:
     """``(map_id, subspace, folder)`` of every worker folder of the run, sorted."""
     out = []
-    maps = Path(run) / "maps"
+    maps = Path(run) / MAPS
     if not maps.is_dir():
         return out
     for mdir in maps.iterdir():
@@ -225,10 +246,6 @@ def remove_temporary(run: Path) -> List[Path]:
     return removed
 
 
-CONFIG = "config.yaml"
-#: the tracker's folder of keyframes spilled past the shared-memory budget
-SPILL = "spill"
-MAPS = "maps"
 #: files that mark a folder as holding a run (the first ones each run writes)
 RUN_MARKERS = (CONFIG, RUN_LOG, PROCESSES_JSON, METRICS)
 #: every entry of the run layout: what ``clear_run`` removes (other files in the folder stay)

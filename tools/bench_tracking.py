@@ -129,14 +129,17 @@ def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_fra
     if proc.returncode != 0:
         res["app_error"] = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
         return res
-    metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
+    from semslam_app import runfolder
+
+    metrics_path = out / runfolder.METRICS
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     run = metrics.get("run", {})
     res["app_ms_per_frame"] = run.get("track_ms_per_frame")
     res["app_dropped_frames"] = run.get("dropped_frames")
     res["app_frames"] = run.get("frames")
     res["app_tracked"] = run.get("tracked")
     res["app_loop_closures"] = run.get("loop_closures")
-    if (out / "reference.txt").is_file() and (out / "trajectory.txt").is_file():
+    if (out / runfolder.REFERENCE).is_file() and (out / runfolder.TRAJECTORY).is_file():
         from semslam_app.eval_cli import evaluate_run
 
         rows, _ = evaluate_run(out)

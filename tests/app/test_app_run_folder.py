@@ -208,3 +208,46 @@ def test_full_and_read_only_disks_are_named(small_disk):
     subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
     with pytest.raises(WriteError, match=rf"cannot write {small_disk}/run: Read-only file system"):
         prepare_run_folder(str(small_disk / "run"), _cfg())
+
+
+# files being edited on another branch, which still spell a name out (to be cleared with that work)
+_NOT_YET_THROUGH_RUNFOLDER = {"mapper_node.py"}
+
+
+def _layout_names():
+    return {v for k, v in vars(runfolder).items() if k.isupper() and isinstance(v, str)}
+
+
+def test_run_folder_names_are_spelled_only_in_runfolder():
+    import ast
+
+    app = Path(runfolder.__file__).parent
+    names = _layout_names()
+    assert {"worker.json", "config.yaml", "trajectory.txt", "maps"} <= names
+    spelled = []
+    for path in sorted(app.glob("*.py")):
+        if path.name in {"runfolder.py", *_NOT_YET_THROUGH_RUNFOLDER}:
+            continue
+        tree = ast.parse(path.read_text())
+        # a folder name counts where it is joined onto a path ("maps" is also a metrics key)
+        joined = {id(n.right) for n in ast.walk(tree) if isinstance(n, ast.BinOp) and isinstance(n.op, ast.Div)}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and node.value in names and ("." in node.value or id(node) in joined):
+                spelled.append(f"{path.name}:{node.lineno}: {node.value!r}")
+    assert not spelled, "use the runfolder constants: " + ", ".join(spelled)
+
+
+def test_worker_state_is_the_file_the_workers_write_and_the_final_phase_reads(tmp_path):
+    from semslam.keyframes.cube import Cube
+    from semslam_app import mapper_node
+    from semslam_app.finalize import map_cubes
+
+    assert mapper_node.STATE_FILE == runfolder.WORKER_STATE
+    cube = Cube(key=(0, 0, 0), center=(1.0, 0.0, 0.0), size=2.0, margin=0.1)
+    folder = runfolder.subspace_dir(tmp_path, 0, "0_0_0")
+    folder.mkdir(parents=True)
+    runfolder.write_json_atomic(folder / runfolder.WORKER_STATE, cube.to_dict())
+    lines = []
+    found = map_cubes(tmp_path, lines.append)
+    assert [c.to_dict() for c, _ in found[0]] == [cube.to_dict()] and found[0][0][1] == folder and not lines
+    assert runfolder.map_dir(tmp_path, 0) == folder.parent == tmp_path / runfolder.MAPS / "0"

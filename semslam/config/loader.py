@@ -12,8 +12,18 @@ from semslam.config.schema import Config
 from semslam.config.typed import Origins, from_dict, to_dict
 from semslam.errors import ConfigError
 
-#: The project's config folder (configs/ at the repository root).
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+def find_config_dir(package_dir: Path = Path(__file__).resolve().parents[1]) -> Path:
+    """The project's config folder: ``semslam/configs`` where semslam is installed from a wheel
+    (``configs/`` ships as the package data of ``semslam.configs``, see pyproject.toml), else the
+    ``configs/`` beside the package in the source checkout it is imported from (an editable install,
+    the tests)."""
+    packaged = package_dir / "configs"
+    return packaged if packaged.is_dir() else package_dir.parent / "configs"
+
+
+#: The project's config folder (``find_config_dir``).
+CONFIG_DIR = find_config_dir()
 
 
 def resolve_config_path(name: Union[str, Path]) -> Path:

@@ -27,17 +27,16 @@ class RuntimeConfig:
     instructions of the workers' torch CPU kernels (``ATEN_CPU_CAPABILITY``: ``avx2``, ``avx512``,
     ``default``; ``native`` = what the CPU has) in ``realtime`` runs, where the tracker must keep its
     pace (a lossless run waits for training, which then keeps every instruction): AVX-512 code in a
-    worker slowed the tracker beside it (7-Scenes, 2 cores: the app's tracker at a mean 42.4
-    ms/frame and 75 frames dropped over 7 runs, against 36.9 ms and 47 dropped over 9 runs with
-    ``avx2``), for 0-14 % less training throughput.
+    worker slows the tracker beside it more than AVX2 code (the README's Tracking section has the
+    measurements).
 
     ``realtime_mapping``: ``concurrent`` trains while frames arrive; ``yield`` trains only once no
     frame arrived for ``yield_idle_s`` (a pause, the end of the sequence): tracking then keeps a
     small CPU to itself, and the map lags behind.
 
     Source: ``preload`` reads and decodes every frame before the first is played, as a camera
-    would hand over decoded frames (decoding a 640x480 PNG pair costs ~40 % of a core at 30 fps
-    here); it refuses a sequence that needs more than half of the available memory.
+    would hand over decoded frames (decoding costs the source a share of a core at 30 fps); it
+    refuses a sequence that needs more than half of the available memory.
 
     The idle policy (``worker_nice``, ``worker_sched_idle``) applies in ``realtime`` runs only: in a
     lossless run the tracker waits for the workers, so starving them would only stall the run
@@ -53,8 +52,7 @@ class RuntimeConfig:
     """
 
     realtime: bool = False
-    # the Quick-start budget: synthetic/room0 (73 keyframes, 2 networks) in about 16 minutes on
-    # 2 cores, 10.5 of them tracking and mapping the frames, 4.5 refining, 1 evaluating
+    # the Quick-start run's budget (the README's Budgets paragraph says what it buys)
     iterations_per_keyframe: int = 50
     final_iterations: int = 3000
     idle_training: bool = True

@@ -6,8 +6,10 @@ the Instant-NGP spatial hash ``(x * 1) xor (y * 2654435761) xor (z * 805459861) 
 
 Speed: PyTorch's own backward of a large gather is slow on CPU (it dominated a training step), so
 the lookup is a custom ``autograd.Function`` whose backward scatter-adds the weighted output
-gradient into the table with ``index_add_``. The positions receive no gradient from this function
-(normals and eikonal terms use finite differences of the SDF).
+gradient into the table with ``index_add_``. Points that require a gradient (a keyframe pose being
+refined) get one through differentiable trilinear weights: the backward then also returns the
+weights' gradient (the corner features), which costs more; other points get their weights without
+autograd. Normals and eikonal terms use finite differences of the SDF either way.
 """
 
 from __future__ import annotations

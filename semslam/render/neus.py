@@ -1,4 +1,4 @@
-"""NeuS discrete volume rendering (DESIGN.md point 4).
+"""NeuS discrete volume rendering, as the paper renders its SDF.
 
 For samples ``p_0 .. p_{S-1}`` along a ray, interval ``i`` (between ``p_i`` and ``p_{i+1}``) has
 ``alpha_i = max((Phi_s(f_i) - Phi_s(f_{i+1})) / Phi_s(f_i), 0)`` with ``Phi_s(x) = sigmoid(s x)``,

@@ -1,4 +1,4 @@
-"""Class id <-> colour: the paper learns semantics as colours (DESIGN.md point 7).
+"""Class id <-> colour: the paper learns semantics as colours.
 
 Label maps become colour maps through a palette (id 0 = unknown = black), the semantic head
 learns them like RGB, and rendered colours go back to labels by the nearest palette colour.

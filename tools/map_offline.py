@@ -21,7 +21,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -173,29 +173,42 @@ def heldout_metrics(mapper: Mapper, ds, held: List[int], palette: Palette, sourc
     return block
 
 
-def run(args) -> Dict:
-    out_dir = Path(args.output)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if args.keyframe_every < 1 or args.eval_every < 1:
-        raise SemslamError("--keyframe-every and --eval-every must be >= 1")
-    configure_cpu(args.threads)
-    cfg = mapping_config(args)  # config errors before any data is read
+def _log(msg: str) -> None:
+    print(f"[{PROG}] {msg}", file=sys.stderr, flush=True)
+
+
+def open_posed_dataset(args):
+    """The dataset of ``args`` (with ``--dataset-option`` and ``--max-frames``), which must have
+    reference poses."""
     opts = _kv(args.dataset_option, "--dataset-option")
     if args.max_frames is not None:
         opts["max_frames"] = args.max_frames
     ds = open_dataset(args.dataset, root=args.data_root, format=args.format, **opts)
     if not ds.has_poses:
         raise DatasetError(f"dataset '{args.dataset}' has no reference poses: offline mapping needs them")
-    n = len(ds)
-    kf_idx = list(range(0, n, args.keyframe_every))
-    held = [i for i in range(n) if i % args.keyframe_every != 0][:: args.eval_every]
-    intr = ds.intrinsics
-    log = lambda msg: print(f"[{PROG}] {msg}", file=sys.stderr, flush=True)  # noqa: E731
-    log(f"{ds!r}: {len(kf_idx)} keyframes, {len(held)} held-out frames to evaluate")
+    return ds
 
-    # --- labels and palette -----------------------------------------------------------------
+
+def split_frames(n: int, keyframe_every: int, eval_every: int) -> Tuple[List[int], List[int]]:
+    """Keyframes (every ``keyframe_every``-th of ``n`` frames) and held-out frames (every
+    ``eval_every``-th of the others)."""
+    keyframes = list(range(0, n, keyframe_every))
+    held = [i for i in range(n) if i % keyframe_every != 0][::eval_every]
+    return keyframes, held
+
+
+class Labels(NamedTuple):
+    """What the map learns semantics from: the label ``source`` (``semslam.semantics.labels``), the
+    ``palette`` its ids are coloured with, and whether the dataset has labels of its own."""
+
+    source: Any
+    palette: Palette
+    has_gt_labels: bool
+
+
+def label_setup(args, ds, kf_frames) -> Labels:
+    """The label source of ``--labels`` over the dataset's classes (or the largest keyframe id)."""
     class_names = getattr(ds, "class_names", None)
-    kf_frames = [ds[i] for i in kf_idx]
     has_gt_labels = any(f.semantic is not None for f in kf_frames)
     if class_names is not None:
         num_classes = len(class_names)
@@ -205,25 +218,49 @@ def run(args) -> Dict:
         args.labels, inconsistency=InconsistencyConfig(seed=args.seed), num_classes=num_classes,
         raw_indices=getattr(ds, "raw_indices", None),
     )
-    palette = Palette.create(max(num_classes, 2), names=None)
+    return Labels(source, Palette.create(max(num_classes, 2), names=None), has_gt_labels)
 
-    # --- mapper -----------------------------------------------------------------------------
+
+class Scene(NamedTuple):
+    """The mapper over the keyframes' observed bounds ``bmin, bmax: (3,)``, with the keyframes'
+    ``poses: (K, 4, 4)`` and ``depths`` (K of (H, W)); ``has_sem``: it got semantic colour maps."""
+
+    mapper: Mapper
+    bmin: np.ndarray
+    bmax: np.ndarray
+    poses: np.ndarray
+    depths: List[np.ndarray]
+    has_sem: bool
+
+
+def build_mapper(cfg: MappingConfig, args, intr, kf_idx: List[int], kf_frames, labels: Labels) -> Scene:
+    """A mapper over the keyframes' observed bounds, holding every keyframe."""
     poses = np.stack([f.T_world_cam for f in kf_frames])
     depths = [f.depth for f in kf_frames]
     margin = max(0.15, 2 * cfg.truncation)
     bmin, bmax = observed_bounds(depths, poses, intr, margin=margin)
     centre = 0.5 * (bmin + bmax)
     mapper = Mapper(cfg, intr, bmin, bmax, centre=centre, device=args.device, seed=args.seed)
+    palette = labels.palette
     has_sem = False
     for i, f in zip(kf_idx, kf_frames):
-        lab = source.labels(f)
+        lab = labels.source.labels(f)
         sem_rgb = palette.encode(np.clip(lab, 0, palette.num_classes - 1)) if lab is not None else None
         has_sem = has_sem or sem_rgb is not None
         mapper.add_keyframe(i, f.rgb, f.depth, f.T_world_cam, sem_rgb)
-    log(f"bounds {np.round(bmin, 2).tolist()} .. {np.round(bmax, 2).tolist()}, profile {mapper.cfg.profile}, "
-        f"{mapper.num_parameters} parameters, device {mapper.device}")
+    _log(f"bounds {np.round(bmin, 2).tolist()} .. {np.round(bmax, 2).tolist()}, profile {mapper.cfg.profile}, "
+         f"{mapper.num_parameters} parameters, device {mapper.device}")
+    return Scene(mapper, bmin, bmax, poses, depths, has_sem)
 
-    # --- training (the timed part) ----------------------------------------------------------
+
+def _shows_progress(args) -> bool:
+    return not args.no_progress and not args.from_checkpoint
+
+
+def train(mapper: Mapper, args) -> float:
+    """Train for ``--minutes`` of wall time (and at most ``--max-iterations``), or load
+    ``--from-checkpoint`` without training; returns the training seconds (the earlier run's for a
+    checkpoint)."""
     budget = args.minutes * 60.0
     trained_s = None
     if args.from_checkpoint:
@@ -232,9 +269,9 @@ def run(args) -> Dict:
         prior = Path(args.from_checkpoint).with_name("train.json")
         trained_s = json.loads(prior.read_text()).get("seconds", 0.0) if prior.is_file() else 0.0
         budget = 0.0
-        log(f"loaded {args.from_checkpoint} ({mapper.iterations} iterations, {trained_s} s of training)")
+        _log(f"loaded {args.from_checkpoint} ({mapper.iterations} iterations, {trained_s} s of training)")
     bar = None
-    if not args.no_progress and not args.from_checkpoint:
+    if _shows_progress(args):
         from tqdm import tqdm
 
         bar = tqdm(total=round(budget), unit="s", desc="training", file=sys.stderr, dynamic_ncols=True)
@@ -254,47 +291,51 @@ def run(args) -> Dict:
     train_seconds = time.perf_counter() - t0 if trained_s is None else float(trained_s)
     if bar is not None:
         bar.close()
-    log(f"trained {mapper.iterations} iterations in {train_seconds:.0f} s"
-        + (f" (last loss {last.loss:.4f}: {', '.join(f'{k} {v:.4f}' for k, v in last.terms.items())})" if last else ""))
+    terms = f" (last loss {last.loss:.4f}: {', '.join(f'{k} {v:.4f}' for k, v in last.terms.items())})" if last else ""
+    _log(f"trained {mapper.iterations} iterations in {train_seconds:.0f} s{terms}")
+    return train_seconds
 
-    # --- checkpoint -------------------------------------------------------------------------
+
+def save_map(mapper: Mapper, out_dir: Path, train_seconds: float):
+    """``checkpoint.pt`` and ``train.json`` (what ``--from-checkpoint`` reports for this map)."""
     info = save_checkpoint(mapper, out_dir / "checkpoint.pt")
-    # what --from-checkpoint reports for this map
     (out_dir / "train.json").write_text(
         json.dumps({"iterations": mapper.iterations, "seconds": round(train_seconds, 1)}) + "\n"
     )
+    return info
 
-    # --- held-out evaluation ----------------------------------------------------------------
-    heldout = heldout_metrics(mapper, ds, held, palette, source, has_sem=has_sem, has_gt_labels=has_gt_labels,
-                              max_distance=args.max_distance, grids_dir=out_dir, grids=args.grids,
-                              progress=bar is not None)
 
-    # --- meshes -----------------------------------------------------------------------------
-    log("extracting meshes...")
-    mesh = extract_mesh(mapper.sdf, bmin, bmax, args.mesh_voxel)
+def write_meshes(scene: Scene, intr, palette: Palette, voxel: float, out_dir: Path):
+    """``mesh.ply`` and ``mesh_semantic.ply`` of the map, cut to the keyframes' frusta; returns the
+    uncoloured mesh."""
+    _log("extracting meshes...")
+    mapper = scene.mapper
+    mesh = extract_mesh(mapper.sdf, scene.bmin, scene.bmax, voxel)
     if len(mesh.faces):
-        mesh = cull_outside_frusta(mesh, poses, intr, depths=np.stack(depths))
+        mesh = cull_outside_frusta(mesh, scene.poses, intr, depths=np.stack(scene.depths))
     if len(mesh.faces):
         mesh_rgb = color_vertices(mesh, mapper.color)
         mesh_rgb.export(out_dir / "mesh.ply")
-        if has_sem:
+        if scene.has_sem:
             semantic_mesh(mesh, mapper.semantic_color, palette).export(out_dir / "mesh_semantic.ply")
         else:
             mesh_rgb.export(out_dir / "mesh_semantic.ply")
     else:
         # An untrained map has no zero level set yet; write empty (uncoloured) meshes all the same.
-        log("warning: the SDF has no surface inside the bounds: the meshes are empty")
+        _log("warning: the SDF has no surface inside the bounds: the meshes are empty")
         for name in ("mesh.ply", "mesh_semantic.ply"):
             mesh.export(out_dir / name)
-    if getattr(ds, "mesh_path", None) is not None:
-        log("mesh metrics against the observed part of the reference mesh...")
-    mesh_metrics = dataset_mesh_scores(mesh, ds)
+    return mesh
 
+
+def metrics_block(args, mapper: Mapper, info, train_seconds: float, keyframes: int, held: List[int],
+                  heldout: Dict, mesh_metrics: Optional[Dict]) -> Dict:
+    """What ``metrics.json`` holds."""
     metrics = {
         "heldout": heldout,
         "map": {"parameters": info.parameters, "mb_on_disk": round(info.mb_on_disk, 3)},
         "train": {
-            "iterations": mapper.iterations, "seconds": round(train_seconds, 1), "keyframes": len(kf_idx),
+            "iterations": mapper.iterations, "seconds": round(train_seconds, 1), "keyframes": keyframes,
             "profile": mapper.cfg.profile, "device": str(mapper.device),
             "from_checkpoint": args.from_checkpoint,
         },
@@ -306,6 +347,32 @@ def run(args) -> Dict:
     }
     if mesh_metrics is not None:
         metrics["mesh"] = mesh_metrics
+    return metrics
+
+
+def run(args) -> Dict:
+    out_dir = Path(args.output)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if args.keyframe_every < 1 or args.eval_every < 1:
+        raise SemslamError("--keyframe-every and --eval-every must be >= 1")
+    configure_cpu(args.threads)
+    cfg = mapping_config(args)  # config errors before any data is read
+    ds = open_posed_dataset(args)
+    kf_idx, held = split_frames(len(ds), args.keyframe_every, args.eval_every)
+    _log(f"{ds!r}: {len(kf_idx)} keyframes, {len(held)} held-out frames to evaluate")
+    kf_frames = [ds[i] for i in kf_idx]
+    labels = label_setup(args, ds, kf_frames)
+    scene = build_mapper(cfg, args, ds.intrinsics, kf_idx, kf_frames, labels)
+    train_seconds = train(scene.mapper, args)  # the timed part
+    info = save_map(scene.mapper, out_dir, train_seconds)
+    heldout = heldout_metrics(scene.mapper, ds, held, labels.palette, labels.source, has_sem=scene.has_sem,
+                              has_gt_labels=labels.has_gt_labels, max_distance=args.max_distance,
+                              grids_dir=out_dir, grids=args.grids, progress=_shows_progress(args))
+    mesh = write_meshes(scene, ds.intrinsics, labels.palette, args.mesh_voxel, out_dir)
+    if getattr(ds, "mesh_path", None) is not None:
+        _log("mesh metrics against the observed part of the reference mesh...")
+    mesh_metrics = dataset_mesh_scores(mesh, ds)
+    metrics = metrics_block(args, scene.mapper, info, train_seconds, len(kf_idx), held, heldout, mesh_metrics)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
 

@@ -147,107 +147,23 @@ class OrbSlam3Core:
         return self._account(last, is_frame=False, final=final)
 
     def _account(self, s: BindingStep, is_frame: bool, final: bool = False) -> TrackingOutput:
-        events: List[MapEvent] = []
-        removed: List[int] = []
-        updates: Dict[int, np.ndarray] = {}
-
-        listed: Dict[int, np.ndarray] = {}
-        for t, T in s.keyframes:
-            kid = self._frame_of(float(t))
-            if kid is None:
-                continue  # not a frame we fed (cannot happen with one binding per tracker)
-            listed[kid] = np.asarray(T, dtype=np.float64)
-
-        known_now = [k for k in listed if k in self._kf_pose]
-        if self._active and listed and not known_now:
-            # the active map was replaced: reset (small map discarded) or a new Atlas map
-            if len(self._active) <= self.params.reset_max_keyframes:
-                removed += list(self._active)
-                for k in self._active:
-                    self._forget(k)
-                events.append(MapEvent(MapEventKind.MAP_RESET, self.map_id, s.frame_index,
-                                       f"map {self.map_id} reset ({len(removed)} keyframes discarded)"))
-            else:
-                old = self.map_id
-                self.map_id += 1
-                events.append(MapEvent(MapEventKind.NEW_MAP, self.map_id, s.frame_index,
-                                       f"map {old} kept with {len(self._active)} keyframes; map {self.map_id} started"))
-            self._active = []
-
+        """One output: a replaced map, the keyframe list's culls, birth and moves, a loop closure,
+        and (a frame) its pose."""
+        listed = self._listed(s.keyframes)
+        events, removed = self._map_change(s.frame_index, listed)
         new_kf: Optional[int] = None
+        updates: Dict[int, np.ndarray] = {}
         moved_big = 0
         # an empty list (map being reset, nothing new yet) changes nothing: decided when it refills
         if listed:
-            # culled keyframes: gone from the list while the map stays
-            still = set(listed)
-            for k in self._active:
-                if k not in still and k in self._kf_pose:
-                    parent = self._nearest(k, listed)
-                    if parent is not None:
-                        self._kf_parent[k] = (parent, invert_T(self._kf_pose[parent]) @ self._kf_pose[k])
-                    removed.append(k)
-            # at most one keyframe is born per output: the newest unknown one (an older unknown one,
-            # rare, is taken at the next frame, where it is still listed)
-            unknown = [k for k in listed if k not in self._kf_pose]
-            new_kf = max(unknown) if unknown and is_frame else None
-            known = [k for k in listed if k in self._kf_pose]
-            if known:
-                moved, dt = self._moved(np.stack([self._kf_reported[k] for k in known]),
-                                        np.stack([listed[k] for k in known]))
-                for k, m, d in zip(known, moved, dt):
-                    self._kf_pose[k] = listed[k]
-                    if m:
-                        updates[k] = listed[k]
-                        self._kf_reported[k] = listed[k]
-                        moved_big += int(d > self.params.loop_min_translation)
-            if new_kf is not None:
-                T = listed[new_kf]
-                self._kf_pose[new_kf] = self._kf_reported[new_kf] = T
-                self._kf_time[new_kf] = self._time_of[new_kf]
-                self._kf_map[new_kf] = self.map_id
-            self._active = [k for k in listed if k in self._kf_pose]
-
-        loop_now = False
-        if s.loop_signals is not None:
-            # ORB-SLAM3 may detect the same revisit again a few keyframes later: one loop closure
-            again = (
-                self._last_loop_frame is not None
-                and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
-            )
-            if s.loop_signals > 0 and self._pending_loop is None and not again:
-                self._pending_loop = s.frame_index
-            if self._pending_loop is not None and (
-                len(updates) >= self.params.loop_min_keyframes
-                or s.frame_index - self._pending_loop >= self.params.loop_cooldown_frames
-                or final
-            ):
-                loop_now, self._pending_loop = True, None
-                self._last_loop_frame = s.frame_index
-        elif moved_big >= self.params.loop_min_keyframes:
-            cool = (
-                self._last_loop_frame is not None
-                and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames
-            )
-            loop_now = not cool
-            self._last_loop_frame = s.frame_index
-        if loop_now:
+            removed += self._culled(listed)
+            new_kf, updates, moved_big = self._sync_keyframes(listed, is_frame)
+        if self._loop_closed(s, len(updates), moved_big, final):
             self.loop_closures += 1
             events.append(MapEvent(MapEventKind.LOOP_CLOSURE, self.map_id, s.frame_index,
                                    f"loop closure moved {len(updates)} keyframes ({moved_big} by more than "
                                    f"{self.params.loop_min_translation * 100:.0f} cm)"))
-
-        T_world_cam: Optional[np.ndarray] = None
-        if is_frame and s.state == TrackState.OK and s.T_cam_world is not None:
-            T_cw = np.asarray(s.T_cam_world, dtype=np.float64)
-            if np.all(np.isfinite(T_cw)) and abs(np.linalg.det(T_cw[:3, :3]) - 1.0) < 1e-2:
-                T_world_cam = invert_T(T_cw)
-        if T_world_cam is not None:
-            ref = max((k for k in self._active if k <= s.frame_index), default=None)
-            if s.frame_index in listed:
-                ref = s.frame_index
-            T_ref = self._kf_pose[ref] if ref is not None else np.eye(4)
-            self._frames.append(_Frame(s.frame_index, s.timestamp, self.map_id, ref, invert_T(T_ref) @ T_world_cam))
-
+        T_world_cam = self._frame_pose(s, listed) if is_frame else None
         return TrackingOutput(
             frame_index=s.frame_index,
             timestamp=s.timestamp,
@@ -259,6 +175,118 @@ class OrbSlam3Core:
             removed_keyframes=removed,
             events=events,
         )
+
+    def _listed(self, keyframes: List[Tuple[float, np.ndarray]]) -> Dict[int, np.ndarray]:
+        """``{frame index: T_world_cam (4, 4)}`` of the binding's ``(timestamp, pose)`` keyframe list."""
+        listed: Dict[int, np.ndarray] = {}
+        for t, T in keyframes:
+            kid = self._frame_of(float(t))
+            if kid is None:
+                continue  # not a frame we fed (cannot happen with one binding per tracker)
+            listed[kid] = np.asarray(T, dtype=np.float64)
+        return listed
+
+    def _map_change(self, frame_index: int, listed: Dict[int, np.ndarray]) -> Tuple[List[MapEvent], List[int]]:
+        """The events and removed keyframes of an active map that the list no longer shares a
+        keyframe with: a reset (a small map, discarded) or a new Atlas map."""
+        events: List[MapEvent] = []
+        removed: List[int] = []
+        known_now = [k for k in listed if k in self._kf_pose]
+        if self._active and listed and not known_now:
+            if len(self._active) <= self.params.reset_max_keyframes:
+                removed += list(self._active)
+                for k in self._active:
+                    self._forget(k)
+                events.append(MapEvent(MapEventKind.MAP_RESET, self.map_id, frame_index,
+                                       f"map {self.map_id} reset ({len(removed)} keyframes discarded)"))
+            else:
+                old = self.map_id
+                self.map_id += 1
+                events.append(MapEvent(MapEventKind.NEW_MAP, self.map_id, frame_index,
+                                       f"map {old} kept with {len(self._active)} keyframes; map {self.map_id} started"))
+            self._active = []
+        return events, removed
+
+    def _culled(self, listed: Dict[int, np.ndarray]) -> List[int]:
+        """Active keyframes gone from the list while the map stays; each keeps its pose relative to
+        the nearest listed one."""
+        removed = []
+        still = set(listed)
+        for k in self._active:
+            if k not in still and k in self._kf_pose:
+                parent = self._nearest(k, listed)
+                if parent is not None:
+                    self._kf_parent[k] = (parent, invert_T(self._kf_pose[parent]) @ self._kf_pose[k])
+                removed.append(k)
+        return removed
+
+    def _sync_keyframes(self, listed: Dict[int, np.ndarray],
+                        is_frame: bool) -> Tuple[Optional[int], Dict[int, np.ndarray], int]:
+        """Take the list's poses: the new keyframe (a frame's output only), the pose updates of the
+        known ones that moved, and how many of those moved by more than ``loop_min_translation``."""
+        # at most one keyframe is born per output: the newest unknown one (an older unknown one,
+        # rare, is taken at the next frame, where it is still listed)
+        unknown = [k for k in listed if k not in self._kf_pose]
+        new_kf = max(unknown) if unknown and is_frame else None
+        updates: Dict[int, np.ndarray] = {}
+        moved_big = 0
+        known = [k for k in listed if k in self._kf_pose]
+        if known:
+            moved, dt = self._moved(np.stack([self._kf_reported[k] for k in known]),
+                                    np.stack([listed[k] for k in known]))
+            for k, m, d in zip(known, moved, dt):
+                self._kf_pose[k] = listed[k]
+                if m:
+                    updates[k] = listed[k]
+                    self._kf_reported[k] = listed[k]
+                    moved_big += int(d > self.params.loop_min_translation)
+        if new_kf is not None:
+            T = listed[new_kf]
+            self._kf_pose[new_kf] = self._kf_reported[new_kf] = T
+            self._kf_time[new_kf] = self._time_of[new_kf]
+            self._kf_map[new_kf] = self.map_id
+        self._active = [k for k in listed if k in self._kf_pose]
+        return new_kf, updates, moved_big
+
+    def _loop_closed(self, s: BindingStep, n_updates: int, moved_big: int, final: bool) -> bool:
+        """Whether this output reports a loop closure: an announced one (``loop_signals``) once its
+        correction moved enough keyframes, the cool-down passed or the stream ended; without
+        signals, a batch that moved ``loop_min_keyframes`` keyframes far."""
+        cooling = (self._last_loop_frame is not None
+                   and s.frame_index - self._last_loop_frame < self.params.loop_cooldown_frames)
+        if s.loop_signals is not None:
+            # ORB-SLAM3 may detect the same revisit again a few keyframes later: one loop closure
+            if s.loop_signals > 0 and self._pending_loop is None and not cooling:
+                self._pending_loop = s.frame_index
+            if self._pending_loop is not None and (
+                n_updates >= self.params.loop_min_keyframes
+                or s.frame_index - self._pending_loop >= self.params.loop_cooldown_frames
+                or final
+            ):
+                self._pending_loop = None
+                self._last_loop_frame = s.frame_index
+                return True
+            return False
+        if moved_big >= self.params.loop_min_keyframes:
+            self._last_loop_frame = s.frame_index
+            return not cooling
+        return False
+
+    def _frame_pose(self, s: BindingStep, listed: Dict[int, np.ndarray]) -> Optional[np.ndarray]:
+        """A tracked frame's ``T_world_cam`` (None when lost or not a rigid pose), recorded relative
+        to its reference keyframe (itself when listed, else the newest active one before it)."""
+        if s.state != TrackState.OK or s.T_cam_world is None:
+            return None
+        T_cw = np.asarray(s.T_cam_world, dtype=np.float64)
+        if not (np.all(np.isfinite(T_cw)) and abs(np.linalg.det(T_cw[:3, :3]) - 1.0) < 1e-2):
+            return None
+        T_world_cam = invert_T(T_cw)
+        ref = max((k for k in self._active if k <= s.frame_index), default=None)
+        if s.frame_index in listed:
+            ref = s.frame_index
+        T_ref = self._kf_pose[ref] if ref is not None else np.eye(4)
+        self._frames.append(_Frame(s.frame_index, s.timestamp, self.map_id, ref, invert_T(T_ref) @ T_world_cam))
+        return T_world_cam
 
     def _nearest(self, k: int, listed: Dict[int, np.ndarray]) -> Optional[int]:
         """The listed keyframe closest in frame index to ``k`` (its stand-in parent)."""

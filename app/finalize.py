@@ -8,7 +8,9 @@ import json
 import shutil
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, NamedTuple, Optional, Tuple
+
+import numpy as np
 
 from semslam.eval.heldout import HeldoutFrame, HeldoutResult, cube_renderer, evaluate_heldout, heldout_indices
 from semslam.keyframes.cube import Cube
@@ -86,15 +88,20 @@ def ate_block(per_map) -> Optional[Dict[str, float]]:
             "frames": int(s.n), "maps_aligned": len(per_map)}
 
 
-def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Path]]]) -> Optional[Dict[str, object]]:
-    """Held-out frames rendered from the networks of their map (``semslam.eval.heldout``): each
-    network renders only the pixels whose rays cross its grown cube, at the frame's tracked pose
-    moved into its map's grid frame."""
-    from semslam.eval.trajectory import read_tum
-    from semslam.mapping.checkpoint import load_checkpoint
-    from semslam_app.labels import run_palette
+class HeldoutPlan(NamedTuple):
+    """The frames the held-out evaluation renders (``pick``), each frame's ``rows[index] =
+    (timestamp, map id)`` and the tracked poses ``pose_of[timestamp rounded to 1 us]``."""
 
-    rt = cfg.runtime
+    pick: List[int]
+    rows: Dict[int, Tuple[float, int]]
+    pose_of: Dict[float, np.ndarray]
+
+
+def heldout_plan(rt, run: Path, n_frames: int) -> Optional[HeldoutPlan]:
+    """Which of the ``n_frames`` the run's held-out evaluation renders (``runtime.heldout_*``), from
+    its frames.txt and trajectory.txt; None when it renders none or the run tracked nothing."""
+    from semslam.eval.trajectory import read_tum
+
     frames = runfolder.read_frames(run)
     est_p = run / runfolder.TRAJECTORY
     if rt.heldout_max_frames == 0 or not frames or not est_p.is_file() or est_p.stat().st_size == 0:
@@ -103,44 +110,72 @@ def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Pa
     pose_of = {round(float(t), 6): T for t, T in zip(est.timestamps, est.poses)}
     tracked = [i for i, t, _, _, _ in frames if round(t, 6) in pose_of]
     kf = [i for i, _, _, _, is_kf in frames if is_kf]
-    pick = heldout_indices(len(seq), kf, tracked, rt.heldout_every, rt.heldout_max_frames)
-    row = {i: (t, m) for i, t, m, _, _ in frames}
-    nets = {m: [(c, f / runfolder.CHECKPOINT) for c, f in entries if (f / runfolder.CHECKPOINT).is_file()]
+    pick = heldout_indices(n_frames, kf, tracked, rt.heldout_every, rt.heldout_max_frames)
+    return HeldoutPlan(pick, {i: (t, m) for i, t, m, _, _ in frames}, pose_of)
+
+
+def trained_networks(cubes: Dict[int, List[Tuple[Cube, Path]]]) -> Dict[int, List[Tuple[Cube, Path]]]:
+    """Each map's ``(cube, checkpoint)`` of the subspaces that wrote a checkpoint."""
+    return {m: [(c, f / runfolder.CHECKPOINT) for c, f in entries if (f / runfolder.CHECKPOINT).is_file()]
             for m, entries in cubes.items()}
-    if not pick or not any(nets.values()):
-        return None
-    fns: Dict[int, list] = {}
 
-    def renderers(fr: HeldoutFrame):
-        if fr.map_id not in fns:  # a map's networks are loaded when its first frame comes
-            all_cubes = [c for c, _ in cubes.get(fr.map_id, [])]
-            fns[fr.map_id] = [cube_renderer(load_checkpoint(ck, device=cfg.device).mapper, cube, cubes=all_cubes)
-                              for cube, ck in nets.get(fr.map_id, [])]
-        return fns[fr.map_id]
 
-    def heldout_frames():
-        for i in pick:
-            t, m = row[i]
-            f = seq[i]
-            yield HeldoutFrame(index=i, map_id=m, T_world_cam=pose_of[round(t, 6)], rgb=f.rgb, depth=f.depth,
-                               semantic=f.semantic)
+class MapRenderers:
+    """``renderers(frame)``: the ``cube_renderer`` of every network of the frame's map, each map's
+    loaded when its first frame comes."""
 
+    def __init__(self, cubes: Dict[int, List[Tuple[Cube, Path]]], nets: Dict[int, List[Tuple[Cube, Path]]],
+                 device: str) -> None:
+        self.cubes, self.nets, self.device = cubes, nets, device
+        self._fns: Dict[int, list] = {}
+
+    def __call__(self, fr: HeldoutFrame) -> list:
+        from semslam.mapping.checkpoint import load_checkpoint
+
+        if fr.map_id not in self._fns:
+            all_cubes = [c for c, _ in self.cubes.get(fr.map_id, [])]
+            self._fns[fr.map_id] = [
+                cube_renderer(load_checkpoint(ck, device=self.device).mapper, cube, cubes=all_cubes)
+                for cube, ck in self.nets.get(fr.map_id, [])]
+        return self._fns[fr.map_id]
+
+
+def _heldout_frames(seq, plan: HeldoutPlan):
+    for i in plan.pick:
+        t, m = plan.rows[i]
+        f = seq[i]
+        yield HeldoutFrame(index=i, map_id=m, T_world_cam=plan.pose_of[round(t, 6)], rgb=f.rgb, depth=f.depth,
+                           semantic=f.semantic)
+
+
+def _progress(log, total: int):
+    """``on_frame`` of ``evaluate_heldout``: one run.log line per frame done."""
     t0 = time.perf_counter()
     done = [0]
 
-    def progress(res: HeldoutResult) -> None:
+    def on_frame(res: HeldoutResult) -> None:
         done[0] += 1
-        log(f"held-out {done[0]}/{len(pick)} frames, {time.perf_counter() - t0:.0f} s")
+        log(f"held-out {done[0]}/{total} frames, {time.perf_counter() - t0:.0f} s")
 
-    block = evaluate_heldout(
-        heldout_frames(),
-        renderers,
-        seq.intrinsics,
-        rt.heldout_scale,
-        run_palette(seq, cfg.semantics),
-        cfg.semantics.max_distance,
-        on_frame=progress,
-    )
+    return on_frame
+
+
+def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Path]]]) -> Optional[Dict[str, object]]:
+    """Held-out frames rendered from the networks of their map (``semslam.eval.heldout``): each
+    network renders only the pixels whose rays cross its grown cube, at the frame's tracked pose
+    moved into its map's grid frame."""
+    from semslam_app.labels import run_palette
+
+    rt = cfg.runtime
+    plan = heldout_plan(rt, run, len(seq))
+    if plan is None:
+        return None
+    nets = trained_networks(cubes)
+    if not plan.pick or not any(nets.values()):
+        return None
+    block = evaluate_heldout(_heldout_frames(seq, plan), MapRenderers(cubes, nets, cfg.device), seq.intrinsics,
+                             rt.heldout_scale, run_palette(seq, cfg.semantics), cfg.semantics.max_distance,
+                             on_frame=_progress(log, len(plan.pick)))
     log(f"held-out: {block['frames']} frames at {block['resolution'][0]}x{block['resolution'][1]}: "
         f"depth L1 {_fmt(block['depth_l1_cm'], '.3f')} cm, PSNR {_fmt(block['psnr_db'], '.2f')} dB"
         + (f", mIoU {_fmt(block['semantic']['miou'], '.1f')} %" if block["semantic"] else ""))

@@ -11,7 +11,8 @@ subspace and the full assignment, so a worker restarted from its checkpoint lose
 
 Lossless mode: a keyframe is acknowledged to the tracker once every worker it went to has spent
 its share on it. At the end of the stream, the active map's workers run their final refinement
-(``runtime.final_iterations`` split by keyframes and to even out iterations per keyframe); the manager reports done when all finished.
+(``runtime.final_iterations`` split by keyframes and to even out iterations per keyframe); the
+manager reports done when all finished.
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ class RuntimeConfig:
     proportion to its pixels in each, and the tracker hands over the next keyframe once they ran.
     At the end ``final_iterations`` more are split over the networks: ``1 - final_balance`` of them
     in proportion to their keyframes, the rest to those furthest behind in iterations per keyframe
-    (``semslam.keyframes.grid.final_split``). With ``idle_training`` a worker owed nothing trains on while others work (a lossless
-    run waits for them anyway; in realtime workers always train on).
+    (``semslam.keyframes.grid.final_split``). With ``idle_training`` a worker owed nothing trains on
+    while others work (a lossless run waits for them anyway; in realtime workers always train on).
 
     Workers: at most ``max_training_workers`` train at once, those owed the most iterations; the
     others are parked (checkpointed, holding their owed work until their turn). Workers run at ``worker_nice``

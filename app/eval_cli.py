@@ -21,8 +21,18 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from semslam.errors import DatasetError, SemslamError
-from semslam.eval.trajectory import (AteResult, ErrorStats, Trajectory, ate, ate_per_map, map_ids_at, pooled_stats,
-                                    read_tum, rpe)
+from semslam.eval.trajectory import (
+    AteResult,
+    ErrorStats,
+    Trajectory,
+    ate,
+    ate_per_map,
+    map_ids_at,
+    pooled_stats,
+    read_tum,
+    rpe,
+)
+from semslam_app import runfolder
 
 PROG = "semslam-eval"
 
@@ -43,14 +53,12 @@ class Row:
 
 def map_ids(run: Path, traj: Trajectory) -> np.ndarray:
     """Map id ``(N,)`` of each pose of ``traj``: the nearest-in-time frame's in frames.txt (all 0 without it)."""
-    from semslam_app import runfolder
-
     rows = runfolder.read_frames(run)
     return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), np.array([r[2] for r in rows], dtype=np.int64))
 
 
 def _monocular(run: Path) -> bool:
-    cfg = run / "config.yaml"
+    cfg = run / runfolder.CONFIG
     if not cfg.is_file():
         return False
     import yaml
@@ -79,10 +87,10 @@ def load_run(run: Path, reference: Optional[Path] = None, align: Optional[str] =
     run = Path(run)
     if not run.is_dir():
         raise DatasetError(f"run folder '{run}' does not exist")
-    traj_path = run / "trajectory.txt"
+    traj_path = run / runfolder.TRAJECTORY
     if not traj_path.is_file():
-        raise DatasetError(f"run folder '{run}' has no trajectory.txt")
-    ref_path = Path(reference) if reference is not None else run / "reference.txt"
+        raise DatasetError(f"run folder '{run}' has no {runfolder.TRAJECTORY}")
+    ref_path = Path(reference) if reference is not None else run / runfolder.REFERENCE
     if not ref_path.is_file():
         raise DatasetError(f"reference trajectory '{ref_path}' does not exist (give --reference PATH)")
     est = read_tum(traj_path)
@@ -115,14 +123,14 @@ def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[st
     ref, est, maps = t.reference, t.estimate, t.maps
     per_map = ate_per_map(ref, est, maps, t.align, max_diff)  # type: ignore[arg-type]
     if not per_map:
-        raise DatasetError(f"'{run / 'trajectory.txt'}' has fewer than 3 poses per map: nothing to evaluate")
+        raise DatasetError(f"'{run / runfolder.TRAJECTORY}' has fewer than 3 poses per map: nothing to evaluate")
     several = len(np.unique(maps)) > 1
     rows = [_row(f"map {m}" if several else "frames", ref, est.subset(np.flatnonzero(maps == m)), res, max_diff, delta)
             for m, res in per_map.items()]
     if len(rows) > 1:
         s = pooled_stats(per_map)
         rows.append(Row("all maps", s.n, len(ref), t.align, s, None, None, float("nan")))
-    for name, fname in (("keyframes", "keyframes.txt"), ("online", "trajectory_online.txt")):
+    for name, fname in (("keyframes", runfolder.KEYFRAMES), ("online", runfolder.TRAJECTORY_ONLINE)):
         p = run / fname
         if p.is_file() and not several:
             other = read_tum(p)
@@ -134,7 +142,8 @@ def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[st
 
 def format_table(rows: List[Row]) -> str:
     """The table printed by ``semslam-eval``."""
-    head = f"{'trajectory':<11} {'poses':>6} {'align':>5} {'ATE rmse':>9} {'mean':>7} {'median':>7} {'max':>7} {'RPE t':>7} {'RPE r':>7}"
+    head = (f"{'trajectory':<11} {'poses':>6} {'align':>5} {'ATE rmse':>9} {'mean':>7} {'median':>7} {'max':>7} "
+            f"{'RPE t':>7} {'RPE r':>7}")
     unit = f"{'':<11} {'':>6} {'':>5} {'[cm]':>9} {'[cm]':>7} {'[cm]':>7} {'[cm]':>7} {'[cm]':>7} {'[deg]':>7}"
     lines = [head, unit]
     for r in rows:
@@ -178,7 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Trajectory errors (ATE, RPE) of a semslam run folder.")
     p.add_argument("run", help="the run folder (holds trajectory.txt)")
     p.add_argument("--reference", default=None, help="reference TUM file (default: RUN/reference.txt)")
-    p.add_argument("--align", choices=["se3", "sim3", "none"], default=None, help="default: sim3 for monocular runs, else se3")
+    p.add_argument(
+        "--align", choices=["se3", "sim3", "none"], default=None, help="default: sim3 for monocular runs, else se3"
+    )
     p.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance in s (default 0.01)")
     p.add_argument("--delta", type=int, default=1, help="RPE frame step (default 1)")
     p.add_argument("--plot", default=None, help="plot path (default: RUN/trajectory.png)")
@@ -196,7 +207,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         run = Path(args.run)
         rows, per_map = evaluate_run(run, args.reference, args.align, args.max_diff, args.delta)
         print(format_table(rows))
-        plot = plot_top_view(Path(args.plot) if args.plot else run / "trajectory.png", per_map, run.name)
+        plot = plot_top_view(Path(args.plot) if args.plot else run / runfolder.TRAJECTORY_PLOT, per_map, run.name)
         print(f"plot: {plot}")
         if args.json:
             out = [

@@ -11,7 +11,8 @@ subspace and the full assignment, so a worker restarted from its checkpoint lose
 
 Lossless mode: a keyframe is acknowledged to the tracker once every worker it went to has spent
 its share on it. At the end of the stream, the active map's workers run their final refinement
-(``runtime.final_iterations`` split by keyframes and to even out iterations per keyframe); the manager reports done when all finished.
+(``runtime.final_iterations`` split by keyframes and to even out iterations per keyframe); the
+manager reports done when all finished.
 """
 
 from __future__ import annotations
@@ -22,17 +23,30 @@ from typing import Dict, List, Optional, Set, Tuple
 import numpy as np
 
 from semslam.geometry import Intrinsics
-from semslam.ipc.keyframe_store import KeyframeRef, keyframe_arrays
-from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MapEventMsg, PoseUpdatesMsg,
-                                  StatsMsg)
+from semslam.ipc.keyframe_store import keyframe_arrays
+from semslam.ipc.messages import (
+    AssignMsg,
+    DoneMsg,
+    KeyframeMsg,
+    KeyframeRemovedMsg,
+    MapEventMsg,
+    PoseUpdatesMsg,
+    StatsMsg,
+)
 from semslam.keyframes.grid import budget_split, final_split
 from semslam.keyframes.manager import KeyframeManagerCore, Routing
 from semslam.keyframes.subspace import key_id, parse_key_id
 from semslam.mapping.worker_core import TurnTable
 from semslam.tracking.base import MapEvent, MapEventKind
 from semslam_app.appnode import AppNode
-from semslam_app.messages import (EndOfStreamMsg, KeyframeAckMsg, RunLogMsg, WorkerControlMsg, WorkerHelloMsg,
-                                  WorkerRequestMsg)
+from semslam_app.messages import (
+    EndOfStreamMsg,
+    KeyframeAckMsg,
+    RunLogMsg,
+    WorkerControlMsg,
+    WorkerHelloMsg,
+    WorkerRequestMsg,
+)
 from semslam_app.supervisor import mapper_role
 
 WorkerKey = Tuple[int, Tuple[int, int, int]]
@@ -238,8 +252,10 @@ class KeyframesNode(AppNode):
                 self.turns.owe(r, n)
                 self._command(r, "finish", n)
             self._take_turns()
-            self._log(f"end of stream: {len(self.core)} keyframes in {len(self.worker_socks)} subspace(s); final "
-                      f"refinement of {len(live)} worker(s): " + ", ".join(f"{r} {n}" for r, n in sorted(split.items())))
+            self._log(
+                f"end of stream: {len(self.core)} keyframes in {len(self.worker_socks)} subspace(s); final "
+                f"refinement of {len(live)} worker(s): " + ", ".join(f"{r} {n}" for r, n in sorted(split.items()))
+            )
 
     # --- worker messages -------------------------------------------------------------------------
     def _on_worker(self, msg) -> None:

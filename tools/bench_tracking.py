@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -122,18 +121,25 @@ def app_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], max_fra
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:
         return {"app_command": " ".join(cmd), "app_error": f"the app did not finish within {timeout_s:.0f} s"}
-    res: Dict[str, Any] = {"app_command": " ".join(cmd), "app_returncode": proc.returncode, "app_wall_s": time.time() - t}
+    res: Dict[str, Any] = {
+        "app_command": " ".join(cmd),
+        "app_returncode": proc.returncode,
+        "app_wall_s": time.time() - t,
+    }
     if proc.returncode != 0:
         res["app_error"] = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
         return res
-    metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
+    from semslam_app import runfolder
+
+    metrics_path = out / runfolder.METRICS
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     run = metrics.get("run", {})
     res["app_ms_per_frame"] = run.get("track_ms_per_frame")
     res["app_dropped_frames"] = run.get("dropped_frames")
     res["app_frames"] = run.get("frames")
     res["app_tracked"] = run.get("tracked")
     res["app_loop_closures"] = run.get("loop_closures")
-    if (out / "reference.txt").is_file() and (out / "trajectory.txt").is_file():
+    if (out / runfolder.REFERENCE).is_file() and (out / runfolder.TRAJECTORY).is_file():
         from semslam_app.eval_cli import evaluate_run
 
         rows, _ = evaluate_run(out)
@@ -176,8 +182,18 @@ def main(argv=None) -> int:
         res["app_dropped_frames"] = None
         if not args.no_app:
             with tempfile.TemporaryDirectory() as tmp:
-                res.update(app_run(args.dataset, fmt, args.vocabulary, args.max_frames, Path(tmp) / "run", args.app_timeout,
-                                   preload=not args.no_preload, overrides=args.app_set))
+                res.update(
+                    app_run(
+                        args.dataset,
+                        fmt,
+                        args.vocabulary,
+                        args.max_frames,
+                        Path(tmp) / "run",
+                        args.app_timeout,
+                        preload=not args.no_preload,
+                        overrides=args.app_set,
+                    )
+                )
                 res["app_preload"] = not args.no_preload
             if res.get("app_ms_per_frame"):
                 res["ratio"] = res["bare_ms_per_frame"] / float(res["app_ms_per_frame"])

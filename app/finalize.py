@@ -12,8 +12,6 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
-import numpy as np
-
 from semslam.eval.heldout import HeldoutFrame, HeldoutResult, cube_renderer, evaluate_heldout, heldout_indices
 from semslam.keyframes.cube import Cube
 from semslam_app import runfolder
@@ -218,7 +216,8 @@ def seams_block(seq, entries: List[Tuple[Cube, Path]], per_map, main_map, merged
     if getattr(seq, "mesh_path", None) is None or not per_map or main_map not in per_map:
         return None
     cubes = [c for c, _ in entries]
-    parts = [(i, mesh) for i, (_, folder) in enumerate(entries) if (mesh := load_mesh(folder / runfolder.MESH)) is not None]
+    parts = [(i, mesh) for i, (_, folder) in enumerate(entries)
+             if (mesh := load_mesh(folder / runfolder.MESH)) is not None]
     if not parts:
         return None
     ref = dataset_reference_points(seq)

@@ -23,8 +23,16 @@ import numpy as np
 from semslam.geometry import transform_points
 from semslam.ipc.errors import KeyframeMissingError, TransportError
 from semslam.ipc.keyframe_store import keyframe_arrays
-from semslam.ipc.messages import (AssignMsg, DoneMsg, KeyframeMsg, KeyframeRemovedMsg, MeshMsg, PoseUpdatesMsg,
-                                  PreviewMsg, StatsMsg)
+from semslam.ipc.messages import (
+    AssignMsg,
+    DoneMsg,
+    KeyframeMsg,
+    KeyframeRemovedMsg,
+    MeshMsg,
+    PoseUpdatesMsg,
+    PreviewMsg,
+    StatsMsg,
+)
 from semslam.ipc.shm import FrameRing
 from semslam.keyframes.cube import Cube
 from semslam.keyframes.subspace import parse_key_id
@@ -35,7 +43,6 @@ from semslam_app.labels import semantic_rgb
 from semslam_app.meshes import mesh_arrays, to_local
 from semslam_app.messages import KeyframeAckMsg, WorkerControlMsg, WorkerHelloMsg
 
-STATE_FILE = "worker.json"
 #: keyframe depth kept for mesh culling: every CULL_STRIDE-th pixel; faces further than
 #: CULL_MARGIN_M behind every keyframe's measured depth are culled
 CULL_STRIDE = 4
@@ -90,7 +97,7 @@ class MapperNode(AppNode):
             self.say(f"torch CPU kernels: {torch.backends.cpu.get_cpu_capability()}")
         if self.ckpt.is_file():
             self.mapper = load_mapper(self.ckpt, device)
-            state = self.dir / STATE_FILE
+            state = self.dir / runfolder.WORKER_STATE
             if state.is_file():
                 self.trained = set(json.loads(state.read_text()).get("keyframes", []))
             self.say(f"resumed from {self.ckpt} ({self.mapper.iterations} iterations)")
@@ -182,7 +189,7 @@ class MapperNode(AppNode):
             return
         t0 = time.monotonic()
         save_mapper(self.mapper, self.ckpt)
-        runfolder.write_json_atomic(self.dir / STATE_FILE, {
+        runfolder.write_json_atomic(self.dir / runfolder.WORKER_STATE, {
             "keyframes": sorted(self.trained), "iterations": self.mapper.iterations, **self.cube.to_dict()})
         now = time.monotonic()
         self.sched.did("checkpoint", now, now - t0)
@@ -229,7 +236,8 @@ class MapperNode(AppNode):
             self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
             return None, None
         mesh = color_vertices(mesh, beating(m.color))
-        sem = semantic_mesh(mesh, beating(m.semantic_color), self.palette, self.cfg.semantics.max_distance) if final else None
+        sem = (semantic_mesh(mesh, beating(m.semantic_color), self.palette, self.cfg.semantics.max_distance)
+               if final else None)
         self.heartbeat()
         self.sched.did("mesh", time.monotonic(), time.monotonic() - t0)
         if self.viewer is not None:

@@ -178,7 +178,8 @@ class MappingConfig:
             raise ValueError("mapping.mined_samples must be >= 0 and mining_march >= 2")
         if self.recent_window < 1:
             raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
-        for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr", "render_band"):
+        for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr",
+                     "render_band"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr"):

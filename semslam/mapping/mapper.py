@@ -1,4 +1,4 @@
-"""Keyframe optimisation of the semantic SDF field (DESIGN.md points 3 to 6).
+"""Keyframe optimisation of the semantic SDF field.
 
 ``Mapper`` holds keyframes (RGB, depth, semantic colour, pose), and ``step(n)`` runs n iterations:
 pick keyframe(s) by a recency-weighted random choice, sample rays, render them with NeuS, minimise
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
@@ -164,11 +164,13 @@ class Mapper:
         self.bounds_min = np.asarray(bounds_min, dtype=np.float64).reshape(3)
         self.bounds_max = np.asarray(bounds_max, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(self.bounds_min)) or not np.all(self.bounds_max > self.bounds_min):
-            raise MapperError(f"mapper bounds must be finite with max > min, got {self.bounds_min} .. {self.bounds_max}")
+            raise MapperError(
+                f"mapper bounds must be finite with max > min, got {self.bounds_min} .. {self.bounds_max}")
         self.seed = seed
         torch.manual_seed(seed)
         self.spec = field_spec_from_config(self.cfg)
-        self.field = SemanticSDFField(self.spec, self.bounds_min - self.centre, self.bounds_max - self.centre).to(self.device)
+        self.field = SemanticSDFField(
+            self.spec, self.bounds_min - self.centre, self.bounds_max - self.centre).to(self.device)
         self.log_sharpness = torch.nn.Parameter(torch.tensor(math.log(self.cfg.sharpness), device=self.device))
         params = [{"params": list(self.field.parameters())}]
         if self.cfg.sharpness_mode == "learnable":
@@ -238,7 +240,8 @@ class Mapper:
             semantic_rgb = np.asarray(semantic_rgb)
             if semantic_rgb.shape != (h, w, 3) or semantic_rgb.dtype != np.uint8:
                 raise MapperError(
-                    f"keyframe {kf_id}: semantic_rgb must be ({h}, {w}, 3) uint8, got {semantic_rgb.shape} {semantic_rgb.dtype}"
+                    f"keyframe {kf_id}: semantic_rgb must be ({h}, {w}, 3) uint8, "
+                    f"got {semantic_rgb.shape} {semantic_rgb.dtype}"
                 )
         T = check_rigid(T_world_cam, f"keyframe {kf_id} pose")
         d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
@@ -247,7 +250,8 @@ class Mapper:
         self._keyframes[kf_id] = _Keyframe(
             rgb=torch.from_numpy(np.ascontiguousarray(rgb).reshape(-1, 3)).to(dev),
             depth=torch.from_numpy(d.reshape(-1)).to(dev),
-            sem=None if semantic_rgb is None else torch.from_numpy(np.ascontiguousarray(semantic_rgb).reshape(-1, 3)).to(dev),
+            sem=(None if semantic_rgb is None
+                 else torch.from_numpy(np.ascontiguousarray(semantic_rgb).reshape(-1, 3)).to(dev)),
             T_world_cam=T.copy(),
             T_local_cam=self._local_pose(T),
             edges=self._edges(d),
@@ -383,7 +387,8 @@ class Mapper:
         # one march bin either side of the violation, kept in the free space
         half = (free_hi - near) / cfg.mining_march
         lo = torch.where(bad, torch.maximum(t_star - half, near), near)
-        hi = torch.where(bad, torch.minimum(t_star + half, free_hi), torch.where(valid, torch.minimum(depth + cfg.band, far), far))
+        hi = torch.where(bad, torch.minimum(t_star + half, free_hi),
+                         torch.where(valid, torch.minimum(depth + cfg.band, far), far))
         return stratified(lo, torch.maximum(hi, lo + 1e-3), cfg.mined_samples, True, self._gen)
 
     def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
@@ -470,7 +475,8 @@ class Mapper:
             a = x.clamp(0, 1).cpu().numpy()
             return (a * 255.0 + 0.5).astype(np.uint8) if uint8 else a.astype(np.float32)
 
-        out = {"rgb": img(r["rgb"]), "depth": r["depth"].cpu().numpy().astype(np.float32), "acc": r["acc"].cpu().numpy()}
+        out = {"rgb": img(r["rgb"]), "depth": r["depth"].cpu().numpy().astype(np.float32),
+               "acc": r["acc"].cpu().numpy()}
         if semantics:
             out["semantic_rgb"] = img(r["sem"])
         if normals:

@@ -210,10 +210,6 @@ def test_full_and_read_only_disks_are_named(small_disk):
         prepare_run_folder(str(small_disk / "run"), _cfg())
 
 
-# files being edited on another branch, which still spell a name out (to be cleared with that work)
-_NOT_YET_THROUGH_RUNFOLDER = {"mapper_node.py"}
-
-
 def _layout_names():
     return {v for k, v in vars(runfolder).items() if k.isupper() and isinstance(v, str)}
 
@@ -226,7 +222,7 @@ def test_run_folder_names_are_spelled_only_in_runfolder():
     assert {"worker.json", "config.yaml", "trajectory.txt", "maps"} <= names
     spelled = []
     for path in sorted(app.glob("*.py")):
-        if path.name in {"runfolder.py", *_NOT_YET_THROUGH_RUNFOLDER}:
+        if path.name == "runfolder.py":
             continue
         tree = ast.parse(path.read_text())
         # a folder name counts where it is joined onto a path ("maps" is also a metrics key)
@@ -242,8 +238,8 @@ def test_worker_state_is_the_file_the_workers_write_and_the_final_phase_reads(tm
     from semslam_app import mapper_node
     from semslam_app.finalize import map_cubes
 
-    # the workers name it STATE_FILE while mapper_node.py is edited on another branch
-    assert getattr(mapper_node, "STATE_FILE", runfolder.WORKER_STATE) == runfolder.WORKER_STATE
+    # the workers write it through runfolder (no name of their own)
+    assert not hasattr(mapper_node, "STATE_FILE") and "runfolder.WORKER_STATE" in Path(mapper_node.__file__).read_text()
     cube = Cube(key=(0, 0, 0), center=(1.0, 0.0, 0.0), size=2.0, margin=0.1)
     folder = runfolder.subspace_dir(tmp_path, 0, "0_0_0")
     folder.mkdir(parents=True)

@@ -28,6 +28,7 @@ from the seed. The exact signed distance of a scene: ``scene_sdf(points, scene="
 from __future__ import annotations
 
 import argparse
+import ast
 import hashlib
 import json
 import os
@@ -272,10 +273,12 @@ def load_class_mesh(path: Path) -> Tuple[trimesh.Trimesh, np.ndarray, np.ndarray
 
 # --- generation -------------------------------------------------------------------------------
 def _source_digest() -> str:
+    """A digest of the generator's code: its syntax trees, so that a change of layout or comments
+    (a lint pass) keeps the scenes already generated."""
     h = hashlib.sha1(GENERATOR_VERSION.encode())
     here = Path(__file__).resolve().parent
     for name in _MODULES:
-        h.update((here / name).read_bytes())
+        h.update(ast.dump(ast.parse((here / name).read_text())).encode())
     return h.hexdigest()
 
 

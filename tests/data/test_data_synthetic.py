@@ -284,3 +284,28 @@ def test_orbit_overlap_revisits_the_start():
     assert np.allclose(again[r:], plain[: 79 - r], atol=1e-9)
     with pytest.raises(ValueError, match="overlap"):
         orbit_path(10, overlap=-0.1)
+
+
+def test_cache_key_follows_the_code_not_its_layout(monkeypatch, tmp_path):
+    """A lint pass (layout, comments) keeps the generated scenes; a change in what the code says
+    makes new ones."""
+    import semslam.data.synthetic as syn
+
+    here = Path(syn.__file__).resolve().parent
+    for name in syn._MODULES:
+        (tmp_path / name).write_text((here / name).read_text())
+
+    def digest_of(folder):
+        monkeypatch.setattr(syn, "__file__", str(folder / "synthetic.py"))
+        try:
+            return syn.cache_key("small")
+        finally:
+            monkeypatch.setattr(syn, "__file__", str(here / "synthetic.py"))
+
+    base = digest_of(tmp_path)
+    assert base == syn.cache_key("small")
+    target = tmp_path / syn._MODULES[-1]
+    target.write_text("# a comment\n" + target.read_text().replace("\n\n\n", "\n\n\n\n", 1))
+    assert digest_of(tmp_path) == base
+    target.write_text(target.read_text() + "\nEXTRA = 1\n")
+    assert digest_of(tmp_path) != base

@@ -9,7 +9,7 @@ feed is PUB/SUB: when this process is slow or dead, publishers drop messages and
 from __future__ import annotations
 
 import json
-from typing import Dict, List
+from typing import Dict, List, Set
 
 import numpy as np
 
@@ -35,12 +35,20 @@ class ViewerNode(AppNode):
         for kind, url in self.viewer.urls.items():
             self.say(f"rerun {kind}: {url}")
         self.feed = self.sub(self.endpoints.viewer, bind=True, hwm=1000)
+        self.init_state()
+
+    def init_state(self) -> None:
+        """What the node remembers between messages (``setup`` calls it; tests drive ``_on`` after it)."""
         self.positions: Dict[int, List[np.ndarray]] = {}
         self.kf_poses: Dict[int, np.ndarray] = {}
         self.kf_maps: Dict[int, int] = {}
         self.cubes: Dict[tuple, Cube] = {}  # (map, subspace key) -> where its network is
         self.active_map = 0
         self.last_frame = 0
+        # the camera images come at runtime.viewer_image_scale: the pinhole of every frame has their size
+        s = float(self.cfg.runtime.viewer_image_scale)
+        self.camera_intrinsics = self.intrinsics.scaled(s) if s != 1.0 else self.intrinsics
+        self.events_seen: Set[tuple] = set()  # map events logged (tracker and manager both publish them)
 
     def _on(self, msg) -> None:
         v = self.viewer
@@ -48,7 +56,7 @@ class ViewerNode(AppNode):
             self.last_frame = msg.frame_index
             if msg.T_world_cam is not None:
                 self.positions.setdefault(msg.map_id, []).append(msg.T_world_cam[:3, 3].copy())
-            v.log_frame(msg.frame_index, self.intrinsics, msg.T_world_cam, timestamp=msg.timestamp)
+            v.log_frame(msg.frame_index, self.camera_intrinsics, msg.T_world_cam, timestamp=msg.timestamp)
             if msg.keyframe_id is not None and msg.T_world_cam is not None:
                 self.kf_poses[msg.keyframe_id] = msg.T_world_cam
                 self.kf_maps[msg.keyframe_id] = msg.map_id
@@ -59,28 +67,38 @@ class ViewerNode(AppNode):
             images = {k: to_array(a) for k, a in msg.images.items() if a is not None}
             scale = float(msg.losses.get("scale", 1.0))
             intr = self.intrinsics.scaled(scale) if scale != 1.0 else self.intrinsics
-            v.log_frame(msg.step, intr, msg.T_world_cam, rgb=images.get("rgb"), depth=images.get("depth"),
+            # the frame's pose came with its TrackMsg: only the images here (one transform per frame)
+            v.log_frame(msg.step, intr, None, rgb=images.get("rgb"), depth=images.get("depth"),
                         semantic=images.get("semantic"))
         elif isinstance(msg, PreviewMsg):
             images = {k: to_array(a) for k, a in msg.images.items() if a is not None}
             v.log_preview(msg.map_id, parse_key_id(msg.subspace), msg.step, rgb=images.get("rgb"),
-                          depth=images.get("depth"), semantic=images.get("semantic"))
+                          depth=images.get("depth"), semantic=images.get("semantic"), frame_index=self.last_frame)
         elif isinstance(msg, MeshMsg):
             colors = to_array(msg.colors) if msg.colors is not None else None
+            sem = to_array(msg.semantic_colors) if msg.semantic_colors is not None else None
             v.log_mesh(msg.map_id, parse_key_id(msg.subspace), to_array(msg.vertices), to_array(msg.faces),
-                       vertex_colors=colors)
+                       vertex_colors=colors, semantic_colors=sem, frame_index=self.last_frame)
         elif isinstance(msg, StatsMsg):
             wk = parse_mapper_role(msg.role)
             if wk is not None and "iterations" in msg.values:
                 vals = {k: float(x) for k, x in msg.values.items() if k != "iterations" and isinstance(x, (int, float))}
-                v.log_stats(wk[0], parse_key_id(wk[1]), int(msg.values["iterations"]), vals)
+                v.log_stats(wk[0], parse_key_id(wk[1]), int(msg.values["iterations"]), vals,
+                            frame_index=self.last_frame)
             elif msg.role == "keyframes" and "cube" in msg.values:
                 cube = Cube.from_dict(json.loads(str(msg.values["cube"])))
                 self.cubes[(int(msg.values["map"]), cube.key)] = cube
                 v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=self.last_frame)
         elif isinstance(msg, MapEventMsg):
+            event = (msg.event.value, msg.map_id, msg.frame_index)
+            if event in self.events_seen:  # the same event from the tracker and from the manager: one line
+                return
+            self.events_seen.add(event)
+            changed = msg.map_id != self.active_map
             self.active_map = msg.map_id
             v.log_active_map(msg.map_id, msg.frame_index, f"{msg.event.value} {msg.detail}".strip())
+            if changed and self.cubes:  # the new active map's boxes highlighted, the old ones grey
+                v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=msg.frame_index)
         elif isinstance(msg, PoseUpdatesMsg):
             for k, T in msg.poses.items():
                 self.kf_poses[k] = T

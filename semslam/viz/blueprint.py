@@ -1,45 +1,55 @@
-"""The viewer layout, built in code: a 3D view, the camera images, previews and plots."""
+"""The viewer layout, built in code once per run: a 3D view, the camera images, previews and plots.
+
+The layout names no mapper worker: each preview view shows every network's render side by side
+(``paths.preview_root(channel)/**``, each network's tile placed by a 2D translation when it first
+reports), and the plots take every network's series by name. So the layout is sent once, when the
+recording starts, and a network that starts later needs no new layout.
+"""
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import rerun.blueprint as rrb
 
-from semslam.keyframes.atlas import WorkerKey
-from semslam.keyframes.subspace import key_id
 from semslam.viz import paths
 
+PREVIEW_CHANNELS = ("rgb", "depth", "semantic")
 
-def build_blueprint(workers: Sequence[WorkerKey] = ()) -> rrb.Blueprint:
-    """Layout: the 3D world on the left; on the right the camera's RGB / depth / semantics, a tab
-    of preview renders per mapper worker in ``workers``, the loss curves and the run status."""
+
+def world_view(semantic: bool = False) -> rrb.Spatial3DView:
+    """The 3D world: camera, trajectory, keyframes, subspace boxes and the RGB meshes, or with
+    ``semantic`` the semantic meshes in their place (two tabs: the user toggles between them)."""
+    hide = paths.MESH if semantic else paths.MESH_SEMANTIC
+    return rrb.Spatial3DView(origin=paths.WORLD, contents=["+ $origin/**", f"- {hide}/**"],
+                             name="world (semantic mesh)" if semantic else "world")
+
+
+def build_blueprint() -> rrb.Blueprint:
+    """Layout: the 3D world on the left (tabs: RGB mesh, semantic mesh); on the right the camera's
+    RGB / depth / semantics, every network's preview renders, the loss and keyframe plots with
+    the active map, and the run log. It opens on the ``frame`` timeline, following the newest data."""
     camera = rrb.Horizontal(
-        rrb.Spatial2DView(origin=paths.CAMERA, contents=f"{paths.CAMERA_RGB}", name="rgb"),
-        rrb.Spatial2DView(origin=paths.CAMERA, contents=f"{paths.CAMERA_DEPTH}", name="depth"),
-        rrb.Spatial2DView(origin=paths.CAMERA, contents=f"{paths.CAMERA_SEMANTIC}", name="semantic"),
+        *(rrb.Spatial2DView(origin=paths.CAMERA, contents=f"{paths.CAMERA_IMAGE}/{ch}", name=f"camera {ch}")
+          for ch in PREVIEW_CHANNELS),
     )
-    right = [camera]
-    if workers:
-        tabs = [
-            rrb.Horizontal(
-                *(rrb.Spatial2DView(origin=paths.preview_path(m, k, ch), name=ch)
-                  for ch in ("rgb", "depth", "semantic")),
-                name=f"map {m} / {key_id(k)}",
-            )
-            for m, k in sorted(workers)
-        ]
-        right.append(rrb.Tabs(*tabs, name="previews"))
-    right.append(rrb.Horizontal(
-        rrb.TimeSeriesView(origin=paths.MAPPER, name="mapper losses"),
-        rrb.TimeSeriesView(origin=paths.ACTIVE_MAP, name="active map"),
+    previews = rrb.Horizontal(
+        *(rrb.Spatial2DView(origin=paths.preview_root(ch), name=f"network {ch}") for ch in PREVIEW_CHANNELS),
+    )
+    plots = rrb.Horizontal(
+        rrb.TimeSeriesView(origin=paths.stats_root("log10_loss"), name="loss (log10) per network",
+                           plot_legend=rrb.PlotLegend(corner="LeftBottom")),
+        rrb.TimeSeriesView(origin=paths.STATS, name="keyframes per network, active map",
+                           contents=[f"+ {paths.STATS}/**", f"- {paths.stats_root('log10_loss')}/**",
+                                     f"+ {paths.ACTIVE_MAP}"],
+                           plot_legend=rrb.PlotLegend(corner="LeftTop")),
         rrb.TextLogView(origin=paths.LOG, name="log"),
-    ))
+        column_shares=[2, 2, 3],
+    )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin=paths.WORLD, name="world"),
-            rrb.Vertical(*right),
+            rrb.Tabs(world_view(), world_view(semantic=True), active_tab=0),
+            rrb.Vertical(camera, previews, plots, row_shares=[1, 1, 1]),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(state="collapsed", timeline=paths.FRAME_TIMELINE, play_state="following"),
         collapse_panels=True,
     )

@@ -2,9 +2,11 @@
 
 Per frame (``frame`` timeline): ``world/camera`` holds the camera's Transform3D and Pinhole, its
 images are ``world/camera/image/{rgb,depth,semantic}``. Map state: ``world/trajectory``,
-``world/keyframes``, ``world/subspaces`` and one ``world/mesh/<map>/<subspace>`` per worker.
-Per worker (``iteration`` timeline): ``mapper/<map>/<subspace>/preview/{rgb,depth,semantic}`` and
-``mapper/<map>/<subspace>/loss/<name>``. Run state: ``status/active_map``, ``status/log``.
+``world/keyframes``, ``world/subspaces`` and per worker ``world/mesh/<map>/<subspace>`` (RGB) and
+``world/mesh_semantic/<map>/<subspace>``. Per worker (``iteration`` and ``frame`` timelines):
+``mapper/preview/<channel>/<map>/<subspace>`` (``rgb``, ``depth``, ``semantic``: one tile per
+network under one root, so one view shows them all) and ``mapper/stats/<name>/<map>/<subspace>``
+(one plot per statistic shows every network). Run state: ``status/active_map``, ``status/log``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,10 @@ TRAJECTORY = "world/trajectory"
 KEYFRAMES = "world/keyframes"
 SUBSPACES = "world/subspaces"
 MESH = "world/mesh"
+MESH_SEMANTIC = "world/mesh_semantic"
 MAPPER = "mapper"
+PREVIEW = "mapper/preview"
+STATS = "mapper/stats"
 STATUS = "status"
 ACTIVE_MAP = "status/active_map"
 LOG = "status/log"
@@ -31,21 +36,26 @@ FRAME_TIMELINE = "frame"
 ITERATION_TIMELINE = "iteration"
 
 
-def mesh_path(map_id: int, key: SubspaceKey) -> str:
-    """``world/mesh/<map>/<subspace>`` of one worker's mesh."""
-    return f"{MESH}/{int(map_id)}/{key_id(key)}"
+def mesh_path(map_id: int, key: SubspaceKey, semantic: bool = False) -> str:
+    """``world/mesh/<map>/<subspace>`` of one worker's mesh (``world/mesh_semantic/...`` with ``semantic``)."""
+    return f"{MESH_SEMANTIC if semantic else MESH}/{int(map_id)}/{key_id(key)}"
 
 
-def mapper_path(map_id: int, key: SubspaceKey) -> str:
-    """``mapper/<map>/<subspace>``: root of one worker's previews and loss curves."""
-    return f"{MAPPER}/{int(map_id)}/{key_id(key)}"
+def preview_root(channel: str) -> str:
+    """``mapper/preview/<channel>``: every network's preview tile of one channel."""
+    return f"{PREVIEW}/{channel}"
 
 
 def preview_path(map_id: int, key: SubspaceKey, channel: str) -> str:
-    """``mapper/<map>/<subspace>/preview/<channel>`` (``rgb``, ``depth`` or ``semantic``)."""
-    return f"{mapper_path(map_id, key)}/preview/{channel}"
+    """``mapper/preview/<channel>/<map>/<subspace>`` (``rgb``, ``depth`` or ``semantic``)."""
+    return f"{preview_root(channel)}/{int(map_id)}/{key_id(key)}"
 
 
-def loss_path(map_id: int, key: SubspaceKey, name: str) -> str:
-    """``mapper/<map>/<subspace>/loss/<name>``."""
-    return f"{mapper_path(map_id, key)}/loss/{name}"
+def stats_root(name: str) -> str:
+    """``mapper/stats/<name>``: one statistic of every network."""
+    return f"{STATS}/{name}"
+
+
+def stats_path(map_id: int, key: SubspaceKey, name: str) -> str:
+    """``mapper/stats/<name>/<map>/<subspace>``."""
+    return f"{stats_root(name)}/{int(map_id)}/{key_id(key)}"

@@ -20,8 +20,15 @@ Modes (``ViewerConfig.mode``):
 A viewer that dies or never answers does not stop the caller: logging never raises for it, and
 ``close`` reports a failed final flush as a warning instead of raising.
 
-Every ``log_*`` call sets its own timelines (``frame`` or ``iteration``) after clearing the
-stream's time, so one kind of data never inherits the other's time.
+Every ``log_*`` call sets its own timelines after clearing the stream's time, so one kind of data
+never inherits another's time: camera, map and run state on ``frame``; a worker's previews and
+statistics on ``iteration`` and, when the caller gives the newest frame, on ``frame`` as well (the
+timeline the layout opens on).
+
+The layout (``semslam.viz.blueprint``) is sent once, with the sink. Rows are batched into chunks
+(``ChunkBatcherConfig``: a ``save`` recording flushes every ``SAVE_FLUSH_S`` s, a live sink every
+``LIVE_FLUSH_S`` s), and ``close`` compacts a saved recording with ``rerun rrd optimize``, so the
+file holds few large chunks and opens in seconds.
 """
 
 from __future__ import annotations
@@ -33,8 +40,10 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 import urllib.parse
 import warnings
+from datetime import timedelta
 from pathlib import Path
 from typing import Dict, Mapping, Optional, Sequence, Union
 
@@ -48,10 +57,17 @@ from semslam.keyframes.atlas import WorkerKey
 from semslam.keyframes.cube import Cube
 from semslam.keyframes.subspace import SubspaceKey, key_id
 from semslam.viz import paths
-from semslam.viz.blueprint import build_blueprint
+from semslam.viz.blueprint import PREVIEW_CHANNELS, build_blueprint
 from semslam.viz.config import ViewerConfig
 
 _DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+#: batching: a saved recording flushes its rows into chunks this often (seconds); a live sink more often
+SAVE_FLUSH_S = 10.0
+LIVE_FLUSH_S = 1.0
+#: a chunk is flushed early once it holds this many bytes
+FLUSH_BYTES = 8 * 1024 * 1024
+#: child entity of each preview tile: its labelled outline
+PREVIEW_LABEL = "tile"
 #: colours of maps (active map first shade), cycled by map id
 _MAP_COLOURS = np.array([[230, 25, 75], [0, 130, 200], [60, 180, 75], [245, 130, 48], [145, 30, 180],
                          [70, 240, 240], [240, 50, 230], [128, 128, 0]], dtype=np.uint8)
@@ -63,6 +79,25 @@ class ViewerError(SemslamError):
 
 def _map_colour(map_id: int) -> np.ndarray:
     return _MAP_COLOURS[int(map_id) % len(_MAP_COLOURS)]
+
+
+def compact_recording(path: Union[str, Path], timeout_s: float = 300.0) -> bool:
+    """Rewrite the .rrd at ``path`` with its chunks compacted (``rerun rrd optimize``), in place
+    through a temporary file. False (and a warning; the recording is left as it was) on failure."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        subprocess.run([str(rerun_cli_binary()), "rrd", "optimize", str(path), "-o", str(tmp)],
+                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                       check=True, timeout=timeout_s)
+        os.replace(tmp, path)
+        return True
+    except (OSError, subprocess.SubprocessError, ViewerError) as e:
+        detail = getattr(e, "stderr", None)
+        warnings.warn(f"viewer: could not compact {path}: {e}" + (f": {detail.decode()[-300:]}" if detail else ""),
+                      RuntimeWarning, stacklevel=2)
+        tmp.unlink(missing_ok=True)
+        return False
 
 
 def rerun_cli_binary() -> Path:
@@ -123,19 +158,28 @@ class Viewer:
     """Logs SLAM state to rerun (see the module docstring for the modes and entity paths)."""
 
     def __init__(self, config: Optional[ViewerConfig] = None, *, recording_path: Union[str, Path, None] = None,
-                 application_id: str = "semslam", recording_id: Optional[str] = None) -> None:
-        """Open the sink of ``config.mode``. ``recording_path`` is required by ``save`` (the .rrd)."""
+                 application_id: str = "semslam", recording_id: Optional[str] = None, batching: bool = True) -> None:
+        """Open the sink of ``config.mode``. ``recording_path`` is required by ``save`` (the .rrd).
+        ``batching=False`` writes every row as its own chunk (the reference the tests compare with)."""
         self.config = config or ViewerConfig()
         self.mode = self.config.mode
         self.urls: Dict[str, str] = {}  # what a user opens: "grpc", "web"
         self._web: Optional[subprocess.Popen] = None
-        self._workers: set = set()
+        self._tiles: Dict[WorkerKey, int] = {}  # preview tile x offset of each worker
+        self._next_tile_x = 0
+        self._pinhole: Optional[tuple] = None  # the last Pinhole logged (K, width, height)
+        self._up_logged = False
         self._closed = False
+        self.recording_path: Optional[Path] = None
+        self.compact_seconds: Optional[float] = None
         self.rec: Optional[rr.RecordingStream] = None
         if self.mode == "none":
             return
-        self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
-        blueprint = build_blueprint()
+        flush_s = SAVE_FLUSH_S if self.mode == "save" else LIVE_FLUSH_S
+        batcher = (rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=flush_s), flush_num_bytes=FLUSH_BYTES)
+                   if batching else rr.ChunkBatcherConfig(flush_num_rows=1))
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id, batcher_config=batcher)
+        blueprint = build_blueprint()  # the run's one layout
         cfg = self.config
         if self.mode == "save":
             if recording_path is None:
@@ -144,6 +188,7 @@ class Viewer:
             if not path.parent.is_dir():
                 raise ViewerError(f"viewer: folder of the recording does not exist: {path.parent}")
             self.rec.save(path, default_blueprint=blueprint)
+            self.recording_path = path
             self.urls["file"] = str(path)
         elif self.mode == "connect":
             url = cfg.url or _DEFAULT_CONNECT_URL
@@ -223,8 +268,9 @@ class Viewer:
             return False
         return True
 
-    def close(self) -> None:
-        """Flush, close the sink (the .rrd is complete after this) and stop the web viewer. Idempotent."""
+    def close(self, compact: bool = True) -> None:
+        """Flush, close the sink (the .rrd is complete after this), compact a saved recording (unless
+        ``compact`` is False) and stop the web viewer. Idempotent."""
         if self._closed:
             return
         if self.rec is not None:
@@ -233,6 +279,10 @@ class Viewer:
             finally:
                 self.rec.disconnect()
         self._closed = True
+        if compact and self.recording_path is not None and self.recording_path.is_file():
+            t0 = time.monotonic()
+            if compact_recording(self.recording_path):
+                self.compact_seconds = time.monotonic() - t0
         if self._web is not None:
             self._web.terminate()
             try:
@@ -256,9 +306,11 @@ class Viewer:
         if timestamp is not None:
             self.rec.set_time("time", duration=float(timestamp))
 
-    def _at_iteration(self, iteration: int) -> None:
+    def _at_iteration(self, iteration: int, frame_index: Optional[int] = None) -> None:
         self.rec.reset_time()
         self.rec.set_time(paths.ITERATION_TIMELINE, sequence=int(iteration))
+        if frame_index is not None:  # also on ``frame``, the timeline the layout opens on
+            self.rec.set_time(paths.FRAME_TIMELINE, sequence=int(frame_index))
 
     def _stride(self, image: np.ndarray) -> np.ndarray:
         s = self.config.image_stride
@@ -280,25 +332,55 @@ class Viewer:
         for root in (paths.WORLD, paths.MAPPER):
             self.rec.log(root, context, static=True)
 
+    def log_up_axis(self, up: Sequence[float]) -> None:
+        """``world``'s ViewCoordinates (static, right-handed) with the world axis nearest ``up: (3,)``
+        as up, so the floor is level in the 3D view. Called once; ``log_frame`` calls it with the
+        first camera's up (-y of its OpenCV axes) when nobody did before."""
+        if not self.enabled:
+            return
+        self._up_logged = True
+        self.rec.log(paths.WORLD, view_coordinates_for_up(up), static=True)
+
     def log_frame(self, frame_index: int, intrinsics: Intrinsics, T_world_cam: Optional[np.ndarray] = None, *,
                   rgb: Optional[np.ndarray] = None, depth: Optional[np.ndarray] = None,
                   semantic: Optional[np.ndarray] = None, timestamp: Optional[float] = None) -> None:
         """One frame on the ``frame`` timeline: the camera pose (``(4, 4)`` T_world_cam, skipped when
-        None: tracking lost) with its Pinhole, and ``rgb: (H, W, 3) uint8``, ``depth: (H, W)``
-        metres, ``semantic: (H, W)`` class ids, each when given."""
+        None: tracking lost or logged already) with its Pinhole, and ``rgb: (H, W, 3) uint8``,
+        ``depth: (H, W)`` metres, ``semantic: (H, W)`` class ids, each when given.
+
+        The Pinhole always has the resolution of the images logged under it: ``intrinsics`` is scaled
+        to the images' size when they differ (and by ``image_stride``); it is logged only when it
+        changes, so a run at one resolution has one Pinhole."""
         if not self.enabled:
             return
         self._at_frame(frame_index, timestamp)
         if T_world_cam is not None:
             T = np.asarray(T_world_cam, dtype=np.float64)
+            if not self._up_logged:
+                self.log_up_axis(-T[:3, 1])
+                self._at_frame(frame_index, timestamp)
             self.rec.log(paths.CAMERA, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        s = self.config.image_stride
-        K = intrinsics.K.copy()
-        if s > 1:  # pixel u' of the strided image is pixel s * u' of the full one
-            K[:2] /= s
-        height, width = self._stride(np.zeros((intrinsics.height, intrinsics.width), np.uint8)).shape
-        self.rec.log(paths.CAMERA, rr.Pinhole(image_from_camera=K, resolution=[width, height],
-                                              camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
+        images = [a for a in (rgb, depth, semantic) if a is not None]
+        intr = intrinsics
+        if images:
+            h, w = np.asarray(images[0]).shape[:2]
+            if (w, h) != (intrinsics.width, intrinsics.height):
+                intr = intrinsics.scaled(w / intrinsics.width)
+                if (intr.width, intr.height) != (w, h):
+                    raise ValueError(f"image {w}x{h} is not a scaled {intrinsics.width}x{intrinsics.height} frame")
+        elif self._pinhole is not None:
+            intr = None  # a pose-only frame keeps the pinhole of the images
+        if intr is not None:
+            s = self.config.image_stride
+            K = intr.K.copy()
+            if s > 1:  # pixel u' of the strided image is pixel s * u' of the full one
+                K[:2] /= s
+            height, width = self._stride(np.zeros((intr.height, intr.width), np.uint8)).shape
+            key = (tuple(np.round(K.ravel(), 6)), width, height)
+            if key != self._pinhole:
+                self._pinhole = key
+                self.rec.log(paths.CAMERA, rr.Pinhole(image_from_camera=K, resolution=[width, height],
+                                                      camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
         if rgb is not None:
             self.rec.log(paths.CAMERA_RGB, rr.Image(self._stride(rgb)))
         if depth is not None:
@@ -335,55 +417,78 @@ class Viewer:
 
     def log_subspaces(self, cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = None,
                       frame_index: Optional[int] = None) -> None:
-        """The cubes of the given ``(map, subspace) -> Cube`` workers as labelled outlines where their
-        networks are (map frame, rotated with the grid); the other maps' in grey."""
+        """The ``(map, subspace) -> Cube`` workers' networks as labelled outlines where they are: each
+        box is the cube grown by its margin (what the network covers, its mesh included), in the map
+        frame, rotated with the grid. The active map's boxes are drawn thicker in its colour, the
+        other maps' thin and grey (see ``subspace_boxes``)."""
         if not self.enabled:
             return
         static = self._time_or_static(frame_index)
-        keys = sorted(cubes)
-        centres = np.array([cubes[wk].local_to_map(np.zeros((1, 3)))[0] for wk in keys], dtype=np.float32).reshape(
-            -1, 3
-        )
-        quats = [rr.Quaternion(xyzw=rot_to_quat(cubes[wk].T_map_grid[:3, :3])) for wk in keys]
-        colours = [_map_colour(m) if active_map is None or m == active_map else np.array([128, 128, 128], np.uint8)
-                   for m, _ in keys]
-        self.rec.log(paths.SUBSPACES, rr.Boxes3D(centers=centres, half_sizes=[[cubes[wk].size / 2] * 3 for wk in keys],
-                                                 quaternions=quats or None, colors=colours or None,
-                                                 labels=[f"{m}/{key_id(k)}" for m, k in keys] or None,
-                                                 radii=0.01, fill_mode="majorwireframe"), static=static)
+        b = subspace_boxes(cubes, active_map)
+        self.rec.log(paths.SUBSPACES, rr.Boxes3D(centers=b["centers"], half_sizes=b["half_sizes"],
+                                                 quaternions=[rr.Quaternion(xyzw=q) for q in b["quaternions"]] or None,
+                                                 colors=b["colors"], labels=b["labels"], radii=b["radii"],
+                                                 fill_mode="majorwireframe", show_labels=True), static=static)
 
     def log_mesh(self, map_id: int, key: SubspaceKey, vertices: np.ndarray, faces: np.ndarray, *,
                  vertex_colors: Optional[np.ndarray] = None, vertex_normals: Optional[np.ndarray] = None,
-                 class_ids: Optional[np.ndarray] = None, translation: Optional[np.ndarray] = None,
-                 frame_index: Optional[int] = None) -> None:
+                 class_ids: Optional[np.ndarray] = None, semantic_colors: Optional[np.ndarray] = None,
+                 translation: Optional[np.ndarray] = None, frame_index: Optional[int] = None) -> None:
         """One worker's mesh at ``world/mesh/<map>/<subspace>``: ``vertices: (V, 3)``, ``faces: (F, 3)``
-        int, optional ``vertex_colors: (V, 3) uint8``, ``vertex_normals: (V, 3)``, ``class_ids: (V,)``.
+        int, optional ``vertex_colors: (V, 3) uint8`` (the colour head's RGB), ``vertex_normals: (V, 3)``,
+        ``class_ids: (V,)``. ``semantic_colors: (V, 3) uint8`` logs the same surface again, in its
+        class colours, at ``world/mesh_semantic/<map>/<subspace>`` (the layout's semantic tab).
         ``translation: (3,)`` moves local-frame vertices to the map frame (the subspace centre)."""
         if not self.enabled:
             return
         static = self._time_or_static(frame_index)
-        path = paths.mesh_path(map_id, key)
-        if translation is not None:
-            self.rec.log(path, rr.Transform3D(translation=np.asarray(translation, np.float64)), static=static)
-        self.rec.log(path, rr.Mesh3D(
-            vertex_positions=np.asarray(vertices, np.float32),
-            triangle_indices=np.asarray(faces, np.uint32),
-            vertex_colors=None if vertex_colors is None else np.asarray(vertex_colors, np.uint8),
-            vertex_normals=None if vertex_normals is None else np.asarray(vertex_normals, np.float32),
-            class_ids=None if class_ids is None else np.asarray(class_ids, np.uint16),
-        ), static=static)
+        v = np.asarray(vertices, np.float32)
+        f = np.asarray(faces, np.uint32)
+        n = None if vertex_normals is None else np.asarray(vertex_normals, np.float32)
+        variants = [(paths.mesh_path(map_id, key), vertex_colors)]
+        if semantic_colors is not None:
+            variants.append((paths.mesh_path(map_id, key, semantic=True), semantic_colors))
+        for i, (path, colours) in enumerate(variants):
+            if translation is not None:
+                self.rec.log(path, rr.Transform3D(translation=np.asarray(translation, np.float64)), static=static)
+            self.rec.log(path, rr.Mesh3D(
+                vertex_positions=v, triangle_indices=f, vertex_normals=n,
+                vertex_colors=None if colours is None else np.asarray(colours, np.uint8),
+                class_ids=None if class_ids is None or i else np.asarray(class_ids, np.uint16),
+            ), static=static)
+
+    def _preview_tile(self, map_id: int, key: SubspaceKey, width: int, height: int) -> None:
+        """A network's first preview: its tile's place in the preview views (static 2D translation,
+        networks side by side in the order they first report) and a labelled outline."""
+        wk = (int(map_id), tuple(int(k) for k in key))
+        if wk in self._tiles:
+            return
+        x = self._next_tile_x
+        self._tiles[wk] = x
+        self._next_tile_x = x + width + max(4, width // 20)
+        for ch in PREVIEW_CHANNELS:
+            path = paths.preview_path(map_id, key, ch)
+            self.rec.log(path, rr.Transform3D(translation=[float(x), 0.0, 0.0]), static=True)
+            self.rec.log(f"{path}/{PREVIEW_LABEL}", rr.Boxes2D(mins=[0, 0], sizes=[width, height],
+                                                               labels=[f"map {map_id} / {key_id(key)}"],
+                                                               colors=[_map_colour(map_id)], show_labels=True),
+                         static=True)
 
     def log_preview(self, map_id: int, key: SubspaceKey, iteration: int, *, rgb: Optional[np.ndarray] = None,
-                    depth: Optional[np.ndarray] = None, semantic: Optional[np.ndarray] = None) -> None:
-        """A worker's preview render on the ``iteration`` timeline: ``rgb: (H, W, 3) uint8``,
-        ``depth: (H, W)`` metres, ``semantic: (H, W)`` class ids (or ``(H, W, 3) uint8`` colours)."""
+                    depth: Optional[np.ndarray] = None, semantic: Optional[np.ndarray] = None,
+                    frame_index: Optional[int] = None) -> None:
+        """A worker's preview render on the ``iteration`` timeline (and on ``frame`` at ``frame_index``,
+        the newest camera frame, when given): ``rgb: (H, W, 3) uint8``, ``depth: (H, W)`` metres,
+        ``semantic: (H, W)`` class ids (or ``(H, W, 3) uint8`` colours). The network's tile sits
+        beside the others' in the preview views (the layout does not change)."""
         if not self.enabled:
             return
-        if (map_id, tuple(key)) not in self._workers:
-            # a new worker gets its preview tab: re-send the layout
-            self._workers.add((map_id, tuple(key)))
-            self.rec.send_blueprint(build_blueprint(sorted(self._workers)), make_active=True, make_default=True)
-        self._at_iteration(iteration)
+        first = next((a for a in (rgb, depth, semantic) if a is not None), None)
+        if first is None:
+            return
+        h, w = self._stride(np.asarray(first)).shape[:2]
+        self._preview_tile(map_id, key, w, h)
+        self._at_iteration(iteration, frame_index)
         if rgb is not None:
             self.rec.log(paths.preview_path(map_id, key, "rgb"), rr.Image(self._stride(rgb)))
         if depth is not None:
@@ -394,13 +499,19 @@ class Viewer:
             archetype = rr.Image(sem.astype(np.uint8)) if sem.ndim == 3 else rr.SegmentationImage(sem.astype(np.uint16))
             self.rec.log(paths.preview_path(map_id, key, "semantic"), archetype)
 
-    def log_stats(self, map_id: int, key: SubspaceKey, iteration: int, values: Mapping[str, float]) -> None:
-        """Scalars of a worker (losses, PSNR, keyframe count) at ``mapper/<map>/<subspace>/loss/<name>``."""
+    def log_stats(self, map_id: int, key: SubspaceKey, iteration: int, values: Mapping[str, float],
+                  frame_index: Optional[int] = None) -> None:
+        """Scalars of a worker (losses, keyframe count) at ``mapper/stats/<name>/<map>/<subspace>`` on
+        ``iteration`` (and ``frame`` at ``frame_index``). ``loss`` is plotted as ``log10_loss`` (one
+        spike early in training no longer flattens the rest of the curve)."""
         if not self.enabled:
             return
-        self._at_iteration(iteration)
+        self._at_iteration(iteration, frame_index)
         for name, value in sorted(values.items()):
-            self.rec.log(paths.loss_path(map_id, key, name), rr.Scalars(float(value)))
+            value = float(value)
+            if name == "loss":
+                name, value = "log10_loss", float(np.log10(value)) if value > 0 else float("nan")
+            self.rec.log(paths.stats_path(map_id, key, name), rr.Scalars(value))
 
     def log_active_map(self, map_id: int, frame_index: int, detail: str = "") -> None:
         """The active map id as a scalar plot, and a line in the run log."""
@@ -426,3 +537,28 @@ class Viewer:
         self._at_frame(frame_index)
         return False
 
+
+def view_coordinates_for_up(up: Sequence[float]):
+    """Right-handed ``rr.ViewCoordinates`` whose up is the signed world axis nearest ``up: (3,)``."""
+    u = np.asarray(up, dtype=np.float64).reshape(3)
+    axis = int(np.argmax(np.abs(u)))
+    sign = "UP" if u[axis] > 0 else "DOWN"
+    return getattr(rr.ViewCoordinates, f"RIGHT_HAND_{'XYZ'[axis]}_{sign}")
+
+
+def subspace_boxes(cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = None) -> Dict[str, list]:
+    """The boxes ``log_subspaces`` draws, as plain arrays (``centers``, ``half_sizes``,
+    ``quaternions`` xyzw, ``colors``, ``labels``, ``radii``), one per worker in key order: the cube
+    grown by its margin around ``Cube.local_to_map(0)``, rotated by ``T_map_grid``."""
+    out: Dict[str, list] = {k: [] for k in ("centers", "half_sizes", "quaternions", "colors", "labels", "radii")}
+    for wk in sorted(cubes):
+        c = cubes[wk]
+        m = wk[0]
+        active = active_map is None or m == active_map
+        out["centers"].append(c.local_to_map(np.zeros((1, 3)))[0].astype(np.float32))
+        out["half_sizes"].append([0.5 * c.size + c.margin] * 3)
+        out["quaternions"].append(np.asarray(rot_to_quat(c.T_map_grid[:3, :3]), np.float32))
+        out["colors"].append(_map_colour(m) if active else np.array([128, 128, 128], np.uint8))
+        out["labels"].append(f"map {m} / {key_id(wk[1])}" + (" (active)" if active and active_map is not None else ""))
+        out["radii"].append(0.025 if active else 0.008)
+    return out

@@ -64,8 +64,8 @@ def test_save_reads_back_with_expected_entities(tmp_path):
     expected = {
         paths.WORLD, paths.CAMERA, paths.CAMERA_RGB, paths.CAMERA_DEPTH, paths.CAMERA_SEMANTIC,
         paths.TRAJECTORY, paths.KEYFRAMES, paths.SUBSPACES, "world/mesh/0/0_0_0", "world/mesh/1/-1_0_2",
-        "mapper/1/-1_0_2/preview/rgb", "mapper/1/-1_0_2/preview/depth", "mapper/1/-1_0_2/preview/semantic",
-        "mapper/1/-1_0_2/loss/total", "mapper/1/-1_0_2/loss/depth", paths.ACTIVE_MAP, paths.LOG,
+        "mapper/preview/rgb/1/-1_0_2", "mapper/preview/depth/1/-1_0_2", "mapper/preview/semantic/1/-1_0_2",
+        "mapper/stats/total/1/-1_0_2", "mapper/stats/depth/1/-1_0_2", paths.ACTIVE_MAP, paths.LOG,
     }
     got = _entities(rrd)
     assert expected <= got, expected - got
@@ -94,7 +94,7 @@ def test_image_stride_timelines_and_pinhole(tmp_path):
     assert cam["frame"][0] == 7
     rgb = _columns(rrd, paths.CAMERA_RGB)
     assert rgb["Image:format"][0][0]["width"] == 32 and rgb["Image:format"][0][0]["height"] == 24
-    loss = _columns(rrd, "mapper/0/0_0_0/loss/total")
+    loss = _columns(rrd, "mapper/stats/total/0/0_0_0")
     assert loss["iteration"] == [42] and "frame" not in loss  # stats do not inherit the frame time
     assert loss["Scalars:scalars"] == [[0.25]]
 

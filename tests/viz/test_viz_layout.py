@@ -1,0 +1,221 @@
+"""What a person sees: one layout that opens on ``frame``, previews and losses on ``frame``, subspace
+boxes around their networks' meshes, the up axis, image and pinhole sizes, batched and compacted
+recordings that hold the same data as row-by-row logging."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from semslam.geometry import Intrinsics, make_T, transform_points
+from semslam.keyframes.cube import Cube
+from semslam.viz import paths
+from semslam.viz.config import ViewerConfig
+from semslam.viz.viewer import Viewer, subspace_boxes
+
+INTR = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+ROT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _chunks(path: Path, store=None) -> list:
+    reader = rr.chunk.RrdReader(str(path))
+    return list(reader.store(store=store).stream().to_chunks())
+
+
+def _rows(path: Path, entity: str) -> list:
+    """Every row of ``entity`` as a dict (controls and log_time dropped), sorted for comparison."""
+    out = []
+    for chunk in _chunks(path):
+        if str(chunk.entity_path).lstrip("/") == entity:
+            for row in chunk.to_record_batch().to_pylist():
+                out.append({k: v for k, v in row.items() if not k.startswith("rerun.controls") and k != "log_time"})
+    return sorted(out, key=repr)
+
+
+def _columns(path: Path, entity: str) -> dict:
+    """Column -> values of ``entity``'s rows (aligned: None where a row lacks the column)."""
+    rows = _rows(path, entity)
+    names = sorted({k for row in rows for k in row})
+    return {k: [row.get(k) for row in rows] for k in names}
+
+
+def _two_workers(v: Viewer) -> None:
+    rng = np.random.default_rng(1)
+    for i in range(30):
+        v.log_frame(i, INTR, make_T(np.eye(3), [0.01 * i, 0, 0]), timestamp=i / 30)
+        if i % 10 == 0:
+            v.log_frame(i, INTR, None, rgb=rng.integers(0, 255, (24, 32, 3), dtype=np.uint8),
+                        depth=rng.uniform(0.5, 3, (24, 32)).astype(np.float32))
+        for w, key in enumerate(((0, 0, 0), (1, 0, 0))):
+            v.log_stats(0, key, 10 * i + w, {"loss": 0.5 / (i + 1), "keyframes": i // 5}, frame_index=i)
+            if i % 10 == 5:
+                v.log_preview(0, key, 10 * i, rgb=np.zeros((12, 16, 3), np.uint8), depth=np.ones((12, 16)),
+                              frame_index=i)
+        if i % 10 == 0:
+            v.log_trajectory({0: rng.random((i + 2, 3))}, frame_index=i)
+            v.log_text(f"line {i}", frame_index=i)
+
+
+def test_one_layout_per_run_opening_on_frame(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        _two_workers(v)  # two networks start: no new layout
+    reader = rr.chunk.RrdReader(str(rrd))
+    blueprints = reader.blueprints()
+    assert len(blueprints) == 1
+    panel = [row for chunk in _chunks(rrd, blueprints[0]) if str(chunk.entity_path) == "/time_panel"
+             for row in chunk.to_record_batch().to_pylist()]
+    assert any(row.get("TimePanelBlueprint:timeline") == [paths.FRAME_TIMELINE] for row in panel)
+    # every view of the layout is in it once; its contents name no worker
+    views = {str(c.entity_path) for c in _chunks(rrd, blueprints[0]) if str(c.entity_path).count("/") == 2
+             and str(c.entity_path).startswith("/view/")}
+    assert len(views) == 11  # 2 world tabs, 3 camera, 3 preview, 2 plots, 1 log
+
+
+def test_previews_and_stats_on_frame_and_iteration(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        _two_workers(v)
+    rgb = _columns(rrd, paths.preview_path(0, (1, 0, 0), "rgb"))
+    assert sorted((f, i) for f, i in zip(rgb["frame"], rgb["iteration"]) if f is not None) == [
+        (5, 50), (15, 150), (25, 250)]
+    loss = _columns(rrd, paths.stats_path(0, (0, 0, 0), "log10_loss"))
+    assert sorted(loss["frame"]) == list(range(30)) and sorted(loss["iteration"]) == [10 * i for i in range(30)]
+    for f, s in zip(loss["frame"], loss["Scalars:scalars"]):  # loss is plotted as log10(loss)
+        assert s[0] == pytest.approx(np.log10(0.5 / (f + 1)), abs=1e-6)
+    kf = _columns(rrd, paths.stats_path(0, (1, 0, 0), "keyframes"))
+    assert sorted(s[0] for s in kf["Scalars:scalars"]) == sorted(float(i // 5) for i in range(30))
+    # the second network's tile sits right of the first one's, both labelled
+    t0, t1 = ([t for t in _columns(rrd, paths.preview_path(0, k, "depth"))["Transform3D:translation"] if t is not None]
+              for k in ((0, 0, 0), (1, 0, 0)))
+    assert t0 == [[[0.0, 0.0, 0.0]]] and len(t1) == 1 and t1[0][0][0] >= 16 and t1[0][0][1:] == [0.0, 0.0]
+    label = _columns(rrd, paths.preview_path(0, (1, 0, 0), "rgb") + "/tile")
+    assert label["Boxes2D:labels"] == [["map 0 / 1_0_0"]]
+
+
+def test_image_and_pinhole_resolution_agree(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        _two_workers(v)  # full-size intrinsics, half-size images, poses every frame
+    cam = _columns(rrd, paths.CAMERA)
+    # frame 0's pose came before its images: the full-size pinhole, replaced at the same frame by the
+    # images' size when they come, and never logged again (the viewer node gives the images' size
+    # from the start)
+    pinholes = [(f, r, k) for f, r, k in zip(cam["frame"], cam["Pinhole:resolution"], cam["Pinhole:image_from_camera"])
+                if r is not None]
+    assert sorted(r[0] for _, r, _ in pinholes) == [[32.0, 24.0], [64.0, 48.0]]
+    assert {f for f, _, _ in pinholes} == {0}
+    K = np.array([k for _, r, k in pinholes if r == [[32.0, 24.0]]][0][0]).reshape(3, 3).T
+    half = INTR.scaled(0.5)
+    np.testing.assert_allclose(K, half.K, rtol=1e-6)
+    rgb = _columns(rrd, paths.CAMERA_RGB)
+    assert {(f[0]["width"], f[0]["height"]) for f in rgb["Image:format"]} == {(32, 24)}
+    # one transform per frame (the images' frames log none of their own)
+    frames = [f for f, t in zip(cam["frame"], cam["Transform3D:translation"]) if t is not None]
+    assert Counter(frames) == Counter(range(30))
+    with Viewer(ViewerConfig(mode="save"), recording_path=tmp_path / "bad.rrd") as v:
+        with pytest.raises(ValueError, match="not a scaled"):
+            v.log_frame(0, INTR, None, rgb=np.zeros((24, 40, 3), np.uint8))
+
+
+def test_world_up_axis_from_the_first_camera(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    # an OpenCV camera looking along +x with its y (down) along -z: the world is z-up
+    R = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        v.log_frame(0, INTR, make_T(R, [0, 0, 1.5]))
+        v.log_frame(1, INTR, make_T(np.eye(3), [0, 0, 1.5]))  # later cameras change nothing
+    coords = [c for c in _columns(rrd, paths.WORLD)["ViewCoordinates:xyz"] if c is not None]
+    assert coords == [[list(rr.ViewCoordinates.RIGHT_HAND_Z_UP.as_arrow_array().to_pylist()[0])]], coords
+
+
+def _sphere_sdf(centre, radius):
+    def sdf(points):
+        return np.linalg.norm(np.asarray(points) - centre, axis=-1) - radius
+    return sdf
+
+
+def _inside_box(points_map: np.ndarray, centre, half, quat_xyzw) -> np.ndarray:
+    x, y, z, w = quat_xyzw
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    local = (points_map - centre) @ R  # box frame
+    return np.all(np.abs(local) <= np.asarray(half) + 1e-4, axis=1)
+
+
+def test_subspace_boxes_enclose_their_networks_meshes(tmp_path):
+    """Each box is where its network is: a mesh extracted over the network's (grown) bounds, moved
+    to the map frame as the mapper worker sends it, lies inside its own box and not in the other."""
+    from semslam.mapping.meshing import extract_mesh
+
+    T = make_T(ROT, [0.5, -1.0, 0.2])
+    cubes = {(0, (0, 0, 0)): Cube((0, 0, 0), [0.1, -0.1, 0.0], 2.0, 0.25, T),
+             (0, (1, 0, 0)): Cube((1, 0, 0), [2.1, -0.1, 0.0], 2.0, 0.25, T)}
+    meshes = {}
+    for wk, cube in cubes.items():
+        lo, hi = cube.bounds(grown=True)
+        # a surface filling the network's bounds up to the margin (a sphere clipped by the box)
+        mesh = extract_mesh(_sphere_sdf(cube.center, 1.3), lo, hi, 0.1)
+        assert len(mesh.vertices)
+        meshes[wk] = transform_points(cube.T_map_grid, np.asarray(mesh.vertices))  # what MeshMsg carries
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        v.log_subspaces(cubes, active_map=0, frame_index=0)
+    got = _columns(rrd, paths.SUBSPACES)
+    centers, halves = np.array(got["Boxes3D:centers"][0]), np.array(got["Boxes3D:half_sizes"][0])
+    quats = np.array(got["Boxes3D:quaternions"][0])
+    assert got["Boxes3D:labels"][0] == ["map 0 / 0_0_0 (active)", "map 0 / 1_0_0 (active)"]
+    assert got["Boxes3D:fill_mode"][0] == [1]  # outlines (MajorWireframe), never filled
+    for i, wk in enumerate(sorted(cubes)):
+        verts = meshes[wk]
+        assert _inside_box(verts, centers[i], halves[i], quats[i]).all(), wk
+        # the sub-mesh reaches the box (the box is no bigger than the network's bounds)
+        lo, hi = cubes[wk].bounds(grown=True)
+        grid = cubes[wk].map_to_grid(verts)
+        assert np.all(grid.max(0) - grid.min(0) > 0.9 * (hi - lo) - 0.2)
+        other = 1 - i
+        assert not _inside_box(verts, centers[other], halves[other], quats[other]).all()
+
+
+def test_subspace_boxes_highlight_the_active_map():
+    cubes = {(0, (0, 0, 0)): Cube((0, 0, 0), [0.0, 0.0, 0.0], 5.0, 0.5),
+             (1, (0, 0, 0)): Cube((0, 0, 0), [0.0, 0.0, 0.0], 5.0, 0.5, make_T(ROT, [3.0, 0.0, 0.0]))}
+    b = subspace_boxes(cubes, active_map=1)
+    assert b["labels"] == ["map 0 / 0_0_0", "map 1 / 0_0_0 (active)"]
+    assert b["radii"][1] > b["radii"][0]
+    assert list(b["colors"][0]) == [128, 128, 128] and list(b["colors"][1]) != [128, 128, 128]
+    np.testing.assert_allclose(b["centers"][1], [3.0, 0.0, 0.0])
+    assert b["half_sizes"][0] == [3.0, 3.0, 3.0]  # 5 m cube + 0.5 m margin on each side
+
+
+def test_semantic_mesh_is_its_own_entity(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    v3 = np.random.default_rng(0).random((4, 3))
+    rgb, sem = np.full((4, 3), 200, np.uint8), np.tile(np.array([[10, 20, 30]], np.uint8), (4, 1))
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        v.log_mesh(0, (0, 0, 0), v3, np.array([[0, 1, 2], [1, 2, 3]]), vertex_colors=rgb, semantic_colors=sem,
+                   frame_index=3)
+    a = _columns(rrd, paths.mesh_path(0, (0, 0, 0)))
+    b = _columns(rrd, paths.mesh_path(0, (0, 0, 0), semantic=True))
+    assert a["Mesh3D:vertex_positions"] == b["Mesh3D:vertex_positions"] and a["frame"] == b["frame"] == [3]
+    assert a["Mesh3D:vertex_colors"] != b["Mesh3D:vertex_colors"]
+
+
+def test_batched_logging_writes_the_same_rows_as_row_by_row(tmp_path):
+    batched, single = tmp_path / "batched.rrd", tmp_path / "single.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=batched) as v:
+        _two_workers(v)
+    v = Viewer(ViewerConfig(mode="save"), recording_path=single, batching=False)
+    _two_workers(v)
+    v.close(compact=False)
+    entities = {str(c.entity_path).lstrip("/") for c in _chunks(single)} - {"__properties"}  # its start time
+    assert entities == {str(c.entity_path).lstrip("/") for c in _chunks(batched)} - {"__properties"}
+    for entity in entities:
+        assert _rows(batched, entity) == _rows(single, entity), entity
+    n_single, n_batched = len(_chunks(single)), len(_chunks(batched))
+    assert n_single > 150 and n_batched <= 40, (n_single, n_batched)

@@ -19,7 +19,10 @@ def world_view(semantic: bool = False) -> rrb.Spatial3DView:
     """The 3D world: camera, trajectory, keyframes, subspace boxes and the RGB meshes, or with
     ``semantic`` the semantic meshes in their place (two tabs: the user toggles between them)."""
     hide = paths.MESH if semantic else paths.MESH_SEMANTIC
-    return rrb.Spatial3DView(origin=paths.WORLD, contents=["+ $origin/**", f"- {hide}/**"],
+    # the camera's depth and label images would show in 3D as a colour-mapped point cloud over the
+    # mesh: only the RGB image, on the frustum's image plane
+    return rrb.Spatial3DView(origin=paths.WORLD, contents=["+ $origin/**", f"- {hide}/**", f"- {paths.CAMERA_DEPTH}",
+                                                           f"- {paths.CAMERA_SEMANTIC}"],
                              name="world (semantic mesh)" if semantic else "world")
 
 

@@ -228,6 +228,19 @@ def _print_summary(out: Path, metrics: dict) -> None:
               f"SSIM {h.get('ssim')}" + (f", mIoU {sem.get('miou')} %" if sem else ""))
 
 
+def _compact_recording(path: Path, log) -> None:
+    """Rewrite the viewer's recording with its chunks compacted (it opens in seconds), with a line in run.log."""
+    from semslam.viz.recording import compact_recording
+
+    t0, before = time.monotonic(), path.stat().st_size
+    try:
+        if compact_recording(path):
+            log(f"recording.rrd compacted in {time.monotonic() - t0:.1f} s ({before / 1e6:.1f} -> "
+                f"{path.stat().st_size / 1e6:.1f} MB)")
+    except KeyboardInterrupt:  # a stop request: the recording stays as the viewer wrote it
+        log("recording.rrd not compacted (interrupted)")
+
+
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
@@ -259,6 +272,8 @@ def run(args: argparse.Namespace) -> int:
         # a stop request while the run folder is being finished only cuts the evaluation short
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, _interrupt)
+        if cfg.viewer.mode == "save" and (out / runfolder.RECORDING).is_file():
+            _compact_recording(out / runfolder.RECORDING, log)
         metrics = {"run": {}}
         try:
             metrics = finalize_run(cfg, out, result, log, seq=seq)

@@ -120,4 +120,4 @@ class ViewerNode(AppNode):
         if v is not None:
             if self.positions:
                 v.log_trajectory({m: np.array(p) for m, p in self.positions.items()}, frame_index=self.last_frame)
-            v.close()
+            v.close(compact=False)  # the CLI compacts recording.rrd once every process stopped

@@ -57,4 +57,15 @@ if [ -n "$pkgs" ]; then
     echo "install.sh: warning: the orbslam3 tracker needs these Debian packages:" $pkgs >&2
   fi
 fi
+# The test suite's browser check (tests/viz/test_viz_browser.py, a slow test) opens a recording in
+# rerun's web viewer in headless Chromium: Debian's chromium and its chromedriver.
+if [ -n "$extras" ] && ! command -v chromedriver >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    echo "install.sh: installing chromium and chromium-driver (the viewer's browser check)" >&2
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+  else
+    echo "install.sh: warning: the viewer's browser check needs the Debian packages chromium chromium-driver" >&2
+  fi
+fi
 echo "install.sh: done" >&2

@@ -34,7 +34,6 @@ file holds few large chunks and opens in seconds.
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 import os
 import signal
 import socket
@@ -50,7 +49,6 @@ from typing import Dict, Mapping, Optional, Sequence, Union
 import numpy as np
 import rerun as rr
 
-from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics
 from semslam.geometry.se3 import rot_to_quat
 from semslam.keyframes.atlas import WorkerKey
@@ -59,6 +57,7 @@ from semslam.keyframes.subspace import SubspaceKey, key_id
 from semslam.viz import paths
 from semslam.viz.blueprint import PREVIEW_CHANNELS, build_blueprint
 from semslam.viz.config import ViewerConfig
+from semslam.viz.recording import ViewerError, compact_recording, rerun_cli_binary
 
 _DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 #: batching: a saved recording flushes its rows into chunks this often (seconds); a live sink more often
@@ -73,45 +72,8 @@ _MAP_COLOURS = np.array([[230, 25, 75], [0, 130, 200], [60, 180, 75], [245, 130,
                          [70, 240, 240], [240, 50, 230], [128, 128, 0]], dtype=np.uint8)
 
 
-class ViewerError(SemslamError):
-    """The viewer cannot start (bad path, missing executable, port in use)."""
-
-
 def _map_colour(map_id: int) -> np.ndarray:
     return _MAP_COLOURS[int(map_id) % len(_MAP_COLOURS)]
-
-
-def compact_recording(path: Union[str, Path], timeout_s: float = 300.0) -> bool:
-    """Rewrite the .rrd at ``path`` with its chunks compacted (``rerun rrd optimize``), in place
-    through a temporary file. False (and a warning; the recording is left as it was) on failure."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        subprocess.run([str(rerun_cli_binary()), "rrd", "optimize", str(path), "-o", str(tmp)],
-                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                       check=True, timeout=timeout_s)
-        os.replace(tmp, path)
-        return True
-    except (OSError, subprocess.SubprocessError, ViewerError) as e:
-        detail = getattr(e, "stderr", None)
-        warnings.warn(f"viewer: could not compact {path}: {e}" + (f": {detail.decode()[-300:]}" if detail else ""),
-                      RuntimeWarning, stacklevel=2)
-        tmp.unlink(missing_ok=True)
-        return False
-
-
-def rerun_cli_binary() -> Path:
-    """The ``rerun`` executable bundled with rerun-sdk (``RERUN_CLI_PATH`` overrides it)."""
-    override = os.environ.get("RERUN_CLI_PATH")
-    if override:
-        return Path(override)
-    spec = importlib.util.find_spec("rerun_cli")
-    if spec is None or not spec.submodule_search_locations:
-        raise ViewerError("viewer: the rerun_cli package (part of rerun-sdk) is not installed")
-    exe = Path(list(spec.submodule_search_locations)[0]) / "rerun"
-    if not exe.is_file():
-        raise ViewerError(f"viewer: rerun executable not found at {exe}")
-    return exe
 
 
 def _port_open(host: str, port: int) -> bool:

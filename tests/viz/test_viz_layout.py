@@ -219,3 +219,30 @@ def test_batched_logging_writes_the_same_rows_as_row_by_row(tmp_path):
         assert _rows(batched, entity) == _rows(single, entity), entity
     n_single, n_batched = len(_chunks(single)), len(_chunks(batched))
     assert n_single > 150 and n_batched <= 40, (n_single, n_batched)
+
+
+def test_compaction_keeps_the_rows_in_fewer_chunks(tmp_path):
+    from semslam.viz.recording import compact_recording
+
+    rrd = tmp_path / "single.rrd"
+    v = Viewer(ViewerConfig(mode="save"), recording_path=rrd, batching=False)
+    _two_workers(v)
+    v.close(compact=False)
+    before = {e: _rows(rrd, e) for e in {str(c.entity_path).lstrip("/") for c in _chunks(rrd)}}
+    n_before = len(_chunks(rrd))
+    assert compact_recording(rrd)
+    assert [p.name for p in tmp_path.iterdir()] == ["single.rrd"]  # no temporary file left
+    assert len(_chunks(rrd)) < n_before / 4
+    assert len(rr.chunk.RrdReader(str(rrd)).blueprints()) == 1
+    for entity, rows in before.items():
+        assert _rows(rrd, entity) == rows, entity
+
+
+def test_compaction_failure_leaves_the_recording(tmp_path):
+    from semslam.viz.recording import compact_recording
+
+    bad = tmp_path / "recording.rrd"
+    bad.write_bytes(b"not a recording")
+    with pytest.warns(RuntimeWarning, match="could not compact"):
+        assert not compact_recording(bad)
+    assert bad.read_bytes() == b"not a recording" and [p.name for p in tmp_path.iterdir()] == ["recording.rrd"]

@@ -47,7 +47,7 @@ class ViewerNode(AppNode):
         self.last_frame = 0
         # the camera images come at runtime.viewer_image_scale: the pinhole of every frame has their size
         s = float(self.cfg.runtime.viewer_image_scale)
-        self.camera_intrinsics = self.intrinsics.scaled(s) if s != 1.0 else self.intrinsics
+        self.camera_intrinsics = self.intrinsics.scaled(s) if s < 1.0 else self.intrinsics  # as the tracker sends
         self.events_seen: Set[tuple] = set()  # map events logged (tracker and manager both publish them)
 
     def _on(self, msg) -> None:

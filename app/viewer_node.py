@@ -87,7 +87,12 @@ class ViewerNode(AppNode):
                             frame_index=self.last_frame)
             elif msg.role == "keyframes" and "cube" in msg.values:
                 cube = Cube.from_dict(json.loads(str(msg.values["cube"])))
-                self.cubes[(int(msg.values["map"]), cube.key)] = cube
+                wk = (int(msg.values["map"]), cube.key)
+                if wk not in self.cubes:
+                    c = cube.local_to_map(np.zeros((1, 3)))[0]
+                    v.log_text(f"map {wk[0]}: network {cube.id} started, a {cube.size:g} m cube (+ {cube.margin:g} m "
+                               f"margin) centred at ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f})", frame_index=self.last_frame)
+                self.cubes[wk] = cube
                 v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=self.last_frame)
         elif isinstance(msg, MapEventMsg):
             event = (msg.event.value, msg.map_id, msg.frame_index)

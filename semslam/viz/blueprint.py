@@ -38,9 +38,9 @@ def build_blueprint() -> rrb.Blueprint:
         *(rrb.Spatial2DView(origin=paths.preview_root(ch), name=f"network {ch}") for ch in PREVIEW_CHANNELS),
     )
     plots = rrb.Horizontal(
-        rrb.TimeSeriesView(origin=paths.stats_root("log10_loss"), name="loss (log10) per network",
+        rrb.TimeSeriesView(origin=paths.stats_root("log10_loss"), name="loss (log10)",
                            plot_legend=rrb.PlotLegend(corner="LeftBottom")),
-        rrb.TimeSeriesView(origin=paths.STATS, name="keyframes per network, active map",
+        rrb.TimeSeriesView(origin=paths.STATS, name="keyframes, map",
                            contents=[f"+ {paths.STATS}/**", f"- {paths.stats_root('log10_loss')}/**",
                                      f"+ {paths.ACTIVE_MAP}"],
                            plot_legend=rrb.PlotLegend(corner="LeftTop")),

@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.error
 import urllib.parse
 import urllib.request
 from dataclasses import dataclass, field
@@ -91,8 +92,11 @@ class WebDriver:
         data = json.dumps(body).encode() if body is not None else None
         req = urllib.request.Request(f"http://127.0.0.1:{self.port}{path}", data=data, method=method,
                                      headers={"Content-Type": "application/json"})
-        with urllib.request.urlopen(req, timeout=timeout_s) as r:
-            reply = json.loads(r.read())
+        try:
+            with urllib.request.urlopen(req, timeout=timeout_s) as r:
+                reply = json.loads(r.read())
+        except urllib.error.HTTPError as e:  # WebDriver errors come as JSON with a message
+            raise RuntimeError(f"chromedriver {method} {path}: {e.read()[:500].decode(errors='replace')}") from None
         return reply.get("value", reply)
 
     def get(self, url: str) -> None:
@@ -158,8 +162,8 @@ class PanelLook:
     @property
     def filled(self) -> bool:
         # an empty panel ("No data available", a blank view) is its background and a line of text:
-        # a few dozen colours on a few per cent of the pixels
-        return self.colours >= 150 and self.busy >= 0.15
+        # a few per cent of its pixels off the background (a label image has few colours but covers it)
+        return self.colours >= 8 and self.busy >= 0.15
 
 
 def look(image: np.ndarray, box: Tuple[float, float, float, float]) -> PanelLook:
@@ -215,8 +219,15 @@ def open_recording(rrd: Path, out_png: Path, *, rerun_exe: Optional[str] = None,
         t0 = time.monotonic()
         driver.get(url)
         seconds, shots, left = None, [], settle_shots
+        png, panels = None, {}
         while True:
-            png = driver.screenshot()
+            try:
+                png = driver.screenshot()
+            except RuntimeError as e:  # the page is busy loading: chromedriver gives up after 10 s
+                if "timeout" not in str(e) or time.monotonic() - t0 > timeout_s:
+                    raise
+                shots.append((round(time.monotonic() - t0, 1), False))
+                continue
             now = time.monotonic() - t0
             panels = check_screenshot(png)
             filled = all(p.filled for p in panels.values())

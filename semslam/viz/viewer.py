@@ -127,8 +127,8 @@ class Viewer:
         self.mode = self.config.mode
         self.urls: Dict[str, str] = {}  # what a user opens: "grpc", "web"
         self._web: Optional[subprocess.Popen] = None
-        self._tiles: Dict[WorkerKey, int] = {}  # preview tile x offset of each worker
-        self._next_tile_x = 0
+        self._tiles: Dict[WorkerKey, int] = {}  # preview tile y offset of each worker
+        self._next_tile_y = 0
         self._pinhole: Optional[tuple] = None  # the last Pinhole logged (K, width, height)
         self._up_logged = False
         self._closed = False
@@ -420,17 +420,18 @@ class Viewer:
             ), static=static)
 
     def _preview_tile(self, map_id: int, key: SubspaceKey, width: int, height: int) -> None:
-        """A network's first preview: its tile's place in the preview views (static 2D translation,
-        networks side by side in the order they first report) and a labelled outline."""
+        """A network's first preview: its tile's place in the preview views (a static 2D translation:
+        networks one below the other in the order they first report; the panels are about square,
+        so a column of 4:3 tiles shows them larger than a row) and a labelled outline."""
         wk = (int(map_id), tuple(int(k) for k in key))
         if wk in self._tiles:
             return
-        x = self._next_tile_x
-        self._tiles[wk] = x
-        self._next_tile_x = x + width + max(4, width // 20)
+        y = self._next_tile_y
+        self._tiles[wk] = y
+        self._next_tile_y = y + height + max(4, height // 10)
         for ch in PREVIEW_CHANNELS:
             path = paths.preview_path(map_id, key, ch)
-            self.rec.log(path, rr.Transform3D(translation=[float(x), 0.0, 0.0]), static=True)
+            self.rec.log(path, rr.Transform3D(translation=[0.0, float(y), 0.0]), static=True)
             self.rec.log(f"{path}/{PREVIEW_LABEL}", rr.Boxes2D(mins=[0, 0], sizes=[width, height],
                                                                labels=[f"map {map_id} / {key_id(key)}"],
                                                                colors=[_map_colour(map_id)], show_labels=True),
@@ -522,5 +523,5 @@ def subspace_boxes(cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = 
         out["quaternions"].append(np.asarray(rot_to_quat(c.T_map_grid[:3, :3]), np.float32))
         out["colors"].append(_map_colour(m) if active else np.array([128, 128, 128], np.uint8))
         out["labels"].append(f"map {m} / {key_id(wk[1])}" + (" (active)" if active and active_map is not None else ""))
-        out["radii"].append(0.025 if active else 0.008)
+        out["radii"].append(0.015 if active else 0.006)
     return out

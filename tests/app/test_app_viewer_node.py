@@ -63,6 +63,7 @@ def test_feed_to_recording(tmp_path):
 
     log = [r["TextLog:text"][0] for r in _rows(rrd, paths.LOG) if r.get("TextLog:text")]
     assert sum("loop_closure" in line for line in log) == 1, log
+    assert sum("network 0_0_0 started" in line for line in log) == 1, log
     cam = _rows(rrd, paths.CAMERA)
     frames = Counter(r["frame"] for r in cam if r.get("Transform3D:translation"))
     assert frames == Counter(range(12))  # one transform per frame

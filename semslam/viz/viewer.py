@@ -426,9 +426,10 @@ class Viewer:
         wk = (int(map_id), tuple(int(k) for k in key))
         if wk in self._tiles:
             return
-        y = self._next_tile_y
+        room = max(10, height // 5)  # rerun draws a box's label above it: room for it over each tile
+        y = self._next_tile_y + room
         self._tiles[wk] = y
-        self._next_tile_y = y + height + max(4, height // 10)
+        self._next_tile_y = y + height
         for ch in PREVIEW_CHANNELS:
             path = paths.preview_path(map_id, key, ch)
             self.rec.log(path, rr.Transform3D(translation=[0.0, float(y), 0.0]), static=True)

@@ -92,7 +92,7 @@ def test_previews_and_stats_on_frame_and_iteration(tmp_path):
     # the second network's tile sits below the first one's, both labelled
     t0, t1 = ([t for t in _columns(rrd, paths.preview_path(0, k, "depth"))["Transform3D:translation"] if t is not None]
               for k in ((0, 0, 0), (1, 0, 0)))
-    assert t0 == [[[0.0, 0.0, 0.0]]] and len(t1) == 1 and t1[0][0][1] >= 12 and t1[0][0][0] == t1[0][0][2] == 0.0
+    assert t0 == [[[0.0, 10.0, 0.0]]] and len(t1) == 1 and t1[0][0][1] >= 10 + 12 and t1[0][0][0] == t1[0][0][2] == 0.0
     label = _columns(rrd, paths.preview_path(0, (1, 0, 0), "rgb") + "/tile")
     assert label["Boxes2D:labels"] == [["map 0 / 1_0_0"]]
 

@@ -65,11 +65,18 @@ SAVE_FLUSH_S = 10.0
 LIVE_FLUSH_S = 1.0
 #: a chunk is flushed early once it holds this many bytes
 FLUSH_BYTES = 8 * 1024 * 1024
+#: JPEG quality of the camera's RGB images
+JPEG_QUALITY = 85
 #: child entity of each preview tile: its labelled outline
 PREVIEW_LABEL = "tile"
 #: colours of maps (active map first shade), cycled by map id
 _MAP_COLOURS = np.array([[230, 25, 75], [0, 130, 200], [60, 180, 75], [245, 130, 48], [145, 30, 180],
                          [70, 240, 240], [240, 50, 230], [128, 128, 0]], dtype=np.uint8)
+
+
+#: colours of the networks' plot series, in the order they first report
+_SERIES_COLOURS = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                            [140, 86, 75], [227, 119, 194], [127, 127, 127]], dtype=np.uint8)
 
 
 def _map_colour(map_id: int) -> np.ndarray:
@@ -131,6 +138,7 @@ class Viewer:
         self._next_tile_y = 0
         self._pinhole: Optional[tuple] = None  # the last Pinhole logged (K, width, height)
         self._up_logged = False
+        self._series: set = set()  # workers whose plot series got their colour
         self._closed = False
         self.recording_path: Optional[Path] = None
         self.compact_seconds: Optional[float] = None
@@ -343,12 +351,16 @@ class Viewer:
                 self._pinhole = key
                 self.rec.log(paths.CAMERA, rr.Pinhole(image_from_camera=K, resolution=[width, height],
                                                       camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
+        # the camera's images are most of a recording: RGB as JPEG, depth in millimetres (uint16),
+        # labels as uint8 when the ids fit, so the file is about a third of raw pixels and opens faster
         if rgb is not None:
-            self.rec.log(paths.CAMERA_RGB, rr.Image(self._stride(rgb)))
+            self.rec.log(paths.CAMERA_RGB, rr.Image(self._stride(np.asarray(rgb, np.uint8))).compress(JPEG_QUALITY))
         if depth is not None:
-            self.rec.log(paths.CAMERA_DEPTH, rr.DepthImage(self._stride(np.asarray(depth, np.float32)), meter=1.0))
+            self.rec.log(paths.CAMERA_DEPTH, rr.DepthImage(depth_mm(self._stride(depth)), meter=1000.0))
         if semantic is not None:
-            self.rec.log(paths.CAMERA_SEMANTIC, rr.SegmentationImage(self._stride(np.asarray(semantic, np.uint16))))
+            sem = self._stride(np.asarray(semantic))
+            self.rec.log(paths.CAMERA_SEMANTIC,
+                         rr.SegmentationImage(sem.astype(np.uint8 if sem.size == 0 or sem.max() < 256 else np.uint16)))
 
     def log_trajectory(self, positions_by_map: Mapping[int, np.ndarray], frame_index: Optional[int] = None) -> None:
         """The camera path of each map: ``{map id: (N, 3) positions}`` (one line strip per map)."""
@@ -470,6 +482,14 @@ class Viewer:
         spike early in training no longer flattens the rest of the curve)."""
         if not self.enabled:
             return
+        wk = (int(map_id), tuple(int(k) for k in key))
+        if wk not in self._series:  # each network's curves in a colour of their own, named by it
+            self._series.add(wk)
+            colour = _SERIES_COLOURS[(len(self._series) - 1) % len(_SERIES_COLOURS)]
+            for name in sorted(values):
+                shown = "log10_loss" if name == "loss" else name
+                self.rec.log(paths.stats_path(map_id, key, shown),
+                             rr.SeriesLines(colors=[colour], names=[f"{map_id}/{key_id(key)}"]), static=True)
         self._at_iteration(iteration, frame_index)
         for name, value in sorted(values.items()):
             value = float(value)
@@ -500,6 +520,12 @@ class Viewer:
             return True
         self._at_frame(frame_index)
         return False
+
+
+def depth_mm(depth: np.ndarray) -> np.ndarray:
+    """Depth in metres -> uint16 millimetres (0 stays invalid; beyond 65.5 m clipped)."""
+    d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
 
 
 def view_coordinates_for_up(up: Sequence[float]):

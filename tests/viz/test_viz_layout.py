@@ -4,8 +4,10 @@ recordings that hold the same data as row-by-row logging."""
 
 from __future__ import annotations
 
+import io
 from collections import Counter
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pytest
@@ -36,11 +38,26 @@ def _rows(path: Path, entity: str) -> list:
     return sorted(out, key=repr)
 
 
-def _columns(path: Path, entity: str) -> dict:
-    """Column -> values of ``entity``'s rows (aligned: None where a row lacks the column)."""
-    rows = _rows(path, entity)
+def _columns(path: Path, entity: str, having: Optional[str] = None) -> dict:
+    """Column -> values of ``entity``'s rows (aligned: None where a row lacks the column), only the
+    rows with a value in column ``having`` when given."""
+    rows = [r for r in _rows(path, entity) if having is None or r.get(having) is not None]
     names = sorted({k for row in rows for k in row})
     return {k: [row.get(k) for row in rows] for k in names}
+
+
+def _image_sizes(path: Path, entity: str) -> list:
+    """(width, height) of each image row of ``entity`` (raw or JPEG-encoded)."""
+    from PIL import Image
+
+    out = []
+    for row in _rows(path, entity):
+        for name in ("Image:format", "DepthImage:format"):
+            if row.get(name):
+                out.append((row[name][0]["width"], row[name][0]["height"]))
+        if row.get("EncodedImage:blob"):
+            out.append(Image.open(io.BytesIO(bytes(row["EncodedImage:blob"][0]))).size)
+    return out
 
 
 def _two_workers(v: Viewer) -> None:
@@ -83,11 +100,13 @@ def test_previews_and_stats_on_frame_and_iteration(tmp_path):
     rgb = _columns(rrd, paths.preview_path(0, (1, 0, 0), "rgb"))
     assert sorted((f, i) for f, i in zip(rgb["frame"], rgb["iteration"]) if f is not None) == [
         (5, 50), (15, 150), (25, 250)]
-    loss = _columns(rrd, paths.stats_path(0, (0, 0, 0), "log10_loss"))
+    loss = _columns(rrd, paths.stats_path(0, (0, 0, 0), "log10_loss"), "Scalars:scalars")
     assert sorted(loss["frame"]) == list(range(30)) and sorted(loss["iteration"]) == [10 * i for i in range(30)]
     for f, s in zip(loss["frame"], loss["Scalars:scalars"]):  # loss is plotted as log10(loss)
         assert s[0] == pytest.approx(np.log10(0.5 / (f + 1)), abs=1e-6)
-    kf = _columns(rrd, paths.stats_path(0, (1, 0, 0), "keyframes"))
+    kf = _columns(rrd, paths.stats_path(0, (1, 0, 0), "keyframes"), "Scalars:scalars")
+    names = [c for c in _columns(rrd, paths.stats_path(0, (1, 0, 0), "keyframes"))["SeriesLines:names"] if c]
+    assert names == [["0/1_0_0"]]  # the series is named by its network (and coloured, once, static)
     assert sorted(s[0] for s in kf["Scalars:scalars"]) == sorted(float(i // 5) for i in range(30))
     # the second network's tile sits below the first one's, both labelled
     t0, t1 = ([t for t in _columns(rrd, paths.preview_path(0, k, "depth"))["Transform3D:translation"] if t is not None]
@@ -112,8 +131,8 @@ def test_image_and_pinhole_resolution_agree(tmp_path):
     K = np.array([k for _, r, k in pinholes if r == [[32.0, 24.0]]][0][0]).reshape(3, 3).T
     half = INTR.scaled(0.5)
     np.testing.assert_allclose(K, half.K, rtol=1e-6)
-    rgb = _columns(rrd, paths.CAMERA_RGB)
-    assert {(f[0]["width"], f[0]["height"]) for f in rgb["Image:format"]} == {(32, 24)}
+    assert set(_image_sizes(rrd, paths.CAMERA_RGB)) == {(32, 24)}
+    assert set(_image_sizes(rrd, paths.CAMERA_DEPTH)) == {(32, 24)}
     # one transform per frame (the images' frames log none of their own)
     frames = [f for f, t in zip(cam["frame"], cam["Transform3D:translation"]) if t is not None]
     assert Counter(frames) == Counter(range(30))

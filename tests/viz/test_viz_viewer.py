@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import socket
 import subprocess
 import sys
@@ -93,7 +94,9 @@ def test_image_stride_timelines_and_pinhole(tmp_path):
     np.testing.assert_allclose(K, [[INTR.fx / 2, 0, INTR.cx / 2], [0, INTR.fy / 2, INTR.cy / 2], [0, 0, 1]])
     assert cam["frame"][0] == 7
     rgb = _columns(rrd, paths.CAMERA_RGB)
-    assert rgb["Image:format"][0][0]["width"] == 32 and rgb["Image:format"][0][0]["height"] == 24
+    from PIL import Image
+
+    assert Image.open(io.BytesIO(bytes(rgb["EncodedImage:blob"][0][0]))).size == (32, 24)  # JPEG
     loss = _columns(rrd, "mapper/stats/total/0/0_0_0")
     assert loss["iteration"] == [42] and "frame" not in loss  # stats do not inherit the frame time
     assert loss["Scalars:scalars"] == [[0.25]]

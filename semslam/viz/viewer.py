@@ -42,6 +42,7 @@ import sys
 import time
 import urllib.parse
 import warnings
+from dataclasses import replace
 from datetime import timedelta
 from pathlib import Path
 from typing import Dict, Mapping, Optional, Sequence, Union
@@ -336,8 +337,11 @@ class Viewer:
             h, w = np.asarray(images[0]).shape[:2]
             if (w, h) != (intrinsics.width, intrinsics.height):
                 intr = intrinsics.scaled(w / intrinsics.width)
-                if (intr.width, intr.height) != (w, h):
-                    raise ValueError(f"image {w}x{h} is not a scaled {intrinsics.width}x{intrinsics.height} frame")
+                if (intr.width, intr.height) != (w, h):  # resized unevenly: scale each axis (never raise here)
+                    sx, sy = w / intrinsics.width, h / intrinsics.height
+                    intr = replace(intrinsics, fx=intrinsics.fx * sx, fy=intrinsics.fy * sy,
+                                   cx=(intrinsics.cx + 0.5) * sx - 0.5, cy=(intrinsics.cy + 0.5) * sy - 0.5,
+                                   width=w, height=h)
         elif self._pinhole is not None:
             intr = None  # a pose-only frame keeps the pinhole of the images
         if intr is not None:

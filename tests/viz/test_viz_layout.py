@@ -136,9 +136,13 @@ def test_image_and_pinhole_resolution_agree(tmp_path):
     # one transform per frame (the images' frames log none of their own)
     frames = [f for f, t in zip(cam["frame"], cam["Transform3D:translation"]) if t is not None]
     assert Counter(frames) == Counter(range(30))
-    with Viewer(ViewerConfig(mode="save"), recording_path=tmp_path / "bad.rrd") as v:
-        with pytest.raises(ValueError, match="not a scaled"):
-            v.log_frame(0, INTR, None, rgb=np.zeros((24, 40, 3), np.uint8))
+    odd = tmp_path / "odd.rrd"  # an image resized unevenly: the pinhole still has its size
+    with Viewer(ViewerConfig(mode="save"), recording_path=odd) as v:
+        v.log_frame(0, INTR, None, rgb=np.zeros((24, 40, 3), np.uint8))
+    cam = _columns(odd, paths.CAMERA, "Pinhole:resolution")
+    assert cam["Pinhole:resolution"] == [[[40.0, 24.0]]]
+    K = np.array(cam["Pinhole:image_from_camera"][0][0]).reshape(3, 3).T
+    np.testing.assert_allclose(K[[0, 1], [0, 1]], [INTR.fx * 40 / 64, INTR.fy * 24 / 48])
 
 
 def test_world_up_axis_from_the_first_camera(tmp_path):

@@ -62,8 +62,9 @@ fi
 if [ -n "$extras" ] && ! command -v chromedriver >/dev/null 2>&1; then
   if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     echo "install.sh: installing chromium and chromium-driver (the viewer's browser check)" >&2
-    apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+    # best effort: only that (slow, deselected by default) test needs it, and it skips without
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null) ||
+      echo "install.sh: warning: chromium could not be installed; the browser check will skip" >&2
   else
     echo "install.sh: warning: the viewer's browser check needs the Debian packages chromium chromium-driver" >&2
   fi

@@ -271,7 +271,8 @@ def test_recording_has_the_expected_entities(main_run):
                      "/world/keyframes", "/world/subspaces"):
         assert expected in paths, f"{expected} not in the recording ({sorted(paths)[:20]})"
     assert any(p.startswith("/world/mesh/0/") for p in paths)
-    assert any(p.startswith("/mapper/0/") and "/loss/" in p for p in paths)
+    # one root per statistic, a line per network under it (semslam.viz.paths)
+    assert any(p.startswith("/mapper/stats/log10_loss/0/") for p in paths), sorted(p for p in paths if "mapper" in p)
 
 
 def test_main_run_leaves_no_segment_and_no_process(main_run):

@@ -182,11 +182,12 @@ def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Pa
     return block
 
 
-def mesh_block(seq, mesh, per_map, main_map, log) -> Optional[Dict[str, Optional[float]]]:
+def mesh_block(seq, mesh, per_map, main_map, log, ref_pts=None) -> Optional[Dict[str, Optional[float]]]:
     """The ``mesh`` block: the main map's merged mesh against the observed part of the dataset's
     exact mesh (None without one), moved into the dataset's frame by the alignment of that map's
-    trajectory to the reference (a SLAM map lives in the tracker's frame)."""
-    from semslam.eval.mesh import dataset_mesh_scores
+    trajectory to the reference (a SLAM map lives in the tracker's frame). ``ref_pts``: that
+    observed part already sampled (``dataset_reference_points``), else sampled here."""
+    from semslam.eval.mesh import dataset_mesh_scores, scores_against
 
     if getattr(seq, "mesh_path", None) is None or mesh is None:
         return None
@@ -196,7 +197,7 @@ def mesh_block(seq, mesh, per_map, main_map, log) -> Optional[Dict[str, Optional
     t0 = time.perf_counter()
     aligned = mesh.copy()
     aligned.vertices = per_map[main_map].alignment.apply_points(mesh.vertices)
-    scores = dataset_mesh_scores(aligned, seq)
+    scores = dataset_mesh_scores(aligned, seq) if ref_pts is None else scores_against(aligned, ref_pts)
     if scores is not None:
         log(f"mesh: accuracy {_fmt(scores['accuracy_cm'], '.2f')} cm, completion ratio "
             f"{_fmt(scores['completion_ratio'], '.3f')}, {time.perf_counter() - t0:.0f} s")
@@ -204,7 +205,7 @@ def mesh_block(seq, mesh, per_map, main_map, log) -> Optional[Dict[str, Optional
 
 
 def seams_block(seq, entries: List[Tuple[Cube, Path]], per_map, main_map, merged: Dict[str, Optional[float]],
-                log) -> Optional[Dict[str, object]]:
+                log, ref_pts=None) -> Optional[Dict[str, object]]:
     """How the main map's sub-meshes join (``semslam-eval RUN --map``): each network's mesh against
     the observed exact mesh, whole (its grown cube) and cut to what its cube owns, beside the merged
     mesh's scores ``merged`` (the mesh block): ``seam_cm``, the merged accuracy less the mean of the
@@ -220,7 +221,7 @@ def seams_block(seq, entries: List[Tuple[Cube, Path]], per_map, main_map, merged
              if (mesh := load_mesh(folder / runfolder.MESH)) is not None]
     if not parts:
         return None
-    ref = dataset_reference_points(seq)
+    ref = dataset_reference_points(seq) if ref_pts is None else ref_pts
     if ref is None:
         return None
     align = per_map[main_map].alignment
@@ -275,11 +276,15 @@ def rescore_map(run: Path, per_map, log) -> Dict[str, object]:
     h = heldout_block(cfg, run, seq, log, cubes)
     if h is not None:
         out["heldout"] = h
-    m = mesh_block(seq, meshes.get("mesh"), per_map, meshes.get("main_map"), log)
+    # the observed part of the exact mesh, sampled once for the mesh block and the seams
+    from semslam.eval.mesh import dataset_reference_points
+
+    ref = dataset_reference_points(seq) if meshes.get("mesh") is not None else None
+    m = mesh_block(seq, meshes.get("mesh"), per_map, meshes.get("main_map"), log, ref_pts=ref)
     if m is not None:
         out["mesh"] = m
     seams = None if m is None else seams_block(seq, cubes.get(meshes.get("main_map"), []), per_map,
-                                                meshes.get("main_map"), m, log)
+                                                meshes.get("main_map"), m, log, ref_pts=ref)
     if seams is not None:
         out["seams"] = seams
     return out

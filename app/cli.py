@@ -19,6 +19,7 @@ import argparse
 import signal
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import List, Optional, Tuple
 
@@ -234,9 +235,14 @@ def _compact_recording(path: Path, log) -> None:
 
     t0, before = time.monotonic(), path.stat().st_size
     try:
-        if compact_recording(path):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            done = compact_recording(path)
+        if done:
             log(f"recording.rrd compacted in {time.monotonic() - t0:.1f} s ({before / 1e6:.1f} -> "
                 f"{path.stat().st_size / 1e6:.1f} MB)")
+        for w in caught:  # one line in run.log (a full disk, say), not a warning with its source line
+            log(f"warning: {w.message}")
     except KeyboardInterrupt:  # a stop request: the recording stays as the viewer wrote it
         log("recording.rrd not compacted (interrupted)")
 

@@ -40,10 +40,11 @@ if [ -n "$pkgs" ]; then
     apt-get update -qq
     resolved=""
     for p in $pkgs; do
-      if apt-cache show "$p" 2>/dev/null | grep -q "^Package:"; then
+      # grep reads all of it: with pipefail, `grep -q` quitting early fails the pipe (SIGPIPE)
+      if apt-cache show "$p" 2>/dev/null | grep "^Package:" >/dev/null; then
         resolved="$resolved $p"
       else  # a virtual package (libglu1): its provider
-        resolved="$resolved $(apt-cache showpkg "$p" | sed -n '/^Reverse Provides:/{n;p;q}' | cut -d' ' -f1)"
+        resolved="$resolved $(apt-cache showpkg "$p" | awk 'f == 1 { print $1; f = 2 } /^Reverse Provides:/ { f = 1 }')"
       fi
     done
     # shellcheck disable=SC2086

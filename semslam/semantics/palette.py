@@ -11,7 +11,6 @@ distance in that cube, whose diagonal is sqrt(3) ~ 1.73).
 
 from __future__ import annotations
 
-import colorsys
 from dataclasses import dataclass, field
 from typing import Iterator, Optional, Sequence, Tuple
 
@@ -20,19 +19,12 @@ from scipy.spatial import cKDTree
 
 from semslam.errors import SemslamError
 
-#: hand-picked, well-separated first colours (after black = unknown); the golden-ratio HSV
-#: sequence continues past them
-_FIXED_COLOURS = np.array(
-    [
-        (230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48),
-        (145, 30, 180), (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212),
-        (0, 128, 128), (220, 190, 255), (170, 110, 40), (255, 250, 200), (128, 0, 0),
-        (170, 255, 195), (128, 128, 0), (255, 215, 180), (0, 0, 128), (128, 128, 128),
-    ],
-    dtype=np.uint8,
-)
-
-_GOLDEN = 0.618033988749895
+#: Class colours stay inside [_LO, _HI] on every channel. The semantic head ends in a sigmoid, which
+#: reaches 0 or 1 only at an infinite logit: a target on the cube's faces is learned short of itself,
+#: toward its neighbours (measured on room0: the plant, (220, 190, 255), rendered as the box next to it).
+_LO, _HI = 0.1, 0.9
+#: no class gets mid-grey: an untrained head outputs sigmoid(0) = 0.5, which must decode as unknown
+_UNTRAINED = np.array([[128, 128, 128]], dtype=np.uint8)
 #: default distance under which a rendered colour counts as a palette colour (about 37/255 per
 #: channel when all three are off); the same default as ``SemanticsConfig.max_distance``
 DEFAULT_MAX_DISTANCE = 0.25
@@ -44,44 +36,35 @@ class PaletteError(SemslamError):
     """A label, colour or palette argument is out of range or has the wrong shape."""
 
 
-def _candidate_colours() -> Iterator[np.ndarray]:
-    """Endless deterministic colour candidates: the fixed list, then golden-ratio hues over
-    a few saturation/value rings (never dark, so nothing is near black = unknown)."""
-    yield from _FIXED_COLOURS
-    rings = [(0.85, 0.95), (0.55, 0.75), (0.95, 0.6), (0.35, 0.95), (0.7, 0.5), (0.25, 0.7)]
-    h = 0.0
-    k = 0
-    while True:
-        h = (h + _GOLDEN) % 1.0
-        s, v = rings[k % len(rings)]
-        k += 1
-        r, g, b = colorsys.hsv_to_rgb(h, s, v)
-        yield np.array([round(r * 255), round(g * 255), round(b * 255)], dtype=np.uint8)
+def _candidate_grid(count: int) -> np.ndarray:
+    """``(G, 3)`` float64 colours on a regular grid over ``[_LO, _HI]^3``, with ``G`` at least twice
+    ``count`` (at least 9 levels a channel), in a fixed order."""
+    levels = max(9, int(np.ceil((2 * count) ** (1 / 3))) + 1)
+    axis = np.linspace(_LO, _HI, levels)
+    r, g, b = np.meshgrid(axis, axis, axis, indexing="ij")
+    return np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)
 
 
-def _distinct_colours(n: int, taken: np.ndarray, min_sep: float = 0.18) -> np.ndarray:
-    """``n`` uint8 colours, each at least ``min_sep`` ([0,1] units) from ``taken: (M, 3)`` uint8 and
-    from each other where possible (the separation shrinks only when candidates run out)."""
-    out: list[np.ndarray] = []
-    chosen = [c.astype(np.float64) / 255.0 for c in taken]
-    sep = min_sep
-    while len(out) < n:
-        tried = 0
-        for cand in _candidate_colours():
-            if len(out) == n or tried > 20 * n + 200:
-                break
-            tried += 1
-            c = cand.astype(np.float64) / 255.0
-            if chosen and np.min(np.linalg.norm(np.asarray(chosen) - c, axis=1)) < sep:
-                continue
-            if any(np.array_equal(cand, o) for o in out):
-                continue
-            out.append(cand)
-            chosen.append(c)
-        sep *= 0.7  # too many colours for this separation: accept closer ones
-        if sep < 1e-3:
+def _distinct_colours(n: int, taken: np.ndarray) -> np.ndarray:
+    """``n`` uint8 colours chosen one by one, each the grid colour farthest from ``taken: (M, 3)``
+    uint8, from mid-grey and from those chosen before it (greedy farthest-point sampling: the smallest distance
+    between any two colours is as large as the greedy rule makes it). Deterministic."""
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    taken = np.concatenate([np.asarray(taken, dtype=np.uint8).reshape(-1, 3), _UNTRAINED])
+    grid = _candidate_grid(n + len(taken))
+    ref = taken.astype(np.float64) / 255.0
+    nearest = np.full(len(grid), np.inf)
+    for c in ref:
+        nearest = np.minimum(nearest, np.linalg.norm(grid - c, axis=1))
+    out = np.empty((n, 3), dtype=np.uint8)
+    for i in range(n):
+        j = int(np.argmax(nearest))
+        if nearest[j] < 1.5 / 255:  # every grid colour is taken (cannot happen: G >= 2 (n + M))
             raise PaletteError(f"cannot find {n} distinct colours")
-    return np.asarray(out, dtype=np.uint8).reshape(n, 3)
+        out[i] = np.round(grid[j] * 255).astype(np.uint8)
+        nearest = np.minimum(nearest, np.linalg.norm(grid - grid[j], axis=1))
+    return out
 
 
 def _as_unit_colours(colors: np.ndarray) -> np.ndarray:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import subprocess
 import warnings
 from pathlib import Path
@@ -32,12 +33,19 @@ def compact_recording(path: Union[str, Path], timeout_s: float = 300.0) -> bool:
         os.replace(tmp, path)
         return True
     except (OSError, subprocess.SubprocessError, ViewerError) as e:
-        detail = getattr(e, "stderr", None)
-        warnings.warn(f"viewer: could not compact {path}: {e}" + (f": {detail.decode()[-300:]}" if detail else ""),
+        warnings.warn(f"viewer: could not compact {path}: {_last_line(getattr(e, 'stderr', None)) or e}",
                       RuntimeWarning, stacklevel=2)
         return False
     finally:  # also when interrupted: no temporary file is left
         tmp.unlink(missing_ok=True)
+
+
+def _last_line(stderr) -> str:
+    """The last non-empty line of a subprocess's ``stderr`` bytes, without terminal colour codes
+    (rerun prints several coloured lines; the reason is the last)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", (stderr or b"").decode(errors="replace"))
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
 
 
 def rerun_cli_binary() -> Path:

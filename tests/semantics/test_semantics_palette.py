@@ -21,6 +21,24 @@ def test_palette_is_deterministic_black_first_and_separated():
     assert d.min() > 0.15  # far above the default decoding noise
 
 
+def test_class_colours_are_reachable_far_apart_and_never_the_untrained_grey():
+    """The semantic head's sigmoid reaches no 0 or 1: class colours sit inside [0.1, 0.9]; room0's 15
+    ids are at least 0.4 apart (the fixed list had plant and box 0.21 apart, and the plant was
+    rendered as the box); an untrained output (0.5 grey) decodes as unknown."""
+    pal = Palette.create(15)
+    c = pal.colours_float[1:].astype(np.float64)
+    assert c.min() >= 0.1 - 1 / 255 and c.max() <= 0.9 + 1 / 255  # uint8 rounding
+    d = np.linalg.norm(c[:, None] - c[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    assert d.min() > 0.4
+    assert pal.decode(np.full((2, 2, 3), 0.5, dtype=np.float32)).max() == 0
+    # a colour 0.15 off its class in any direction still decodes to it
+    rng = np.random.default_rng(3)
+    off = rng.normal(size=(14, 3))
+    off *= 0.15 / np.linalg.norm(off, axis=1, keepdims=True)
+    assert np.array_equal(pal.decode((c + off).astype(np.float32)), np.arange(1, 15))
+
+
 def test_palette_roundtrip_exact_and_with_noise():
     pal = Palette.create(41)
     lab = _labels(41)

@@ -266,6 +266,8 @@ def test_compaction_failure_leaves_the_recording(tmp_path):
 
     bad = tmp_path / "recording.rrd"
     bad.write_bytes(b"not a recording")
-    with pytest.warns(RuntimeWarning, match="could not compact"):
+    with pytest.warns(RuntimeWarning, match="could not compact") as caught:
         assert not compact_recording(bad)
+    message = str(caught[0].message)
+    assert "\n" not in message and "\x1b" not in message, message  # one line for run.log
     assert bad.read_bytes() == b"not a recording" and [p.name for p in tmp_path.iterdir()] == ["recording.rrd"]

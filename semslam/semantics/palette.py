@@ -12,7 +12,7 @@ distance in that cube, whose diagonal is sqrt(3) ~ 1.73).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree

@@ -1,10 +1,4 @@
-# Replica office4 as preprocessed by NICE-SLAM (folder replica/office4 or Replica/office4 under the data root:
-# results/frame*.jpg, results/depth*.png / 6553.5, traj.txt). The camera below is NICE-SLAM's for
-# every Replica scene; it is set explicitly so a run does not depend on finding cam_params.json
-# (which the loader otherwise reads from the scene folder or one level up).
-inherit_from: ../base.yaml
+# Replica office4 (NICE-SLAM layout, folder replica/office4 or Replica/office4; camera from default.yaml).
+inherit_from: default.yaml
 dataset:
   spec: replica/office4
-  options:
-    intrinsics: {fx: 600.0, fy: 600.0, cx: 599.5, cy: 339.5, width: 1200, height: 680}
-    depth_scale: 6553.5

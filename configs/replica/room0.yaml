@@ -1,10 +1,4 @@
-# Replica room0 as preprocessed by NICE-SLAM (folder replica/room0 or Replica/room0 under the data root:
-# results/frame*.jpg, results/depth*.png / 6553.5, traj.txt). The camera below is NICE-SLAM's for
-# every Replica scene; it is set explicitly so a run does not depend on finding cam_params.json
-# (which the loader otherwise reads from the scene folder or one level up).
-inherit_from: ../base.yaml
+# Replica room0 (NICE-SLAM layout, folder replica/room0 or Replica/room0; camera from default.yaml).
+inherit_from: default.yaml
 dataset:
   spec: replica/room0
-  options:
-    intrinsics: {fx: 600.0, fy: 600.0, cx: 599.5, cy: 339.5, width: 1200, height: 680}
-    depth_scale: 6553.5

@@ -2,5 +2,3 @@
 inherit_from: ../base.yaml
 dataset:
   spec: scannet/scene0207_00
-  options:
-    invalid_poses: skip

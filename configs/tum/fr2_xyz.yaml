@@ -2,6 +2,3 @@
 inherit_from: ../base.yaml
 dataset:
   spec: tum/fr2_xyz
-  options:
-    max_dt: 0.02
-    max_pose_dt: 0.02

@@ -2,6 +2,3 @@
 inherit_from: ../base.yaml
 dataset:
   spec: tum/fr3_office
-  options:
-    max_dt: 0.02
-    max_pose_dt: 0.02

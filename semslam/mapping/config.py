@@ -1,38 +1,23 @@
 """Mapping section of the config (the YAML ``mapping:`` section).
 
-Size-dependent settings (grid, MLP widths, rays and samples per step) default to ``None``: they
-then come from the profile (``cpu``: small enough for tests and the demo on a laptop CPU;
-``paper``: 16 levels x 2^19 entries x 2 features, the paper's network). ``profile: auto`` means
-``paper`` on CUDA and ``cpu`` otherwise. ``resolved(device)`` returns a copy with every ``None``
-filled in and ``profile`` set to the concrete profile.
+The dataclass defaults are the ``cpu`` profile: small enough for tests and the demo on a laptop
+CPU. A profile is a named overlay of the size-dependent fields (grid, MLP widths, rays and samples
+per step) that differ from those defaults (``paper``: 16 levels x 2^19 entries x 2 features, the
+paper's network). ``profile: auto`` means ``paper`` on CUDA and ``cpu`` otherwise.
+``resolved(device)`` returns a copy with the profile concrete and its overlay applied.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Dict, Literal, Optional
+from typing import Dict, Literal
 
-#: Profile presets for the fields left at None.
+#: Named overlays: what each profile changes from the dataclass defaults (the ``cpu`` profile).
 PROFILES: Dict[str, Dict[str, object]] = {
-    "cpu": {
-        "hash_levels": 16,
-        "hash_log2_table_size": 16,
-        "hash_features_per_level": 2,
-        "hash_base_resolution": 16,
-        "hash_finest_resolution": 512,
-        "sdf_hidden": 32,
-        "color_hidden": 32,
-        "semantic_hidden": 32,
-        "rays_per_step": 1024,
-        "n_uniform": 12,
-        "n_band": 16,
-    },
+    "cpu": {},
     "paper": {
-        "hash_levels": 16,
         "hash_log2_table_size": 19,
-        "hash_features_per_level": 2,
-        "hash_base_resolution": 16,
         # 1024 cells over the longest side of the bounds: about 6 mm cells in a 6 m room, and
         # 5.7 M table rows, i.e. about 23 MB in fp16 (the paper's 25 MB budget).
         "hash_finest_resolution": 1024,
@@ -64,21 +49,21 @@ class MappingConfig:
 
     profile: Literal["auto", "cpu", "paper"] = "auto"
 
-    # --- network (None: from the profile) -------------------------------------------------------
-    hash_levels: Optional[int] = None
-    hash_log2_table_size: Optional[int] = None
-    hash_features_per_level: Optional[int] = None
-    hash_base_resolution: Optional[int] = None
-    hash_finest_resolution: Optional[int] = None
+    # --- network (the profile may change the hash grid's size and the MLP widths) ----------------
+    hash_levels: int = 16
+    hash_log2_table_size: int = 16
+    hash_features_per_level: int = 2
+    hash_base_resolution: int = 16
+    hash_finest_resolution: int = 512
     geo_feature_dim: int = 15
-    sdf_hidden: Optional[int] = None
-    color_hidden: Optional[int] = None
-    semantic_hidden: Optional[int] = None
+    sdf_hidden: int = 32
+    color_hidden: int = 32
+    semantic_hidden: int = 32
 
-    # --- sampling -------------------------------------------------------------------------------
-    rays_per_step: Optional[int] = None
-    n_uniform: Optional[int] = None
-    n_band: Optional[int] = None
+    # --- sampling (the profile may change rays and samples per step) ------------------------------
+    rays_per_step: int = 1024
+    n_uniform: int = 12
+    n_band: int = 16
     #: half-width (m) of the band of samples around the measured depth
     band: float = 0.06
     #: rays start this far (m) in front of the camera
@@ -162,7 +147,7 @@ class MappingConfig:
                      "hash_features_per_level", "hash_base_resolution", "hash_finest_resolution",
                      "sdf_hidden", "color_hidden", "semantic_hidden"):
             v = getattr(self, name)
-            if v is not None and v < 1:
+            if v < 1:
                 raise ValueError(f"mapping.{name} must be >= 1, got {v}")
         if self.semantic_loss not in ("l2", "robust"):
             raise ValueError(f"mapping.semantic_loss must be l2 or robust, got {self.semantic_loss!r}")
@@ -197,10 +182,11 @@ class MappingConfig:
             raise ValueError("mapping.render_coarse_samples and render_fine_samples must be >= 2, render_chunk >= 1")
 
     def resolved(self, device: str) -> "MappingConfig":
-        """Copy with ``profile`` concrete (``auto``: paper on a CUDA device, else cpu) and no None left."""
+        """Copy with ``profile`` concrete (``auto``: paper on a CUDA device, else cpu) and its overlay
+        applied to the fields still at their dataclass default (a value set to another one wins)."""
         profile = self.profile
         if profile == "auto":
             profile = "paper" if str(device).startswith("cuda") else "cpu"
-        preset = PROFILES[profile]
-        changes = {k: v for k, v in preset.items() if getattr(self, k) is None}
+        defaults = MappingConfig()
+        changes = {k: v for k, v in PROFILES[profile].items() if getattr(self, k) == getattr(defaults, k)}
         return dataclasses.replace(self, profile=profile, **changes)

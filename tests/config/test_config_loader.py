@@ -35,7 +35,7 @@ def test_inheritance_chain_and_overrides(tmp_path):
     assert cfg.dataset.stride == 4  # b.yaml wins over a.yaml
     assert cfg.dataset.max_frames == 7  # --set wins over files
     assert cfg.device == "cpu"
-    assert cfg.dataset.spec == "synthetic/room0"  # from base.yaml
+    assert cfg.dataset.spec == "synthetic/room0"  # the dataclass default, through base.yaml
 
 
 def test_unknown_key_names_key_and_file(tmp_path):

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from semslam.config.typed import from_dict
 from semslam.errors import ConfigError, SemslamError
 from semslam.geometry import Intrinsics, make_T
-from semslam.mapping.config import MappingConfig
+from semslam.mapping.config import PROFILES, MappingConfig
 from semslam.mapping.mapper import (
     Mapper,
     MapperError,
@@ -142,6 +142,10 @@ def test_profiles_resolve():
     ) == (16, 19, 2)
     # explicit values win over the profile
     assert MappingConfig(profile="paper", rays_per_step=7).resolved("cpu").rays_per_step == 7
+    # a profile is an overlay: it names only fields whose value differs from the dataclass default
+    defaults = MappingConfig()
+    assert PROFILES["cpu"] == {} and MappingConfig(profile="cpu").resolved("cuda") == cpu
+    assert PROFILES["paper"] and all(getattr(defaults, k) != v for k, v in PROFILES["paper"].items())
 
 
 def test_schedules():

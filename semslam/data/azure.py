@@ -16,15 +16,16 @@ Apartment depth is registered to colour (same size); images are used as given.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, List, Mapping, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from semslam.data.base import FrameSequence
+from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, check_options, intrinsics_override, numbered_files
+from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files, parse_options
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
@@ -87,12 +88,18 @@ def read_open3d_intrinsics(path: Path) -> Intrinsics:
         raise DatasetError(f"'{path}' is not an Open3D intrinsic JSON ({e.__class__.__name__}: {e})") from None
 
 
+@dataclass
+class AzureOptions(SequenceOptions):
+    """``dataset.options`` of the ``azure`` format."""
+
+    #: overrides of ``fx, fy, cx, cy, width, height, distortion``
+    intrinsics: Optional[Dict[str, Any]] = None
+
+
 class AzureSequence(FrameSequence):
     """An Azure Kinect / Apartment sequence (see the module docstring)."""
 
-    def __init__(
-        self, folder: Path, name: str, *, intrinsics: Optional[Mapping[str, Any]] = None, **base_options: Any
-    ) -> None:
+    def __init__(self, folder: Path, name: str, options: AzureOptions) -> None:
         folder = Path(folder)
         if not folder.is_dir():
             raise DatasetError(f"dataset folder '{folder}' does not exist")
@@ -125,8 +132,8 @@ class AzureSequence(FrameSequence):
             if cand.is_file():
                 intr = read_open3d_intrinsics(cand)
                 break
-        intr = intrinsics_override(intr, intrinsics, f"Azure/Apartment folder '{folder}'")
-        super().__init__(name, intr, has_poses=self._poses is not None, **base_options)
+        intr = intrinsics_override(intr, options.intrinsics, f"Azure/Apartment folder '{folder}'")
+        super().__init__(name, intr, has_poses=self._poses is not None, options=options)
 
     def _num_raw(self) -> int:
         return len(self._color_paths)
@@ -158,9 +165,7 @@ def _is_int(s: str) -> bool:
         return False
 
 
-@register_format("azure")
+@register_format("azure", AzureOptions)
 def load_azure(folder: Path, name: str, **options: Any) -> AzureSequence:
-    """Open an Azure Kinect / Apartment folder. Options: ``stride``, ``max_frames``,
-    ``depth_sparsity``, ``seed``, ``intrinsics`` (dict of overrides)."""
-    check_options("azure", options, ("intrinsics",))
-    return AzureSequence(folder, name, **options)
+    """Open an Azure Kinect / Apartment folder with ``AzureOptions``."""
+    return AzureSequence(folder, name, parse_options(AzureOptions, "azure", options))

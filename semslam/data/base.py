@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
-from typing import Iterator, List, Optional, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, Dict, Iterator, List, Optional, Sequence
 
 import numpy as np
 
 from semslam.data.frame import RGBDFrame
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics
+
+
+@dataclass
+class SequenceOptions:
+    """The options every loader takes; each loader's options dataclass extends it."""
+
+    stride: int = 1
+    max_frames: Optional[int] = None
+    depth_sparsity: float = 0.0
+    #: seed of the depth sparsity
+    seed: int = 0
+
+    def sequence_options(self) -> Dict[str, Any]:
+        """These four options alone, as keyword arguments of ``SequenceOptions`` or a subclass."""
+        return {f.name: getattr(self, f.name) for f in fields(SequenceOptions)}
 
 
 class FrameSequence:
@@ -29,11 +45,9 @@ class FrameSequence:
         intrinsics: Intrinsics,
         *,
         has_poses: bool,
-        stride: int = 1,
-        max_frames: Optional[int] = None,
-        depth_sparsity: float = 0.0,
-        seed: int = 0,
+        options: SequenceOptions,
     ) -> None:
+        stride, max_frames, depth_sparsity = options.stride, options.max_frames, options.depth_sparsity
         if stride < 1:
             raise DatasetError(f"stride must be >= 1, got {stride}")
         if max_frames is not None and max_frames < 1:
@@ -46,7 +60,7 @@ class FrameSequence:
         self.stride = stride
         self.max_frames = max_frames
         self.depth_sparsity = depth_sparsity
-        self.seed = seed
+        self.seed = options.seed
         self._raw_indices: Optional[List[int]] = None
 
     # --- to implement -------------------------------------------------------------------------

@@ -1,26 +1,27 @@
-"""Helpers every dataset loader shares: option checks, size checks, matrix files, numbered files."""
+"""Helpers every dataset loader shares: typed options, size checks, matrix files, numbered files."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Type, TypeVar
 
 import numpy as np
 
+from semslam.config.typed import from_dict
 from semslam.data.io import read_png16
-from semslam.errors import DatasetError
+from semslam.errors import ConfigError, DatasetError
 from semslam.geometry import Intrinsics
 
-#: options ``FrameSequence.__init__`` takes, accepted by every loader
-BASE_OPTIONS = ("stride", "max_frames", "depth_sparsity", "seed")
+OptionsT = TypeVar("OptionsT")
 
 
-def check_options(fmt: str, options: Mapping[str, Any], extra: Sequence[str]) -> None:
-    """Raise ``DatasetError`` naming the first option that loader ``fmt`` does not know."""
-    known = tuple(BASE_OPTIONS) + tuple(extra)
-    for key in options:
-        if key not in known:
-            raise DatasetError(f"unknown option '{key}' for dataset format '{fmt}' (known: {', '.join(known)})")
+def parse_options(cls: Type[OptionsT], fmt: str, options: Mapping[str, Any]) -> OptionsT:
+    """``options`` (``dataset.options``) as loader ``fmt``'s options dataclass ``cls``, through the
+    config's ``from_dict``: ``DatasetError`` naming an unknown key or a value of the wrong type."""
+    try:
+        return from_dict(cls, dict(options), prefix="dataset.options")
+    except ConfigError as e:
+        raise DatasetError(f"dataset format '{fmt}': {e}") from None
 
 
 def check_frame_sizes(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_path: Path, intr: Intrinsics) -> None:

@@ -1,9 +1,10 @@
 """One entry point for every dataset: ``open_dataset(spec, root=None, format=None, **options)``.
 
 A loader is a function ``(folder: Path, name: str, **options) -> FrameSequence`` registered under a
-format name. ``spec`` is either ``name/scene`` (resolved under the data root: ``root``, then
-``$SEMSLAM_DATA``, then ``./data``; ``synthetic/*`` comes from the generated cache) or a folder path
-with ``format`` naming the loader.
+format name with its options dataclass (what ``dataset.options`` may hold; the loader parses them
+with ``loader_utils.parse_options``). ``spec`` is either ``name/scene`` (resolved under the data
+root: ``root``, then ``$SEMSLAM_DATA``, then ``./data``; ``synthetic/*`` comes from the generated
+cache) or a folder path with ``format`` naming the loader.
 """
 
 from __future__ import annotations
@@ -11,14 +12,15 @@ from __future__ import annotations
 import importlib
 import os
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Type
 
-from semslam.data.base import FrameSequence
+from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.errors import DatasetError
 
 Loader = Callable[..., FrameSequence]
 
 _LOADERS: Dict[str, Loader] = {}
+_OPTIONS: Dict[str, Type[SequenceOptions]] = {}
 
 #: format name -> module that registers it (imported on first use)
 _MODULES = {
@@ -40,11 +42,12 @@ _ROOT_DIRS = {
 }
 
 
-def register_format(name: str) -> Callable[[Loader], Loader]:
-    """Decorator: register ``fn`` as the loader of format ``name``."""
+def register_format(name: str, options: Type[SequenceOptions]) -> Callable[[Loader], Loader]:
+    """Decorator: register ``fn`` as the loader of format ``name``, which takes ``options``."""
 
     def deco(fn: Loader) -> Loader:
         _LOADERS[name] = fn
+        _OPTIONS[name] = options
         return fn
 
     return deco
@@ -62,6 +65,12 @@ def get_loader(fmt: str) -> Loader:
     if fmt not in _LOADERS:
         importlib.import_module(_MODULES[fmt])
     return _LOADERS[fmt]
+
+
+def options_class(fmt: str) -> Type[SequenceOptions]:
+    """The options dataclass of format ``fmt`` (what its ``dataset.options`` may hold)."""
+    get_loader(fmt)
+    return _OPTIONS[fmt]
 
 
 def data_root(root: Optional[str | Path] = None) -> Path:

@@ -20,21 +20,38 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from semslam.data.base import FrameSequence
+from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_labels, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, check_options, intrinsics_override
+from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, parse_options
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, is_rigid
 
 #: NICE-SLAM's Replica camera (configs/Replica/replica.yaml): 1200x680, fx = fy = 600
 DEFAULT_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
+
+
+
+@dataclass
+class ReplicaOptions(SequenceOptions):
+    """``dataset.options`` of the ``replica`` format (see the module docstring)."""
+
+    #: overrides of ``fx, fy, cx, cy, width, height`` (of ``cam_params.json`` or the defaults)
+    intrinsics: Optional[Dict[str, Any]] = None
+    #: depth PNG units per metre; None: ``cam_params.json``'s, else 6553.5
+    depth_scale: Optional[float] = None
+
+    def __post_init__(self) -> None:
+        if self.depth_scale is not None and not self.depth_scale > 0:
+            raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
+
 
 _FRAME_RE = re.compile(r"^frame(\d+)\.(jpg|jpeg|png)$", re.IGNORECASE)
 
@@ -127,24 +144,16 @@ class ReplicaSequence(FrameSequence):
         self,
         folder: Path,
         name: str,
-        *,
-        intrinsics: Optional[Mapping[str, Any]] = None,
-        depth_scale: Optional[float] = None,
-        stride: int = 1,
-        max_frames: Optional[int] = None,
-        depth_sparsity: float = 0.0,
-        seed: int = 0,
+        options: ReplicaOptions,
     ) -> None:
         folder = Path(folder)
         if not folder.is_dir():
             raise DatasetError(f"dataset folder '{folder}' does not exist")
         self.folder = folder
         intr, scale, self.cam_params_path = read_cam_params(folder)
-        intr = intrinsics_override(intr, intrinsics, f"Replica scene '{folder}'")
-        if depth_scale is not None:
-            if not depth_scale > 0:
-                raise DatasetError(f"depth_scale must be positive, got {depth_scale}")
-            scale = float(depth_scale)
+        intr = intrinsics_override(intr, options.intrinsics, f"Replica scene '{folder}'")
+        if options.depth_scale is not None:
+            scale = options.depth_scale
         self.depth_scale = scale
         self.frame_numbers, self._color_files, self._depth_files = frame_files(folder / "results")
         traj = folder / "traj.txt"
@@ -159,10 +168,7 @@ class ReplicaSequence(FrameSequence):
             self._poses = poses
         self._class_dir = folder / "semantic_class"
         self._instance_dir = folder / "semantic_instance"
-        super().__init__(
-            name, intr, has_poses=self._poses is not None, stride=stride, max_frames=max_frames,
-            depth_sparsity=depth_sparsity, seed=seed,
-        )
+        super().__init__(name, intr, has_poses=self._poses is not None, options=options)
 
     @property
     def has_semantics(self) -> bool:
@@ -203,11 +209,9 @@ class ReplicaSequence(FrameSequence):
         return self._poses[self.raw_indices].copy()
 
 
-@register_format("replica")
+@register_format("replica", ReplicaOptions)
 def load_replica(folder: Optional[Path], name: str, **options) -> ReplicaSequence:
-    """Open a Replica scene folder. Options: ``stride``, ``max_frames``, ``depth_sparsity``,
-    ``seed``, ``intrinsics`` (dict overriding ``fx, fy, cx, cy, width, height``), ``depth_scale``."""
+    """Open a Replica scene folder with ``ReplicaOptions``."""
     if folder is None:
         raise DatasetError(f"Replica scene '{name}' needs a folder")
-    check_options("replica", options, ("intrinsics", "depth_scale"))
-    return ReplicaSequence(Path(folder), name, **options)
+    return ReplicaSequence(Path(folder), name, parse_options(ReplicaOptions, "replica", options))

@@ -17,21 +17,22 @@ rigid is always an error naming the file.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, List, Mapping, Optional
+from typing import Any, Dict, List, Literal, Optional
 
 import cv2
 import numpy as np
 
-from semslam.data.base import FrameSequence
+from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
 from semslam.data.loader_utils import (
     check_frame_sizes,
-    check_options,
     image_size,
     intrinsics_override,
     numbered_files,
+    parse_options,
     read_matrix_txt,
 )
 from semslam.data.registry import register_format
@@ -55,6 +56,16 @@ def resize_to(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
+@dataclass
+class ScanNetOptions(SequenceOptions):
+    """``dataset.options`` of the ``scannet`` format."""
+
+    #: overrides of ``fx, fy, cx, cy, width, height`` (of the depth intrinsics)
+    intrinsics: Optional[Dict[str, Any]] = None
+    #: a frame whose pose is -inf/nan (ScanNet's mark of a lost frame): ``skip`` it, or ``error``
+    invalid_poses: Literal["skip", "error"] = "skip"
+
+
 class ScanNetSequence(FrameSequence):
     """A ScanNet scene in the NICE-SLAM layout (see the module docstring)."""
 
@@ -62,16 +73,11 @@ class ScanNetSequence(FrameSequence):
         self,
         folder: Path,
         name: str,
-        *,
-        intrinsics: Optional[Mapping[str, Any]] = None,
-        invalid_poses: str = "skip",
-        **base_options: Any,
+        options: ScanNetOptions,
     ) -> None:
         folder = Path(folder)
         if not folder.is_dir():
             raise DatasetError(f"dataset folder '{folder}' does not exist")
-        if invalid_poses not in ("skip", "error"):
-            raise DatasetError(f"invalid_poses must be 'skip' or 'error', got '{invalid_poses}'")
         dirs = {k: folder / "frames" / k for k in ("color", "depth", "pose")}
         for k, d in dirs.items():
             if not d.is_dir():
@@ -96,7 +102,7 @@ class ScanNetSequence(FrameSequence):
         for n in sorted(colors):
             M = read_matrix_txt(poses[n], (4, 4))
             if not np.all(np.isfinite(M)):
-                if invalid_poses == "error":
+                if options.invalid_poses == "error":
                     raise DatasetError(f"pose '{poses[n]}' is not finite (ScanNet's mark of a lost frame)")
                 continue
             mats.append(T_world_cam_from_scannet(M, f"pose '{poses[n]}'"))
@@ -116,10 +122,10 @@ class ScanNetSequence(FrameSequence):
         w, h = image_size(self._depth_paths[0])
         intr = intrinsics_override(
             Intrinsics(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), width=w, height=h),
-            intrinsics,
+            options.intrinsics,
             f"ScanNet scene '{folder}'",
         )
-        super().__init__(name, intr, has_poses=True, **base_options)
+        super().__init__(name, intr, has_poses=True, options=options)
 
     def _num_raw(self) -> int:
         return len(self._color_paths)
@@ -148,10 +154,7 @@ class ScanNetSequence(FrameSequence):
         return self._poses[self.raw_indices].copy()
 
 
-@register_format("scannet")
+@register_format("scannet", ScanNetOptions)
 def load_scannet(folder: Path, name: str, **options: Any) -> ScanNetSequence:
-    """Open a ScanNet scene folder (NICE-SLAM layout). Options: ``stride``, ``max_frames``,
-    ``depth_sparsity``, ``seed``, ``intrinsics`` (dict of overrides), ``invalid_poses``
-    (``"skip"``, the default, or ``"error"``)."""
-    check_options("scannet", options, ("intrinsics", "invalid_poses"))
-    return ScanNetSequence(folder, name, **options)
+    """Open a ScanNet scene folder (NICE-SLAM layout) with ``ScanNetOptions``."""
+    return ScanNetSequence(folder, name, parse_options(ScanNetOptions, "scannet", options))

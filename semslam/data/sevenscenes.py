@@ -17,16 +17,17 @@ default: colour is returned as stored.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
 import cv2
 import numpy as np
 
-from semslam.data.base import FrameSequence
+from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, check_options, image_size, intrinsics_override, read_matrix_txt
+from semslam.data.loader_utils import check_frame_sizes, image_size, intrinsics_override, parse_options, read_matrix_txt
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
@@ -72,6 +73,16 @@ def _color_K(spec: Mapping[str, Any], depth: Intrinsics, what: str) -> np.ndarra
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+@dataclass
+class SevenScenesOptions(SequenceOptions):
+    """``dataset.options`` of the ``7scenes`` format."""
+
+    #: overrides of the depth camera's ``fx, fy, cx, cy, width, height``
+    intrinsics: Optional[Dict[str, Any]] = None
+    #: colour camera ``{fx[, fy, cx, cy]}``: register colour onto the depth grid; None: off
+    color_intrinsics: Optional[Dict[str, Any]] = None
+
+
 class SevenScenesSequence(FrameSequence):
     """A 7-Scenes sequence folder (see the module docstring)."""
 
@@ -79,11 +90,9 @@ class SevenScenesSequence(FrameSequence):
         self,
         folder: Path,
         name: str,
-        *,
-        intrinsics: Optional[Mapping[str, Any]] = None,
-        color_intrinsics: Optional[Mapping[str, Any]] = None,
-        **base_options: Any,
+        options: SevenScenesOptions,
     ) -> None:
+        color_intrinsics = options.color_intrinsics
         folder = Path(folder)
         if not folder.is_dir():
             raise DatasetError(f"dataset folder '{folder}' does not exist")
@@ -123,13 +132,13 @@ class SevenScenesSequence(FrameSequence):
             k = dict(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]))
         w, h = image_size(self._depth_paths[0])
         what = f"7-Scenes folder '{folder}'"
-        intr = intrinsics_override(Intrinsics(width=w, height=h, **k), intrinsics, what)
+        intr = intrinsics_override(Intrinsics(width=w, height=h, **k), options.intrinsics, what)
         self._color_maps = None
         if color_intrinsics:
             self._color_maps = color_to_depth_maps(
                 intr.K, _color_K(color_intrinsics, intr, what), intr.width, intr.height
             )
-        super().__init__(name, intr, has_poses=True, **base_options)
+        super().__init__(name, intr, has_poses=True, options=options)
 
     def _num_raw(self) -> int:
         return len(self._color_paths)
@@ -153,10 +162,7 @@ class SevenScenesSequence(FrameSequence):
         return self._poses[self.raw_indices].copy()
 
 
-@register_format("7scenes")
+@register_format("7scenes", SevenScenesOptions)
 def load_7scenes(folder: Path, name: str, **options: Any) -> SevenScenesSequence:
-    """Open a 7-Scenes sequence folder. Options: ``stride``, ``max_frames``, ``depth_sparsity``,
-    ``seed``, ``intrinsics`` (dict of depth-camera overrides), ``color_intrinsics`` (colour
-    camera ``{fx[, fy, cx, cy]}``: register colour onto the depth grid; default off)."""
-    check_options("7scenes", options, ("intrinsics", "color_intrinsics"))
-    return SevenScenesSequence(folder, name, **options)
+    """Open a 7-Scenes sequence folder with ``SevenScenesOptions``."""
+    return SevenScenesSequence(folder, name, parse_options(SevenScenesOptions, "7scenes", options))

@@ -45,10 +45,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import trimesh
 
+from semslam.data.base import SequenceOptions
 from semslam.data.io import write_depth, write_labels, write_rgb
-from semslam.data.loader_utils import check_options
+from semslam.data.loader_utils import parse_options
 from semslam.data.registry import register_format
-from semslam.data.replica import ReplicaSequence
+from semslam.data.replica import ReplicaOptions, ReplicaSequence
 from semslam.data.synthetic_camera import corridor_loop_path, orbit_path, path_length
 from semslam.data.synthetic_layouts import CLASS_NAMES, LAYOUTS, Layout
 from semslam.data.synthetic_primitives import primitive_mesh
@@ -455,12 +456,25 @@ def ensure_scene(scene: str, seed: int = 0, noise: DepthNoise = DepthNoise(), wo
         raise
 
 
+@dataclass
+class SyntheticOptions(SequenceOptions):
+    """``dataset.options`` of the ``synthetic`` format (the generator's, on first use)."""
+
+    #: seed of the scene's textures
+    scene_seed: int = 0
+    #: depth noise sigma (m at 1 m) and fraction of depth pixels dropped (``DepthNoise``)
+    depth_noise: float = 0.0
+    depth_holes: float = 0.0
+    #: rendering processes; None: up to 2
+    workers: Optional[int] = None
+
+
 class SyntheticSequence(ReplicaSequence):
     """A generated synthetic scene read through the Replica loader, with its exact geometry:
     ``scene`` (a ``SyntheticScene``), ``sdf(points)``, ``mesh_path``, ``class_names``."""
 
-    def __init__(self, folder: Path, scene: SyntheticScene, **options) -> None:
-        super().__init__(folder, f"synthetic/{scene.name}", **options)
+    def __init__(self, folder: Path, scene: SyntheticScene, options: SequenceOptions) -> None:
+        super().__init__(folder, f"synthetic/{scene.name}", ReplicaOptions(**options.sequence_options()))
         self.scene = scene
         self.mesh_path = Path(folder) / "mesh.ply"
         self.scene_json = Path(folder) / "scene.json"
@@ -471,16 +485,13 @@ class SyntheticSequence(ReplicaSequence):
         return self.scene.sdf(points)
 
 
-@register_format("synthetic")
+@register_format("synthetic", SyntheticOptions)
 def load_synthetic(folder: Optional[Path], name: str, **options) -> SyntheticSequence:
-    """``synthetic/<scene>``: generate on first use (cached) and read it. ``folder``: an already
-    generated folder (its ``scene.json`` names the scene). Options: ``stride``, ``max_frames``,
-    ``depth_sparsity``, ``seed`` (of the sparsity), ``scene_seed`` (of the scene's textures),
-    ``depth_noise`` (m at 1 m), ``depth_holes`` (fraction), ``workers``."""
-    check_options("synthetic", options, ("scene_seed", "depth_noise", "depth_holes", "workers"))
-    scene_seed = int(options.pop("scene_seed", 0))
-    noise = DepthNoise(float(options.pop("depth_noise", 0.0)), float(options.pop("depth_holes", 0.0)))
-    workers = options.pop("workers", None)
+    """``synthetic/<scene>``: generate on first use (cached) and read it, with ``SyntheticOptions``.
+    ``folder``: an already generated folder (its ``scene.json`` names the scene)."""
+    opts = parse_options(SyntheticOptions, "synthetic", options)
+    scene_seed = opts.scene_seed
+    noise = DepthNoise(opts.depth_noise, opts.depth_holes)
     if folder is not None:
         meta = Path(folder) / "scene.json"
         try:
@@ -490,9 +501,9 @@ def load_synthetic(folder: Optional[Path], name: str, **options) -> SyntheticSeq
             raise DatasetError(
                 f"'{folder}' is not a generated synthetic scene (cannot read '{meta}': {type(e).__name__})"
             ) from None
-        return SyntheticSequence(Path(folder), SyntheticScene(scene, scene_seed), **options)
+        return SyntheticSequence(Path(folder), SyntheticScene(scene, scene_seed), opts)
     sc = SyntheticScene(name, scene_seed)
-    return SyntheticSequence(ensure_scene(name, scene_seed, noise, workers=workers), sc, **options)
+    return SyntheticSequence(ensure_scene(name, scene_seed, noise, workers=opts.workers), sc, opts)
 
 
 # --- command line -----------------------------------------------------------------------------

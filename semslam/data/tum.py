@@ -20,22 +20,37 @@ reported in ``Intrinsics.distortion``; ``undistort=True`` remaps colour (bilinea
 from __future__ import annotations
 
 import re
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import cv2
 import numpy as np
 
-from semslam.data.base import FrameSequence
+from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, check_options, image_size
+from semslam.data.loader_utils import check_frame_sizes, image_size, parse_options
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, T_from_tum, check_rigid
 
 DEPTH_SCALE = 5000.0
+
+
+@dataclass
+class TumOptions(SequenceOptions):
+    """``dataset.options`` of the ``tum`` format (see the module docstring)."""
+
+    #: rgb <-> depth association bound (s)
+    max_dt: float = 0.02
+    #: frame <-> ground-truth bound (s)
+    max_pose_dt: float = 0.02
+    #: ``fr1`` / ``fr2`` / ``fr3``; None: from the folder name
+    camera: Optional[str] = None
+    #: overrides of ``fx, fy, cx, cy[, width, height, distortion]``
+    intrinsics: Optional[Dict[str, Any]] = None
+    undistort: bool = False
 
 #: TUM colour-camera calibration (fx, fy, cx, cy, distortion k1 k2 p1 p2 k3), 640x480
 TUM_CAMERAS: Dict[str, Tuple[float, float, float, float, Tuple[float, ...]]] = {
@@ -215,14 +230,9 @@ class TUMSequence(FrameSequence):
         self,
         folder: Path,
         name: str,
-        *,
-        max_dt: float = 0.02,
-        max_pose_dt: float = 0.02,
-        camera: Optional[str] = None,
-        intrinsics: Optional[Mapping[str, Any]] = None,
-        undistort: bool = False,
-        **base_options: Any,
+        options: TumOptions,
     ) -> None:
+        max_dt, max_pose_dt, intrinsics = options.max_dt, options.max_pose_dt, options.intrinsics
         folder = Path(folder)
         if not folder.is_dir():
             raise DatasetError(f"dataset folder '{folder}' does not exist")
@@ -256,14 +266,14 @@ class TUMSequence(FrameSequence):
         self._timestamps = t_rgb[pairs[:, 0]]
         self._poses = np.stack(poses) if poses is not None else None
         what = f"TUM sequence '{folder}'"
-        intr = tum_intrinsics(camera or camera_from_name(folder.name, name), intrinsics, what)
+        intr = tum_intrinsics(options.camera or camera_from_name(folder.name, name), intrinsics, what)
         if not (intrinsics and "width" in intrinsics):
             intr = _fit_to_image(intr, self._depth_paths[0], what)
         self._undistort_maps = None
-        if undistort and intr.distortion is not None and any(intr.distortion):
+        if options.undistort and intr.distortion is not None and any(intr.distortion):
             self._undistort_maps = undistort_maps(intr)
             intr = replace(intr, distortion=None)
-        super().__init__(name, intr, has_poses=self._poses is not None, **base_options)
+        super().__init__(name, intr, has_poses=self._poses is not None, options=options)
 
     def _num_raw(self) -> int:
         return len(self._rgb_paths)
@@ -312,10 +322,7 @@ def _float(s: str, path: Path, lineno: int) -> float:
         raise DatasetError(f"{path}:{lineno}: '{s}' is not a number") from None
 
 
-@register_format("tum")
+@register_format("tum", TumOptions)
 def load_tum(folder: Path, name: str, **options: Any) -> TUMSequence:
-    """Open a TUM RGB-D sequence folder. Options: ``stride``, ``max_frames``, ``depth_sparsity``,
-    ``seed``, ``max_dt`` (rgb-depth association bound, s), ``max_pose_dt`` (pose bound, s),
-    ``camera`` (``fr1``/``fr2``/``fr3``), ``intrinsics`` (dict of overrides), ``undistort``."""
-    check_options("tum", options, ("max_dt", "max_pose_dt", "camera", "intrinsics", "undistort"))
-    return TUMSequence(folder, name, **options)
+    """Open a TUM RGB-D sequence folder with ``TumOptions``."""
+    return TUMSequence(folder, name, parse_options(TumOptions, "tum", options))

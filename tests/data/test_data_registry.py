@@ -124,18 +124,13 @@ MY_CONFIGS = sorted(p for d in ("tum", "scannet", "7scenes", "azure") for p in (
 @pytest.mark.parametrize("path", MY_CONFIGS, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_dataset_configs_load_and_name_valid_options(path):
     from semslam.config import load_config
-    from semslam.data.loader_utils import check_options
+    from semslam.data.loader_utils import parse_options
+    from semslam.data.registry import options_class
 
     cfg = load_config(path)
     fmt = cfg.dataset.format or cfg.dataset.spec.split("/")[0]
     assert fmt == path.parent.name
-    extra = {
-        "tum": ("max_dt", "max_pose_dt", "camera", "intrinsics", "undistort"),
-        "scannet": ("intrinsics", "invalid_poses"),
-        "7scenes": ("intrinsics", "color_intrinsics"),
-        "azure": ("intrinsics",),
-    }[fmt]
-    check_options(fmt, cfg.dataset.options, extra)
+    parse_options(options_class(fmt), fmt, cfg.dataset.options)
     if path.stem != "default" and cfg.dataset.format is None:
         assert cfg.dataset.spec == f"{fmt}/{path.stem}"  # so default_config_for(spec) finds this file
 

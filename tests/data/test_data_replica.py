@@ -221,5 +221,5 @@ def test_bad_cam_params_and_unknown_option(tmp_path):
     with pytest.raises(DatasetError, match="cam_params.json"):
         open_dataset(folder, format="replica")
     folder2 = write_scene(tmp_path / "t")
-    with pytest.raises(DatasetError, match="unknown option 'bogus'"):
+    with pytest.raises(DatasetError, match=r"unknown config key 'dataset\.options\.bogus'"):
         open_dataset(folder2, format="replica", bogus=1)

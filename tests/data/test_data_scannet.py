@@ -138,5 +138,5 @@ def test_unreadable_and_mismatched_images(scene):
     write_rgb(scene / "frames" / "color" / "2.jpg", np.zeros((H * 2, W * 3, 3), np.uint8))
     with pytest.raises(DatasetError, match=r"colour '.*2\.jpg' is 96x48 but depth '.*2\.png' is 32x24"):
         seq[2]
-    with pytest.raises(DatasetError, match="invalid_poses must be"):
+    with pytest.raises(DatasetError, match=r"'dataset\.options\.invalid_poses' must be one of 'skip', 'error', got"):
         open_dataset(scene, format="scannet", invalid_poses="drop")

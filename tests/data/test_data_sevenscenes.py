@@ -165,7 +165,8 @@ def test_bad_images(scene):
 
 
 def test_unknown_option(scene):
-    with pytest.raises(DatasetError, match="unknown option 'colour_fx'"):
+    with pytest.raises(DatasetError, match=r"format '7scenes': unknown config key 'dataset\.options\.colour_fx'.*"
+                                            r"known keys here: color_intrinsics, depth_sparsity, intrinsics"):
         open_dataset(scene, format="7scenes", colour_fx=530)
 
 

@@ -203,8 +203,12 @@ def test_unreadable_and_mismatched_images(seq_dir):
 
 
 def test_unknown_option(seq_dir):
-    with pytest.raises(DatasetError, match="unknown option 'strides' for dataset format 'tum'"):
+    with pytest.raises(DatasetError, match=r"^dataset format 'tum': unknown config key 'dataset\.options\.strides'"):
         open_dataset(seq_dir, format="tum", strides=2)
+    # a value of the wrong type is named too, on one line, before any file is read
+    with pytest.raises(DatasetError, match=r"^dataset format 'tum': config key 'dataset\.options\.max_dt' must be a "
+                                           r"number, got 'x'$"):
+        open_dataset(seq_dir, format="tum", max_dt="x")
 
 
 def test_trajectory_reader_sorts(tmp_path):

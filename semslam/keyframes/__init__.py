@@ -3,7 +3,7 @@
 from semslam.keyframes.atlas import Atlas, AtlasChange, MapInfo, WorkerKey
 from semslam.keyframes.config import KeyframesConfig
 from semslam.keyframes.frustum import frustum_subspaces
-from semslam.keyframes.manager import KeyframeManagerCore, KeyframeRecord, ManagerStep, Routing
+from semslam.keyframes.manager import KeyframeManagerCore, KeyframeRecord, Routing
 from semslam.keyframes.subspace import (
     SubspaceKey,
     clip_to_subspace,
@@ -16,6 +16,6 @@ from semslam.keyframes.subspace import (
 
 __all__ = [
     "Atlas", "AtlasChange", "MapInfo", "WorkerKey", "KeyframesConfig", "frustum_subspaces",
-    "KeyframeManagerCore", "KeyframeRecord", "ManagerStep", "Routing", "SubspaceKey", "clip_to_subspace",
+    "KeyframeManagerCore", "KeyframeRecord", "Routing", "SubspaceKey", "clip_to_subspace",
     "key_id", "parse_key_id", "subspace_bounds", "subspace_center", "subspace_keys",
 ]

@@ -33,7 +33,7 @@ from semslam.keyframes.frustum import ray_endpoints_cam
 from semslam.keyframes.grid import MapGrid, PendingKeyframe
 from semslam.keyframes.placement import depth_normals_cam
 from semslam.keyframes.subspace import SubspaceKey, sorted_keys
-from semslam.tracking.base import MapEvent, MapEventKind, TrackingOutput
+from semslam.tracking.base import MapEvent, MapEventKind
 
 
 @dataclass
@@ -106,14 +106,6 @@ class Routing:
     def workers(self) -> List[WorkerKey]:
         """Every worker this routing has something for."""
         return sorted(set(self.added) | set(self.updated) | set(self.removed))
-
-
-@dataclass
-class ManagerStep:
-    """The result of applying one tracker output: Atlas changes first, then keyframe routing."""
-
-    atlas_changes: List[AtlasChange] = field(default_factory=list)
-    routing: Routing = field(default_factory=Routing)
 
 
 class KeyframeManagerCore:
@@ -299,26 +291,6 @@ class KeyframeManagerCore:
             change.removed_keyframes = removed
             return change
         return AtlasChange(prev, prev)
-
-    def apply_output(self, output: TrackingOutput, intrinsics: Intrinsics, depth: Optional[np.ndarray] = None,
-                     images: Any = None) -> ManagerStep:
-        """Apply one tracker output in order: map events, removals, pose updates, the new keyframe.
-
-        ``depth``/``images`` are those of the output's frame, used only when it is a keyframe.
-        """
-        step = ManagerStep()
-        for event in output.events:
-            step.atlas_changes.append(self.on_map_event(event))
-        if output.removed_keyframes:
-            # ids already dropped with a reset map are not "unknown" news
-            gone = {k for c in step.atlas_changes for k in c.removed_keyframes}
-            step.routing.merge(self.remove_keyframes(k for k in output.removed_keyframes if k not in gone))
-        if output.pose_updates:
-            step.routing.merge(self.update_poses(output.pose_updates))
-        if output.keyframe_id is not None and output.T_world_cam is not None:
-            step.routing.merge(self.add_keyframe(output.keyframe_id, output.map_id, output.timestamp,
-                                                 output.T_world_cam, intrinsics, depth, images))
-        return step
 
     # -- internals ----------------------------------------------------------------------------------
 

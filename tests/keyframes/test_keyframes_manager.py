@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -116,20 +118,24 @@ def test_routing_merge():
     assert a.workers() == [(0, (0, 0, 0)), (0, (1, 0, 0))] and not a.empty and Routing().empty
 
 
-def test_driven_by_gt_tracker_outputs():
-    """The gt tracker's scripted loss and loop closure, applied through ``apply_output``."""
+@pytest.mark.parametrize("placement", ["lattice", "auto"])
+def test_driven_by_gt_tracker_outputs(feed, placement):
+    """The gt tracker's scripted loss and loop closure, fed as the app feeds the tracker's messages.
+    With ``auto`` placement map 0 ends with fewer keyframes than placement waits for: its grid is
+    placed when the new map starts, so its workers exist to be stopped."""
     frames = []
     for i in range(30):
         frames.append(RGBDFrame(index=i, timestamp=float(i), rgb=np.zeros((6, 8, 3), np.uint8), depth=_depth(3.0),
                                 T_world_cam=_at(2.5 + 0.3 * i)))
     tr = GtTracker(GtTrackerConfig(keyframe_every=5, keyframe_translation=0, keyframe_rotation_deg=0,
                                    drift_translation=0.2, seed=2, lose_tracking=[(10, 12)], loop_closures=[27]))
-    m = KeyframeManagerCore(CFG)
+    m = KeyframeManagerCore(dataclasses.replace(CFG, placement=placement))
+    assert m.config.placement_keyframes > 2
     changes, routings = [], []
     for f in frames:
-        step = m.apply_output(tr.track(f), NARROW, f.depth, images=f.index)
-        changes += [c for c in step.atlas_changes if c.changed]
-        routings.append(step.routing)
+        atlas_changes, routing = feed(m, tr.track(f), NARROW, f.depth, images=f.index)
+        changes += [c for c in atlas_changes if c.changed]
+        routings.append(routing)
     assert len(changes) == 1 and (changes[0].previous_active, changes[0].active) == (0, 1)
     assert changes[0].stop_workers == m.workers(0) and m.workers(0)
     assert m.keyframe_ids(0) == [0, 5] and m.keyframe_ids(1) == [12, 17, 22, 27]

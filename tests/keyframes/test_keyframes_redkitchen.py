@@ -14,7 +14,7 @@ from semslam.tracking.config import GtTrackerConfig
 from semslam.tracking.gt import GtTracker
 
 
-def test_real_keyframes_cover_their_depth(redkitchen_dir):
+def test_real_keyframes_cover_their_depth(redkitchen_dir, feed):
     seq = open_dataset(redkitchen_dir, format="7scenes", max_frames=60)
     # the lattice of 1 m cubes (margin 0.25 m), so that the kitchen spans many subspaces; default stride 16
     manager = KeyframeManagerCore(KeyframesConfig(subspace_size=1.0, margin=0.25, placement="lattice"))
@@ -23,7 +23,7 @@ def test_real_keyframes_cover_their_depth(redkitchen_dir):
     for frame in seq:
         out = tracker.track(frame)
         np.testing.assert_allclose(out.T_world_cam, frame.T_world_cam, atol=1e-12)
-        manager.apply_output(out, seq.intrinsics, frame.depth, images=frame.index)
+        feed(manager, out, seq.intrinsics, frame.depth, images=frame.index)
         if out.is_keyframe:
             frames[out.keyframe_id] = frame
     assert len(frames) >= 4 and len(manager.workers()) > 4

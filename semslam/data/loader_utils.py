@@ -66,17 +66,25 @@ def read_matrix_txt(path: Path, shape: Tuple[int, int]) -> np.ndarray:
     return out
 
 
-def numbered_files(folder: Path, suffixes: Iterable[str]) -> Dict[int, Path]:
-    """``{N: path}`` of the files ``<N><suffix>`` in ``folder`` (N a non-negative integer)."""
+def numbered_files(folder: Path, suffixes: Iterable[str], prefix: str = "") -> Dict[int, Path]:
+    """``{N: path}`` of the files ``<prefix><N><suffix>`` in ``folder`` (N a non-negative integer;
+    prefix and suffixes matched case-insensitively). Two files of one number (``5.jpg`` and
+    ``5.png``, ``frame5.jpg`` and ``frame005.jpg``) are a ``DatasetError`` naming both."""
     out: Dict[int, Path] = {}
-    suffixes = tuple(suffixes)
-    for p in folder.iterdir():
-        for suf in suffixes:
-            if p.name.lower().endswith(suf):
-                stem = p.name[: -len(suf)]
-                if stem.isdigit():
-                    out.setdefault(int(stem), p)
-                break
+    suffixes = tuple(s.lower() for s in suffixes)
+    prefix = prefix.lower()
+    for p in sorted(folder.iterdir()):
+        name = p.name.lower()
+        suf = next((s for s in suffixes if name.endswith(s)), None)
+        if suf is None or not name.startswith(prefix):
+            continue
+        stem = name[len(prefix): -len(suf)]
+        if not (stem.isascii() and stem.isdigit()):
+            continue
+        n = int(stem)
+        if n in out:
+            raise DatasetError(f"two files for frame {n}: '{out[n]}' and '{p}'")
+        out[n] = p
     return out
 
 

@@ -19,7 +19,6 @@ Timestamps are ``frame number / fps`` (30 Hz). The poses are read once and kept 
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
@@ -29,7 +28,7 @@ import numpy as np
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_labels, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, parse_options
+from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files, parse_options
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, is_rigid
@@ -53,7 +52,6 @@ class ReplicaOptions(SequenceOptions):
             raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
 
 
-_FRAME_RE = re.compile(r"^frame(\d+)\.(jpg|jpeg|png)$", re.IGNORECASE)
 
 
 def read_cam_params(folder: Path) -> Tuple[Intrinsics, float, Optional[Path]]:
@@ -117,14 +115,7 @@ def frame_files(results: Path) -> Tuple[List[int], List[Path], List[Path]]:
     """
     if not results.is_dir():
         raise DatasetError(f"Replica scene has no 'results' folder: '{results}' does not exist")
-    found: Dict[int, Path] = {}
-    for p in results.iterdir():
-        m = _FRAME_RE.match(p.name)
-        if m:
-            n = int(m.group(1))
-            if n in found:
-                raise DatasetError(f"two colour files for frame {n}: '{found[n]}' and '{p}'")
-            found[n] = p
+    found = numbered_files(results, (".jpg", ".jpeg", ".png"), prefix="frame")
     if not found:
         raise DatasetError(f"no frames in '{results}' (expected frame000000.jpg, depth000000.png, ...)")
     numbers = sorted(found)

@@ -16,7 +16,6 @@ default: colour is returned as stored.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
@@ -27,7 +26,14 @@ import numpy as np
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, image_size, intrinsics_override, parse_options, read_matrix_txt
+from semslam.data.loader_utils import (
+    check_frame_sizes,
+    image_size,
+    intrinsics_override,
+    numbered_files,
+    parse_options,
+    read_matrix_txt,
+)
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
@@ -36,7 +42,6 @@ DEPTH_SCALE = 1000.0
 DEPTH_INVALID_RAW = 65535
 DEFAULT_K = dict(fx=585.0, fy=585.0, cx=320.0, cy=240.0)
 
-_COLOR_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg)$", re.IGNORECASE)
 
 
 def T_world_cam_from_7scenes(M: np.ndarray, what: str) -> np.ndarray:
@@ -96,14 +101,7 @@ class SevenScenesSequence(FrameSequence):
         folder = Path(folder)
         if not folder.is_dir():
             raise DatasetError(f"dataset folder '{folder}' does not exist")
-        colors: Dict[int, Path] = {}
-        for p in folder.iterdir():
-            m = _COLOR_RE.match(p.name)
-            if m:
-                n = int(m.group(1))
-                if n in colors:
-                    raise DatasetError(f"frame {n} has two colour images: '{colors[n]}' and '{p}'")
-                colors[n] = p
+        colors = numbered_files(folder, (".color.png", ".color.jpg"), prefix="frame-")
         if not colors:
             raise DatasetError(f"7-Scenes folder '{folder}' has no frame-NNNNNN.color.png/jpg files")
         self.frame_numbers = sorted(colors)

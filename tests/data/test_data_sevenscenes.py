@@ -139,7 +139,7 @@ def _not_rigid(s):
         (lambda s: (s / "camera-intrinsics.txt").write_text("1 2\n"), r"camera-intrinsics\.txt' has 1 rows"),
         (
             lambda s: write_rgb(s / "frame-000005.color.jpg", np.zeros((H, W, 3), np.uint8)),
-            "frame 5 has two colour images",
+            r"^two files for frame 5: '.*frame-000005\.color\.jpg' and '.*frame-000005\.color\.png'$",
         ),
     ],
 )

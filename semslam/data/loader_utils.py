@@ -1,26 +1,27 @@
-"""Helpers every dataset loader shares: option checks, size checks, matrix files, numbered files."""
+"""Helpers every dataset loader shares: typed options, size checks, matrix files, numbered files."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Type, TypeVar
 
 import numpy as np
 
+from semslam.config.typed import from_dict
 from semslam.data.io import read_png16
-from semslam.errors import DatasetError
+from semslam.errors import ConfigError, DatasetError
 from semslam.geometry import Intrinsics
 
-#: options ``FrameSequence.__init__`` takes, accepted by every loader
-BASE_OPTIONS = ("stride", "max_frames", "depth_sparsity", "seed")
+OptionsT = TypeVar("OptionsT")
 
 
-def check_options(fmt: str, options: Mapping[str, Any], extra: Sequence[str]) -> None:
-    """Raise ``DatasetError`` naming the first option that loader ``fmt`` does not know."""
-    known = tuple(BASE_OPTIONS) + tuple(extra)
-    for key in options:
-        if key not in known:
-            raise DatasetError(f"unknown option '{key}' for dataset format '{fmt}' (known: {', '.join(known)})")
+def parse_options(cls: Type[OptionsT], fmt: str, options: Mapping[str, Any]) -> OptionsT:
+    """``options`` (``dataset.options``) as loader ``fmt``'s options dataclass ``cls``, through the
+    config's ``from_dict``: ``DatasetError`` naming an unknown key or a value of the wrong type."""
+    try:
+        return from_dict(cls, dict(options), prefix="dataset.options")
+    except ConfigError as e:
+        raise DatasetError(f"dataset format '{fmt}': {e}") from None
 
 
 def check_frame_sizes(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_path: Path, intr: Intrinsics) -> None:
@@ -65,17 +66,25 @@ def read_matrix_txt(path: Path, shape: Tuple[int, int]) -> np.ndarray:
     return out
 
 
-def numbered_files(folder: Path, suffixes: Iterable[str]) -> Dict[int, Path]:
-    """``{N: path}`` of the files ``<N><suffix>`` in ``folder`` (N a non-negative integer)."""
+def numbered_files(folder: Path, suffixes: Iterable[str], prefix: str = "") -> Dict[int, Path]:
+    """``{N: path}`` of the files ``<prefix><N><suffix>`` in ``folder`` (N a non-negative integer;
+    prefix and suffixes matched case-insensitively). Two files of one number (``5.jpg`` and
+    ``5.png``, ``frame5.jpg`` and ``frame005.jpg``) are a ``DatasetError`` naming both."""
     out: Dict[int, Path] = {}
-    suffixes = tuple(suffixes)
-    for p in folder.iterdir():
-        for suf in suffixes:
-            if p.name.lower().endswith(suf):
-                stem = p.name[: -len(suf)]
-                if stem.isdigit():
-                    out.setdefault(int(stem), p)
-                break
+    suffixes = tuple(s.lower() for s in suffixes)
+    prefix = prefix.lower()
+    for p in sorted(folder.iterdir()):
+        name = p.name.lower()
+        suf = next((s for s in suffixes if name.endswith(s)), None)
+        if suf is None or not name.startswith(prefix):
+            continue
+        stem = name[len(prefix): -len(suf)]
+        if not (stem.isascii() and stem.isdigit()):
+            continue
+        n = int(stem)
+        if n in out:
+            raise DatasetError(f"two files for frame {n}: '{out[n]}' and '{p}'")
+        out[n] = p
     return out
 
 

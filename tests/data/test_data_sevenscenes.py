@@ -139,7 +139,7 @@ def _not_rigid(s):
         (lambda s: (s / "camera-intrinsics.txt").write_text("1 2\n"), r"camera-intrinsics\.txt' has 1 rows"),
         (
             lambda s: write_rgb(s / "frame-000005.color.jpg", np.zeros((H, W, 3), np.uint8)),
-            "frame 5 has two colour images",
+            r"^two files for frame 5: '.*frame-000005\.color\.jpg' and '.*frame-000005\.color\.png'$",
         ),
     ],
 )
@@ -165,7 +165,8 @@ def test_bad_images(scene):
 
 
 def test_unknown_option(scene):
-    with pytest.raises(DatasetError, match="unknown option 'colour_fx'"):
+    with pytest.raises(DatasetError, match=r"format '7scenes': unknown config key 'dataset\.options\.colour_fx'.*"
+                                            r"known keys here: color_intrinsics, depth_sparsity, intrinsics"):
         open_dataset(scene, format="7scenes", colour_fx=530)
 
 

@@ -25,7 +25,10 @@ never inherits another's time: camera, map and run state on ``frame``; a worker'
 statistics on ``iteration`` and, when the caller gives the newest frame, on ``frame`` as well (the
 timeline the layout opens on).
 
-The layout (``semslam.viz.blueprint``) is sent once, with the sink. Rows are batched into chunks
+The layout (``semslam.viz.blueprint``) is sent once, when the first frame with a pose and depth
+arrives: its 3D view's eye frames what that frame sees and ``world``'s up is estimated from its
+depth (``semslam.viz.framing``); without depth within ``LAYOUT_WAIT_FRAMES`` frames, or at
+``close``, it goes with what is known (the first pose, the first camera's up). Rows are batched into chunks
 (``ChunkBatcherConfig``: a ``save`` recording flushes every ``SAVE_FLUSH_S`` s, a live sink every
 ``LIVE_FLUSH_S`` s), and ``close`` compacts a saved recording with ``rerun rrd optimize``, so the
 file holds few large chunks and opens in seconds.
@@ -58,6 +61,7 @@ from semslam.keyframes.subspace import SubspaceKey, key_id
 from semslam.viz import paths
 from semslam.viz.blueprint import PREVIEW_CHANNELS, build_blueprint
 from semslam.viz.config import ViewerConfig
+from semslam.viz.framing import UpEstimate, estimate_up, initial_eye
 from semslam.viz.recording import ViewerError, compact_recording, rerun_cli_binary
 
 _DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
@@ -68,6 +72,8 @@ LIVE_FLUSH_S = 1.0
 FLUSH_BYTES = 8 * 1024 * 1024
 #: JPEG quality of the camera's RGB images
 JPEG_QUALITY = 85
+#: the layout waits this many frames for a frame with a pose and depth, then goes without depth
+LAYOUT_WAIT_FRAMES = 30
 #: child entity of each preview tile: its labelled outline
 PREVIEW_LABEL = "tile"
 #: colours of maps (active map first shade), cycled by map id
@@ -138,7 +144,12 @@ class Viewer:
         self._tiles: Dict[WorkerKey, int] = {}  # preview tile y offset of each worker
         self._next_tile_y = 0
         self._pinhole: Optional[tuple] = None  # the last Pinhole logged (K, width, height)
-        self._up_logged = False
+        self._up: Optional[np.ndarray] = None  # world's up, once logged
+        self._layout_sent = False
+        self._first_frame: Optional[int] = None  # the first frame index logged
+        self._first_pose: Optional[np.ndarray] = None  # T_world_cam of the first pose
+        self._pose: Optional[tuple] = None  # (frame index, T_world_cam) of the newest pose while the layout waits
+        self.up_estimate: Optional[UpEstimate] = None  # how the up axis was found (None: not yet, or given)
         self._series: set = set()  # workers whose plot series got their colour
         self._closed = False
         self.recording_path: Optional[Path] = None
@@ -150,7 +161,6 @@ class Viewer:
         batcher = (rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=flush_s), flush_num_bytes=FLUSH_BYTES)
                    if batching else rr.ChunkBatcherConfig(flush_num_rows=1))
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id, batcher_config=batcher)
-        blueprint = build_blueprint()  # the run's one layout
         cfg = self.config
         if self.mode == "save":
             if recording_path is None:
@@ -158,17 +168,17 @@ class Viewer:
             path = Path(recording_path)
             if not path.parent.is_dir():
                 raise ViewerError(f"viewer: folder of the recording does not exist: {path.parent}")
-            self.rec.save(path, default_blueprint=blueprint)
+            self.rec.save(path)
             self.recording_path = path
             self.urls["file"] = str(path)
         elif self.mode == "connect":
             url = cfg.url or _DEFAULT_CONNECT_URL
-            self.rec.connect_grpc(url, default_blueprint=blueprint)
+            self.rec.connect_grpc(url)
             self.urls["grpc"] = url
         elif self.mode == "spawn":
-            self._spawn(blueprint)
+            self._spawn()
         elif self.mode == "serve":
-            self._serve(blueprint)
+            self._serve()
         else:  # ViewerConfig validates the mode; a hand-built one may not
             raise ValueError(f"unknown viewer mode {self.mode!r}")
 
@@ -181,7 +191,7 @@ class Viewer:
             host = f"[{host}]"
         return f"rerun+http://{host}:{cfg.grpc_port}/proxy"
 
-    def _spawn(self, blueprint) -> None:
+    def _spawn(self) -> None:
         cfg = self.config
         url = self._grpc_url()
         if not _port_open(cfg.bind, cfg.grpc_port):
@@ -196,10 +206,10 @@ class Viewer:
             except OSError as e:
                 raise ViewerError(f"viewer: cannot start the rerun viewer: {e}") from None
         # the gRPC client retries until the viewer listens, buffering meanwhile
-        self.rec.connect_grpc(url, default_blueprint=blueprint)
+        self.rec.connect_grpc(url)
         self.urls["grpc"] = url
 
-    def _serve(self, blueprint) -> None:
+    def _serve(self) -> None:
         cfg = self.config
         # rerun only logs an error when the port is taken; check first so the user gets one line
         for what, port in (("gRPC", cfg.grpc_port), ("web viewer", cfg.web_port if cfg.web_viewer else None)):
@@ -207,7 +217,7 @@ class Viewer:
                 raise ViewerError(f"viewer: cannot serve {what} on {cfg.bind}:{port}: the port is in use")
         try:
             sink = rr.GrpcServerSink(bind_ip=cfg.bind, port=cfg.grpc_port, server_memory_limit=cfg.memory_limit)
-            self.rec.set_sinks(sink, default_blueprint=blueprint)
+            self.rec.set_sinks(sink)
         except Exception as e:  # rerun raises a plain RuntimeError when the port is taken
             raise ViewerError(f"viewer: cannot serve gRPC on {cfg.bind}:{cfg.grpc_port}: {e}") from None
         grpc_url = self._grpc_url()
@@ -246,6 +256,8 @@ class Viewer:
             return
         if self.rec is not None:
             try:
+                if not self._layout_sent:  # no frame with a pose and depth came
+                    self._send_layout(self._first_pose, None)
                 self.flush(timeout_s=1.0)
             finally:
                 self.rec.disconnect()
@@ -305,12 +317,39 @@ class Viewer:
 
     def log_up_axis(self, up: Sequence[float]) -> None:
         """``world``'s ViewCoordinates (static, right-handed) with the world axis nearest ``up: (3,)``
-        as up, so the floor is level in the 3D view. Called once; ``log_frame`` calls it with the
-        first camera's up (-y of its OpenCV axes) when nobody did before."""
+        as up; the layout's eye keeps ``up`` itself as its up, so the floor is level in the 3D view
+        even when ``up`` is no world axis (an ORB-SLAM3 map: its first camera's frame). Called once,
+        before the first frame (a dataset's known up), or by ``log_frame`` with the up estimated from
+        the first frame's depth (``framing.estimate_up``: the floor's normal, else the first camera's
+        -y)."""
         if not self.enabled:
             return
-        self._up_logged = True
-        self.rec.log(paths.WORLD, view_coordinates_for_up(up), static=True)
+        self._up = np.asarray(up, np.float64).reshape(3)
+        self.rec.log(paths.WORLD, view_coordinates_for_up(self._up), static=True)
+
+    def _send_layout(self, T_world_cam: Optional[np.ndarray], depth: Optional[np.ndarray],
+                     intrinsics: Optional[Intrinsics] = None) -> None:
+        """The run's one layout, with the eye and up from the first pose and its depth (when given)."""
+        self._layout_sent = True
+        eye = floor = None
+        if T_world_cam is not None:
+            if self._up is None:
+                self.up_estimate = estimate_up(depth, intrinsics, T_world_cam)
+                self.log_up_axis(self.up_estimate.up)
+                floor = self.up_estimate.floor
+            eye = initial_eye(T_world_cam, self._up, depth, intrinsics)
+        self.rec.send_blueprint(build_blueprint(eye, floor), make_active=True, make_default=True)
+
+    def _layout_at(self, frame_index: int, intrinsics: Intrinsics, depth: Optional[np.ndarray]) -> None:
+        """Send the layout at the first frame with a pose and depth, or ``LAYOUT_WAIT_FRAMES``
+        frames after the first one without."""
+        if self._first_frame is None:
+            self._first_frame = int(frame_index)
+        pose = self._pose
+        if pose is not None and depth is not None and pose[0] == int(frame_index):
+            self._send_layout(pose[1], depth, intrinsics)
+        elif int(frame_index) - self._first_frame >= LAYOUT_WAIT_FRAMES:
+            self._send_layout(self._first_pose, None)
 
     def log_frame(self, frame_index: int, intrinsics: Intrinsics, T_world_cam: Optional[np.ndarray] = None, *,
                   rgb: Optional[np.ndarray] = None, depth: Optional[np.ndarray] = None,
@@ -327,9 +366,10 @@ class Viewer:
         self._at_frame(frame_index, timestamp)
         if T_world_cam is not None:
             T = np.asarray(T_world_cam, dtype=np.float64)
-            if not self._up_logged:
-                self.log_up_axis(-T[:3, 1])
-                self._at_frame(frame_index, timestamp)
+            if self._first_pose is None:
+                self._first_pose = T
+            if not self._layout_sent:
+                self._pose = (int(frame_index), T)
             self.rec.log(paths.CAMERA, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
         images = [a for a in (rgb, depth, semantic) if a is not None]
         intr = intrinsics
@@ -365,6 +405,8 @@ class Viewer:
             sem = self._stride(np.asarray(semantic))
             self.rec.log(paths.CAMERA_SEMANTIC,
                          rr.SegmentationImage(sem.astype(np.uint8 if sem.size == 0 or sem.max() < 256 else np.uint16)))
+        if not self._layout_sent:
+            self._layout_at(frame_index, intrinsics, depth)
 
     def log_trajectory(self, positions_by_map: Mapping[int, np.ndarray], frame_index: Optional[int] = None) -> None:
         """The camera path of each map: ``{map id: (N, 3) positions}`` (one line strip per map)."""

@@ -73,5 +73,11 @@ def test_feed_to_recording(tmp_path):
     assert [(r["frame"], r["iteration"]) for r in preview] == [(11, 110)]
     loss = [r for r in _rows(rrd, paths.stats_path(0, (0, 0, 0), "log10_loss")) if r.get("Scalars:scalars")]
     assert sorted(r["frame"] for r in loss) == list(range(12))
+    # one layout, sent with frame 0's pose and depth: its 3D eye is set (the two world tabs)
+    reader = rr.chunk.RrdReader(str(rrd))
+    (blueprint,) = reader.blueprints()
+    eyes = [r for c in reader.store(store=blueprint).stream().to_chunks() for r in c.to_record_batch().to_pylist()
+            if r.get("EyeControls3D:position") is not None]
+    assert len(eyes) == 2
     assert {str(c.entity_path).lstrip("/") for c in rr.chunk.RrdReader(str(rrd)).store().stream().to_chunks()} >= {
         paths.mesh_path(0, (0, 0, 0)), paths.mesh_path(0, (0, 0, 0), semantic=True), paths.SUBSPACES}

@@ -17,7 +17,7 @@ from semslam.geometry import Intrinsics, make_T, transform_points
 from semslam.keyframes.cube import Cube
 from semslam.viz import paths
 from semslam.viz.config import ViewerConfig
-from semslam.viz.viewer import Viewer, subspace_boxes
+from semslam.viz.viewer import LAYOUT_WAIT_FRAMES, Viewer, subspace_boxes
 
 INTR = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
 ROT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -143,6 +143,74 @@ def test_image_and_pinhole_resolution_agree(tmp_path):
     assert cam["Pinhole:resolution"] == [[[40.0, 24.0]]]
     K = np.array(cam["Pinhole:image_from_camera"][0][0]).reshape(3, 3).T
     np.testing.assert_allclose(K[[0, 1], [0, 1]], [INTR.fx * 40 / 64, INTR.fy * 24 / 48])
+
+
+def _blueprint_values(rrd: Path, column: str) -> list:
+    """Every value of ``column`` (e.g. ``EyeControls3D:position``) in the recording's one layout."""
+    reader = rr.chunk.RrdReader(str(rrd))
+    (blueprint,) = reader.blueprints()
+    return [row[column] for chunk in _chunks(rrd, blueprint) for row in chunk.to_record_batch().to_pylist()
+            if row.get(column) is not None]
+
+
+def test_layout_waits_for_the_first_frame_with_pose_and_depth(tmp_path):
+    """The one layout's 3D eye frames what the first camera with depth sees, its up estimated from
+    that depth: a floor seen by a camera pitched 25 degrees, in the camera's own frame (ORB-SLAM3)."""
+    from semslam.viz.framing import estimate_up, initial_eye
+
+    intr = Intrinsics(fx=40.0, fy=40.0, cx=39.5, cy=29.5, width=80, height=60)
+    p = np.radians(25.0)
+    up_cam = np.array([0.0, -np.cos(p), -np.sin(p)])  # the floor's normal in the camera frame
+    # the depth of a floor 1.4 m below the camera along each pixel's ray (z = 1)
+    v, u = np.mgrid[0:60, 0:80].astype(float)
+    rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], -1)
+    t = -1.4 / (rays @ up_cam)
+    depth = np.where(t > 0, t, 0.0).astype(np.float32)
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        v.log_frame(0, intr, None)  # tracking not started: no pose, no layout yet
+        v.log_frame(1, intr, np.eye(4))
+        v.log_frame(1, intr, None, rgb=np.zeros((60, 80, 3), np.uint8), depth=depth)
+        est = v.up_estimate
+        for i in range(2, 40):  # later frames change nothing
+            v.log_frame(i, intr, make_T(np.eye(3), [0.1 * i, 0, 0]))
+            v.log_frame(i, intr, None, depth=np.full((60, 80), 2.0, np.float32))
+    assert est is not None and est.found
+    np.testing.assert_allclose(est.up, up_cam, atol=0.01)
+    assert len(rr.chunk.RrdReader(str(rrd)).blueprints()) == 1
+    eye = initial_eye(np.eye(4), est.up, depth, intr)
+    assert estimate_up(depth, intr, np.eye(4)).up == pytest.approx(est.up)  # a pure function of the frame
+    for column, want in (("EyeControls3D:position", eye.position), ("EyeControls3D:look_target", eye.look_target),
+                         ("EyeControls3D:eye_up", est.up)):
+        got = _blueprint_values(rrd, column)
+        assert len(got) == 2, column  # the world tab and the semantic-mesh tab
+        for g in got:
+            np.testing.assert_allclose(np.ravel(g), want, atol=1e-5)
+    planes = _blueprint_values(rrd, "LineGrid3D:plane")
+    assert len(planes) == 2
+    np.testing.assert_allclose(np.ravel(planes[0]), [*est.floor[0], est.floor[1]], atol=1e-5)
+    assert est.floor[1] == pytest.approx(-1.4, abs=0.02)
+    coords = [c for c in _columns(rrd, paths.WORLD)["ViewCoordinates:xyz"] if c is not None]
+    assert coords == [[list(rr.ViewCoordinates.RIGHT_HAND_Y_DOWN.as_arrow_array().to_pylist()[0])]]  # nearest axis
+
+
+def test_layout_without_depth_comes_anyway(tmp_path):
+    rrd = tmp_path / "recording.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=rrd) as v:
+        for i in range(3):
+            v.log_frame(i, INTR, make_T(np.eye(3), [0.1 * i, 0, 0]))
+    assert len(rr.chunk.RrdReader(str(rrd)).blueprints()) == 1  # sent at close
+    assert len(_blueprint_values(rrd, "EyeControls3D:position")) == 2  # from the first pose
+    late = tmp_path / "late.rrd"
+    with Viewer(ViewerConfig(mode="save"), recording_path=late) as v:
+        for i in range(LAYOUT_WAIT_FRAMES + 1):  # no depth ever: the layout goes after the wait
+            v.log_frame(i, INTR, None if i < 5 else np.eye(4))
+        assert v._layout_sent
+    assert len(rr.chunk.RrdReader(str(late)).blueprints()) == 1
+    empty = tmp_path / "empty.rrd"
+    Viewer(ViewerConfig(mode="save"), recording_path=empty).close()  # nothing logged: the layout alone
+    assert len(rr.chunk.RrdReader(str(empty)).blueprints()) == 1
+    assert _blueprint_values(empty, "EyeControls3D:position") == []
 
 
 def test_world_up_axis_from_the_first_camera(tmp_path):

@@ -151,6 +151,10 @@ def _panels() -> Dict[str, Tuple[float, float, float, float]]:
 PANELS = _panels()
 
 
+#: a panel with this many distinct colours shows more than text or lines of one colour
+MANY_COLOURS = 256
+
+
 @dataclass
 class PanelLook:
     """How much a panel shows: ``colours`` distinct colours (6-bit per channel) and ``busy`` the share
@@ -161,9 +165,12 @@ class PanelLook:
 
     @property
     def filled(self) -> bool:
-        # an empty panel ("No data available", a blank view) is its background and a line of text:
-        # a few per cent of its pixels off the background (a label image has few colours but covers it)
-        return self.colours >= 8 and self.busy >= 0.15
+        # an empty panel ("No data available", a blank view, a 3D view's bare grid) is its background
+        # and one colour of lines or text: a few per cent of its pixels off the background, in fewer
+        # than MANY_COLOURS shades (the blends of two colours are at most 64 per 6-bit channel). A
+        # label image has few colours but covers the panel; a 3D scene seen from afar covers little
+        # of it, in thousands of colours
+        return self.colours >= 8 and (self.busy >= 0.15 or (self.colours >= MANY_COLOURS and self.busy >= 0.05))
 
 
 def look(image: np.ndarray, box: Tuple[float, float, float, float]) -> PanelLook:

@@ -33,11 +33,27 @@ def test_check_screenshot_tells_filled_from_empty_panels():
     rng = np.random.default_rng(0)
     ys, xs = slice(int(y0 * h), int(y1 * h)), slice(int(x0 * w), int(x1 * w))
     shot[ys, xs] = rng.integers(0, 255, shot[ys, xs].shape, dtype=np.uint8)
-    x0, y0, x1, y1 = PANELS["camera depth"]  # "No data available": a line of light text
-    shot[int((y0 + y1) / 2 * h):int((y0 + y1) / 2 * h) + 10, int(x0 * w) + 20:int(x0 * w) + 140] = 200
+    bg = np.array([13, 16, 17], float)
+
+    def blend(alpha, colour):  # anti-aliased strokes: every mix of one colour with the background
+        return (bg + alpha[..., None] * (np.asarray(colour, float) - bg)).astype(np.uint8)
+
+    x0, y0, x1, y1 = PANELS["camera depth"]  # "No data available": a line of light anti-aliased text
+    ys, xs = slice(int((y0 + y1) / 2 * h), int((y0 + y1) / 2 * h) + 12), slice(int(x0 * w) + 20, int(x0 * w) + 150)
+    shot[ys, xs] = blend(rng.random(shot[ys, xs].shape[:2]), (200, 200, 200))
+    x0, y0, x1, y1 = PANELS["network rgb"]  # a bare 3D grid: lines of one colour, fading
+    for y in range(int(y0 * h), int(y1 * h), 12):
+        shot[y, int(x0 * w):int(x1 * w)] = blend(rng.random(int(x1 * w) - int(x0 * w)), (90, 90, 90))
+    x0, y0, x1, y1 = PANELS["world"]  # a textured room seen from afar: 10 % of the view, many colours
+    cy, cx = int((y0 + y1) / 2 * h), int((x0 + x1) / 2 * w)
+    room = shot[cy - 120:cy + 120, cx - 140:cx + 140]
+    room[:] = rng.integers(0, 255, room.shape, dtype=np.uint8)
     looks = check_screenshot(_png(shot))
-    assert looks["camera rgb"].filled
-    assert not looks["camera depth"].filled and not looks["world"].filled
+    assert looks["camera rgb"].filled and looks["world"].filled, looks
+    assert 0.05 < looks["world"].busy < 0.15
+    for empty in ("camera depth", "network rgb", "camera semantic"):
+        assert not looks[empty].filled, (empty, looks[empty])
+    assert looks["network rgb"].busy > 0.05  # the grid covers as much of its panel as the room, in few colours
 
 
 def _short_recording(path) -> None:

@@ -5,7 +5,8 @@ images are ``world/camera/image/{rgb,depth,semantic}``. Map state: ``world/traje
 ``world/keyframes``, ``world/subspaces`` and per worker ``world/mesh/<map>/<subspace>`` (RGB) and
 ``world/mesh_semantic/<map>/<subspace>``. Per worker (``iteration`` and ``frame`` timelines):
 ``mapper/preview/<channel>/<map>/<subspace>`` (``rgb``, ``depth``, ``semantic``: one tile per
-network under one root, so one view shows them all) and ``mapper/stats/<name>/<map>/<subspace>``
+network under one root, so one view shows them all; its label at
+``mapper/preview/<channel>/label/<map>/<subspace>``) and ``mapper/stats/<name>/<map>/<subspace>``
 (one plot per statistic shows every network). Run state: ``status/active_map``, ``status/log``.
 """
 
@@ -49,6 +50,13 @@ def preview_root(channel: str) -> str:
 def preview_path(map_id: int, key: SubspaceKey, channel: str) -> str:
     """``mapper/preview/<channel>/<map>/<subspace>`` (``rgb``, ``depth`` or ``semantic``)."""
     return f"{preview_root(channel)}/{int(map_id)}/{key_id(key)}"
+
+
+def preview_label_path(map_id: int, key: SubspaceKey, channel: str) -> str:
+    """``mapper/preview/<channel>/label/<map>/<subspace>``: the label of a network's tile, in the
+    preview view's own coordinates (rerun 0.41 draws a 2D label where its box is before the
+    entity's transform: under the tile, which is translated, every label would sit on the first tile)."""
+    return f"{preview_root(channel)}/label/{int(map_id)}/{key_id(key)}"
 
 
 def stats_root(name: str) -> str:

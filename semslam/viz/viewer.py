@@ -479,22 +479,27 @@ class Viewer:
 
     def _preview_tile(self, map_id: int, key: SubspaceKey, width: int, height: int) -> None:
         """A network's first preview: its tile's place in the preview views (a static 2D translation:
-        networks one below the other in the order they first report; the panels are about square,
-        so a column of 4:3 tiles shows them larger than a row) and a labelled outline."""
+        networks one below the other in the order they first report, a small gap between them; the
+        panels are about square, so a column of 4:3 tiles shows them larger than a row), an outline
+        and a label just inside the tile's top edge. rerun draws a box's label under the box, at a
+        fixed size on screen, and (0.41) where the box is before its entity's transform: the label
+        is a flat box along the tile's top edge in the view's own coordinates
+        (``paths.preview_label_path``), so it hangs inside its own tile at any zoom."""
         wk = (int(map_id), tuple(int(k) for k in key))
         if wk in self._tiles:
             return
-        room = max(10, height // 5)  # rerun draws a box's label above it: room for it over each tile
-        y = self._next_tile_y + room
+        y = self._next_tile_y
         self._tiles[wk] = y
-        self._next_tile_y = y + height
+        self._next_tile_y = y + height + max(2, height // 20)
+        colour = [_map_colour(map_id)]
         for ch in PREVIEW_CHANNELS:
             path = paths.preview_path(map_id, key, ch)
             self.rec.log(path, rr.Transform3D(translation=[0.0, float(y), 0.0]), static=True)
-            self.rec.log(f"{path}/{PREVIEW_LABEL}", rr.Boxes2D(mins=[0, 0], sizes=[width, height],
-                                                               labels=[f"map {map_id} / {key_id(key)}"],
-                                                               colors=[_map_colour(map_id)], show_labels=True),
+            self.rec.log(f"{path}/{PREVIEW_LABEL}", rr.Boxes2D(mins=[0, 0], sizes=[width, height], colors=colour),
                          static=True)
+            self.rec.log(paths.preview_label_path(map_id, key, ch),
+                         rr.Boxes2D(mins=[0, y], sizes=[width, 0], labels=[f"map {map_id} / {key_id(key)}"],
+                                    colors=colour, show_labels=True), static=True)
 
     def log_preview(self, map_id: int, key: SubspaceKey, iteration: int, *, rgb: Optional[np.ndarray] = None,
                     depth: Optional[np.ndarray] = None, semantic: Optional[np.ndarray] = None,

@@ -108,12 +108,19 @@ def test_previews_and_stats_on_frame_and_iteration(tmp_path):
     names = [c for c in _columns(rrd, paths.stats_path(0, (1, 0, 0), "keyframes"))["SeriesLines:names"] if c]
     assert names == [["0/1_0_0"]]  # the series is named by its network (and coloured, once, static)
     assert sorted(s[0] for s in kf["Scalars:scalars"]) == sorted(float(i // 5) for i in range(30))
-    # the second network's tile sits below the first one's, both labelled
+    # the second network's tile sits below the first one's (12 px high), both outlined and labelled
     t0, t1 = ([t for t in _columns(rrd, paths.preview_path(0, k, "depth"))["Transform3D:translation"] if t is not None]
               for k in ((0, 0, 0), (1, 0, 0)))
-    assert t0 == [[[0.0, 10.0, 0.0]]] and len(t1) == 1 and t1[0][0][1] >= 10 + 12 and t1[0][0][0] == t1[0][0][2] == 0.0
-    label = _columns(rrd, paths.preview_path(0, (1, 0, 0), "rgb") + "/tile")
-    assert label["Boxes2D:labels"] == [["map 0 / 1_0_0"]]
+    assert t0 == [[[0.0, 0.0, 0.0]]] and len(t1) == 1 and 12 < t1[0][0][1] <= 16 and t1[0][0][0] == t1[0][0][2] == 0.0
+    outline = _columns(rrd, paths.preview_path(0, (1, 0, 0), "rgb") + "/tile")
+    assert outline["Boxes2D:half_sizes"] == [[[8.0, 6.0]]] and "Boxes2D:labels" not in outline
+    for key, y in (((0, 0, 0), 0.0), ((1, 0, 0), t1[0][0][1])):
+        # the label: a flat box on the tile's top edge, in the view's coordinates (not under the
+        # translated tile: rerun 0.41 would draw it before the translation, on the first tile)
+        label = _columns(rrd, paths.preview_label_path(0, key, "rgb"))
+        assert label["Boxes2D:labels"] == [[f"map 0 / {key[0]}_0_0"]]
+        assert label["Boxes2D:centers"] == [[[8.0, y]]] and label["Boxes2D:half_sizes"] == [[[8.0, 0.0]]]
+        assert not paths.preview_label_path(0, key, "rgb").startswith(paths.preview_path(0, key, "rgb"))
 
 
 def test_image_and_pinhole_resolution_agree(tmp_path):

@@ -107,8 +107,13 @@ def estimate_up(depth: Optional[np.ndarray], intrinsics: Intrinsics, T_world_cam
     if depth is None:
         return fallback
     d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    h, w = d.shape[:2]
     intr = _intrinsics_of(d.shape, intrinsics)
+    s = max(1, int(np.sqrt(d.size / 40000)))  # about 40k pixels are plenty for a plane (and take ~0.1 s)
+    if s > 1:  # pixel u' of the strided image is pixel s * u' of the full one
+        d = d[::s, ::s]
+        intr = Intrinsics(fx=intr.fx / s, fy=intr.fy / s, cx=intr.cx / s, cy=intr.cy / s, width=d.shape[1],
+                          height=d.shape[0])
+    h, w = d.shape[:2]
     valid = d > 0
     n_valid = int(valid.sum())
     if n_valid < 30:

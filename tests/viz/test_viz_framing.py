@@ -91,6 +91,10 @@ def test_up_on_a_smaller_image_than_the_intrinsics():
     half = INTR.scaled(0.5)
     est = estimate_up(_render(T, [FLOOR, WALL], half), INTR, np.eye(4))  # full-size intrinsics, half-size depth
     assert est.found and _angle_deg(est.up, T[:3, :3].T @ Z_UP) < 1.0
+    big = INTR.scaled(2.0)  # 640x480: strided before the search
+    est = estimate_up(_render(T, [FLOOR, WALL], big), big, np.eye(4))
+    assert est.found and _angle_deg(est.up, T[:3, :3].T @ Z_UP) < 1.0
+    assert est.floor[1] == pytest.approx(-1.4, abs=0.03)
 
 
 def _in_view(eye, points: np.ndarray, fov_deg: float) -> np.ndarray:

@@ -168,14 +168,15 @@ def estimate_up(depth: Optional[np.ndarray], intrinsics: Intrinsics, T_world_cam
 
 
 def initial_eye(T_world_cam: np.ndarray, up: np.ndarray, depth: Optional[np.ndarray] = None,
-                intrinsics: Optional[Intrinsics] = None, *, elevation_deg: float = 35.0, margin: float = 1.3,
+                intrinsics: Optional[Intrinsics] = None, *, elevation_deg: float = 35.0, margin: float = 2.0,
                 fov_y_deg: float = VIEW_FOV_Y_DEG, default_range_m: float = 2.0) -> Eye:
     """An orbit eye that frames what the first camera sees: the look target is the middle of the
     box (5th to 95th percentile per axis) around the back-projected ``depth`` and the camera; the
     eye is behind the camera (its forward direction made level) and ``elevation_deg`` above the
     target, at the distance where a sphere around that box, grown by ``margin``, fills rerun's
-    field of view. Without depth (or with none valid) the camera's view ``default_range_m`` ahead
-    stands in for it. ``up: (3,)`` is the world's up (``estimate_up``), the eye's up."""
+    field of view (twice the first view: the camera goes on through the room, and a recording is
+    mostly watched at its end). Without depth (or with none valid) the camera's view
+    ``default_range_m`` ahead stands in for it. ``up: (3,)`` is the world's up (``estimate_up``), the eye's up."""
     T = np.asarray(T_world_cam, np.float64)
     R, c = T[:3, :3], T[:3, 3]
     up = _unit(up)

@@ -119,7 +119,7 @@ def test_eye_frames_what_the_first_camera_sees_from_behind_and_above():
     # close to the scene: a box twice its size around it does not fit (rerun's default eye frames
     # the subspace boxes, metres larger than a room)
     extent = np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0))
-    assert np.linalg.norm(eye.position - eye.look_target) < 2.0 * extent
+    assert np.linalg.norm(eye.position - eye.look_target) < 2.5 * extent
     box = eye.look_target + extent * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
     assert not _in_view(eye, box, VIEW_FOV_Y_DEG).all()
 

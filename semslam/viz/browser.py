@@ -169,8 +169,9 @@ class PanelLook:
         # and one colour of lines or text: a few per cent of its pixels off the background, in fewer
         # than MANY_COLOURS shades (the blends of two colours are at most 64 per 6-bit channel). A
         # label image has few colours but covers the panel; a 3D scene seen from afar covers little
-        # of it, in thousands of colours
-        return self.colours >= 8 and (self.busy >= 0.15 or (self.colours >= MANY_COLOURS and self.busy >= 0.05))
+        # of it, in thousands of colours. A label image is drawn in its few class colours without
+        # blending: two besides the background are enough (one flat block could be a placeholder)
+        return self.colours >= 3 and (self.busy >= 0.15 or (self.colours >= MANY_COLOURS and self.busy >= 0.05))
 
 
 def look(image: np.ndarray, box: Tuple[float, float, float, float]) -> PanelLook:

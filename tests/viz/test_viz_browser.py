@@ -48,8 +48,17 @@ def test_check_screenshot_tells_filled_from_empty_panels():
     cy, cx = int((y0 + y1) / 2 * h), int((x0 + x1) / 2 * w)
     room = shot[cy - 120:cy + 120, cx - 140:cx + 140]
     room[:] = rng.integers(0, 255, room.shape, dtype=np.uint8)
+    x0, y0, x1, y1 = PANELS["network semantic"]  # a label image: a few flat class colours, no blending
+    ys, xs = slice(int(y0 * h), int(y1 * h)), slice(int(x0 * w), int(x1 * w))
+    shot[ys, xs] = (40, 200, 40)
+    shot[ys, xs][: (ys.stop - ys.start) // 3] = (20, 20, 220)
+    shot[ys, xs][:, :20] = (230, 30, 60)
+    x0, y0, x1, y1 = PANELS["network depth"]  # one flat block (a placeholder) is not an image
+    shot[int(y0 * h) + 10:int(y1 * h) - 10, int(x0 * w) + 10:int(x1 * w) - 10] = (0, 0, 0)
     looks = check_screenshot(_png(shot))
     assert looks["camera rgb"].filled and looks["world"].filled, looks
+    assert looks["network semantic"].filled and looks["network semantic"].colours == 3
+    assert not looks["network depth"].filled and looks["network depth"].busy >= 0.15  # busy, but in one colour
     assert 0.05 < looks["world"].busy < 0.15
     for empty in ("camera depth", "network rgb", "camera semantic"):
         assert not looks[empty].filled, (empty, looks[empty])

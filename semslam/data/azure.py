@@ -25,7 +25,7 @@ import numpy as np
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files, parse_options
+from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
@@ -166,6 +166,6 @@ def _is_int(s: str) -> bool:
 
 
 @register_format("azure", AzureOptions)
-def load_azure(folder: Path, name: str, **options: Any) -> AzureSequence:
+def load_azure(folder: Path, name: str, options: AzureOptions) -> AzureSequence:
     """Open an Azure Kinect / Apartment folder with ``AzureOptions``."""
-    return AzureSequence(folder, name, parse_options(AzureOptions, "azure", options))
+    return AzureSequence(folder, name, options)

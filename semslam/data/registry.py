@@ -1,10 +1,11 @@
 """One entry point for every dataset: ``open_dataset(spec, root=None, format=None, **options)``.
 
-A loader is a function ``(folder: Path, name: str, **options) -> FrameSequence`` registered under a
-format name with its options dataclass (what ``dataset.options`` may hold; the loader parses them
-with ``loader_utils.parse_options``). ``spec`` is either ``name/scene`` (resolved under the data
-root: ``root``, then ``$SEMSLAM_DATA``, then ``./data``; ``synthetic/*`` comes from the generated
-cache) or a folder path with ``format`` naming the loader.
+A loader is a function ``(folder: Path, name: str, options) -> FrameSequence`` registered under a
+format name with its options dataclass (what ``dataset.options`` may hold): ``open_dataset`` parses
+the options into that dataclass (``parse_dataset_options``) and hands it to the loader. ``spec``
+is either ``name/scene`` (resolved under the data root: ``root``, then ``$SEMSLAM_DATA``, then
+``./data``; ``synthetic/*`` comes from the generated cache) or a folder path with ``format`` naming
+the loader.
 """
 
 from __future__ import annotations
@@ -12,9 +13,10 @@ from __future__ import annotations
 import importlib
 import os
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Type
+from typing import Any, Callable, Dict, List, Mapping, Optional, Type
 
 from semslam.data.base import FrameSequence, SequenceOptions
+from semslam.data.loader_utils import parse_options
 from semslam.errors import DatasetError
 
 Loader = Callable[..., FrameSequence]
@@ -67,10 +69,15 @@ def get_loader(fmt: str) -> Loader:
     return _LOADERS[fmt]
 
 
-def options_class(fmt: str) -> Type[SequenceOptions]:
-    """The options dataclass of format ``fmt`` (what its ``dataset.options`` may hold)."""
+def parse_dataset_options(fmt: str, options: Mapping[str, Any]) -> SequenceOptions:
+    """``options`` (``dataset.options``) as format ``fmt``'s options dataclass: ``DatasetError``
+    naming an unknown key or a value of the wrong type."""
     get_loader(fmt)
-    return _OPTIONS[fmt]
+    return parse_options(_OPTIONS[fmt], fmt, options)
+
+
+def _open(fmt: str, folder: Optional[Path], name: str, options: Mapping[str, Any]) -> FrameSequence:
+    return get_loader(fmt)(folder, name, parse_dataset_options(fmt, options))
 
 
 def data_root(root: Optional[str | Path] = None) -> Path:
@@ -122,17 +129,16 @@ def open_dataset(
         if format not in _MODULES:
             raise DatasetError(f"unknown dataset format '{format}' (known: {', '.join(_MODULES)})")
         if format == "synthetic" and not path.is_dir():
-            return get_loader(format)(None, spec_str.split("/", 1)[-1], **options)
+            return _open(format, None, spec_str.split("/", 1)[-1], options)
         if not path.is_dir():
             raise DatasetError(f"dataset folder '{path}' does not exist")
-        return get_loader(format)(path, path.name, **options)
+        return _open(format, path, path.name, options)
     parts = spec_str.strip("/").split("/")
     if len(parts) == 2 and parts[0] in _MODULES and not path.is_dir():
         name, scene = parts
-        loader = get_loader(name)
         if name == "synthetic":
-            return loader(None, scene, **options)
-        return loader(_scene_folder(name, scene, data_root(root)), f"{name}/{scene}", **options)
+            return _open(name, None, scene, options)
+        return _open(name, _scene_folder(name, scene, data_root(root)), f"{name}/{scene}", options)
     if path.is_dir():
         raise DatasetError(f"dataset folder '{path}' needs --format (one of: {', '.join(_MODULES)})")
     if len(parts) == 2 or path.is_absolute() or spec_str.startswith("."):

@@ -28,7 +28,7 @@ import numpy as np
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_labels, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files, parse_options
+from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, is_rigid
@@ -201,8 +201,8 @@ class ReplicaSequence(FrameSequence):
 
 
 @register_format("replica", ReplicaOptions)
-def load_replica(folder: Optional[Path], name: str, **options) -> ReplicaSequence:
+def load_replica(folder: Optional[Path], name: str, options: ReplicaOptions) -> ReplicaSequence:
     """Open a Replica scene folder with ``ReplicaOptions``."""
     if folder is None:
         raise DatasetError(f"Replica scene '{name}' needs a folder")
-    return ReplicaSequence(Path(folder), name, parse_options(ReplicaOptions, "replica", options))
+    return ReplicaSequence(Path(folder), name, options)

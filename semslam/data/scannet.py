@@ -32,7 +32,6 @@ from semslam.data.loader_utils import (
     image_size,
     intrinsics_override,
     numbered_files,
-    parse_options,
     read_matrix_txt,
 )
 from semslam.data.registry import register_format
@@ -155,6 +154,6 @@ class ScanNetSequence(FrameSequence):
 
 
 @register_format("scannet", ScanNetOptions)
-def load_scannet(folder: Path, name: str, **options: Any) -> ScanNetSequence:
+def load_scannet(folder: Path, name: str, options: ScanNetOptions) -> ScanNetSequence:
     """Open a ScanNet scene folder (NICE-SLAM layout) with ``ScanNetOptions``."""
-    return ScanNetSequence(folder, name, parse_options(ScanNetOptions, "scannet", options))
+    return ScanNetSequence(folder, name, options)

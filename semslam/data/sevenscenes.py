@@ -31,7 +31,6 @@ from semslam.data.loader_utils import (
     image_size,
     intrinsics_override,
     numbered_files,
-    parse_options,
     read_matrix_txt,
 )
 from semslam.data.registry import register_format
@@ -161,6 +160,6 @@ class SevenScenesSequence(FrameSequence):
 
 
 @register_format("7scenes", SevenScenesOptions)
-def load_7scenes(folder: Path, name: str, **options: Any) -> SevenScenesSequence:
+def load_7scenes(folder: Path, name: str, options: SevenScenesOptions) -> SevenScenesSequence:
     """Open a 7-Scenes sequence folder with ``SevenScenesOptions``."""
-    return SevenScenesSequence(folder, name, parse_options(SevenScenesOptions, "7scenes", options))
+    return SevenScenesSequence(folder, name, options)

@@ -47,7 +47,6 @@ import trimesh
 
 from semslam.data.base import SequenceOptions
 from semslam.data.io import write_depth, write_labels, write_rgb
-from semslam.data.loader_utils import parse_options
 from semslam.data.registry import register_format
 from semslam.data.replica import ReplicaOptions, ReplicaSequence
 from semslam.data.synthetic_camera import corridor_loop_path, orbit_path, path_length
@@ -486,10 +485,9 @@ class SyntheticSequence(ReplicaSequence):
 
 
 @register_format("synthetic", SyntheticOptions)
-def load_synthetic(folder: Optional[Path], name: str, **options) -> SyntheticSequence:
+def load_synthetic(folder: Optional[Path], name: str, opts: SyntheticOptions) -> SyntheticSequence:
     """``synthetic/<scene>``: generate on first use (cached) and read it, with ``SyntheticOptions``.
     ``folder``: an already generated folder (its ``scene.json`` names the scene)."""
-    opts = parse_options(SyntheticOptions, "synthetic", options)
     scene_seed = opts.scene_seed
     noise = DepthNoise(opts.depth_noise, opts.depth_holes)
     if folder is not None:

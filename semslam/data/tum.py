@@ -30,7 +30,7 @@ import numpy as np
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, image_size, parse_options
+from semslam.data.loader_utils import check_frame_sizes, image_size
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, T_from_tum, check_rigid
@@ -323,6 +323,6 @@ def _float(s: str, path: Path, lineno: int) -> float:
 
 
 @register_format("tum", TumOptions)
-def load_tum(folder: Path, name: str, **options: Any) -> TUMSequence:
+def load_tum(folder: Path, name: str, options: TumOptions) -> TUMSequence:
     """Open a TUM RGB-D sequence folder with ``TumOptions``."""
-    return TUMSequence(folder, name, parse_options(TumOptions, "tum", options))
+    return TUMSequence(folder, name, options)

@@ -44,12 +44,14 @@ def find_browser() -> Optional[Tuple[str, str]]:
 
 
 def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _wait_port(port: int, timeout_s: float) -> bool:
+def wait_port(port: int, timeout_s: float) -> bool:
+    """True once something accepts connections on 127.0.0.1:``port``, False after ``timeout_s``."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         try:
@@ -80,7 +82,7 @@ class WebDriver:
         self.proc = subprocess.Popen([chromedriver, f"--port={self.port}", "--allowed-ips=127.0.0.1"],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         self.session: Optional[str] = None
-        if not _wait_port(self.port, 20):
+        if not wait_port(self.port, 20):
             self.close()
             raise RuntimeError("chromedriver did not start")
         args = [*CHROMIUM_ARGS, f"--window-size={window[0]},{window[1]}", f"--user-data-dir={self.profile}"]
@@ -123,7 +125,7 @@ def serve_recording(rrd: Path, rerun_exe: str, grpc_port: int, web_port: int) ->
     proc = subprocess.Popen([rerun_exe, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
                              "--web-viewer-port", str(web_port), str(rrd)],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    if not (_wait_port(web_port, 30) and _wait_port(grpc_port, 30)):
+    if not (wait_port(web_port, 30) and wait_port(grpc_port, 30)):
         _stop(proc)
         raise RuntimeError("rerun --serve-web did not start")
     grpc = f"rerun+http://127.0.0.1:{grpc_port}/proxy"

@@ -124,13 +124,12 @@ MY_CONFIGS = sorted(p for d in ("tum", "scannet", "7scenes", "azure") for p in (
 @pytest.mark.parametrize("path", MY_CONFIGS, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_dataset_configs_load_and_name_valid_options(path):
     from semslam.config import load_config
-    from semslam.data.loader_utils import parse_options
-    from semslam.data.registry import options_class
+    from semslam.data.registry import parse_dataset_options
 
     cfg = load_config(path)
     fmt = cfg.dataset.format or cfg.dataset.spec.split("/")[0]
     assert fmt == path.parent.name
-    parse_options(options_class(fmt), fmt, cfg.dataset.options)
+    parse_dataset_options(fmt, cfg.dataset.options)
     if path.stem != "default" and cfg.dataset.format is None:
         assert cfg.dataset.spec == f"{fmt}/{path.stem}"  # so default_config_for(spec) finds this file
 

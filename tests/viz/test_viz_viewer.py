@@ -21,6 +21,7 @@ from semslam.geometry import Intrinsics, make_T
 from semslam.keyframes.cube import Cube
 from semslam.semantics.palette import Palette
 from semslam.viz import paths
+from semslam.viz.browser import free_port, wait_port
 from semslam.viz.config import ViewerConfig
 from semslam.viz.viewer import Viewer, ViewerError, rerun_cli_binary
 
@@ -128,12 +129,6 @@ def test_save_into_missing_folder_is_a_clear_error(tmp_path):
         Viewer(ViewerConfig(mode="save"), recording_path=tmp_path / "nope" / "recording.rrd")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _listening_addresses(port: int) -> set:
     """Local IPv4 addresses (hex, as /proc/net/tcp writes them) listening on ``port``."""
     out = set()
@@ -145,26 +140,15 @@ def _listening_addresses(port: int) -> set:
     return out
 
 
-def _wait_connect(port: int, deadline_s: float = 30.0) -> bool:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
-                return True
-        except OSError:
-            time.sleep(0.2)
-    return False
-
-
 def test_serve_answers_on_loopback_only():
-    grpc_port, web_port = _free_port(), _free_port()
+    grpc_port, web_port = free_port(), free_port()
     cfg = ViewerConfig(mode="serve", grpc_port=grpc_port, web_port=web_port)
     v = Viewer(cfg)
     try:
         _log_everything(v)
         v.flush()
-        assert _wait_connect(grpc_port)
-        assert _wait_connect(web_port)  # the web viewer child takes a moment to start
+        assert wait_port(grpc_port, 30.0)
+        assert wait_port(web_port, 30.0)  # the web viewer child takes a moment to start
         if Path("/proc/net/tcp").exists():
             assert _listening_addresses(grpc_port) == {"0100007F"}
             assert _listening_addresses(web_port) == {"0100007F"}
@@ -192,13 +176,13 @@ def test_serve_refuses_a_taken_port():
 
 def test_connect_streams_to_a_grpc_server(tmp_path):
     """``connect`` mode against rerun's own gRPC server saving what it receives."""
-    port = _free_port()
+    port = free_port()
     rrd = tmp_path / "received.rrd"
     server = subprocess.Popen([str(rerun_cli_binary()), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
                                "--save", str(rrd)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     try:
-        assert _wait_connect(port)
+        assert wait_port(port, 30.0)
         v = Viewer(ViewerConfig(mode="connect", url=f"rerun+http://127.0.0.1:{port}/proxy"))
         v.log_text("over grpc")
         v.log_mesh(0, (2, 0, -1), np.zeros((3, 3)), np.array([[0, 1, 2]]))
@@ -227,7 +211,7 @@ def test_spawn_without_display_is_a_clear_error(monkeypatch):
     if not sys.platform.startswith("linux"):
         pytest.skip("display detection is Linux-only")
     with pytest.raises(ViewerError, match="needs a display"):
-        Viewer(ViewerConfig(mode="spawn", grpc_port=_free_port()))
+        Viewer(ViewerConfig(mode="spawn", grpc_port=free_port()))
 
 
 def test_config_validation():

@@ -15,6 +15,7 @@ from torch import nn
 
 from semslam.field.hashgrid import HashGridEncoding, HashGridSpec
 from semslam.field.mlp import make_mlp
+from semslam.geometry.shapes import check_shape
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,8 @@ class SemanticSDFField(nn.Module):
     """Neural field over the box ``[bounds_min, bounds_max]`` (local frame, metres).
 
     ``sdf_and_feature(points (N, 3)) -> (sdf (N,), geo (N, G))``; ``color(geo) -> (N, 3)``;
-    ``semantic(geo) -> (N, 3)``; ``forward(points) -> dict(sdf, rgb, sem)``.
+    ``semantic(geo) -> (N, 3)``; ``forward(points) -> dict(sdf, rgb, sem)``. ``G`` is
+    ``spec.geo_feature_dim``. Array arguments of the wrong shape raise ``ValueError`` naming them.
     """
 
     def __init__(self, spec: FieldSpec, bounds_min, bounds_max) -> None:
@@ -67,10 +69,12 @@ class SemanticSDFField(nn.Module):
 
     def normalise(self, points: torch.Tensor) -> torch.Tensor:
         """Local-frame ``points: (N, 3)`` -> unit-cube coordinates ``(N, 3)``."""
+        check_shape("SemanticSDFField.normalise", "points", points, ("N", 3))
         return (points - self.bounds_min) * self.inv_extent
 
     def sdf_and_feature(self, points: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """SDF ``(N,)`` metres and geometry feature ``(N, G)`` at local ``points: (N, 3)``."""
+        check_shape("SemanticSDFField.sdf_and_feature", "points", points, ("N", 3))
         h = self.sdf_net(self.encoding(self.normalise(points)))
         return h[:, 0], h[:, 1:]
 
@@ -79,14 +83,17 @@ class SemanticSDFField(nn.Module):
         return self.sdf_and_feature(points)[0]
 
     def color(self, geo: torch.Tensor) -> torch.Tensor:
-        """RGB ``(N, 3)`` in [0, 1] from geometry features ``(N, G)``."""
+        """RGB ``(N, 3)`` in [0, 1] from geometry features ``geo: (N, G)``."""
+        check_shape("SemanticSDFField.color", "geo", geo, ("N", "G"), {"G": self.spec.geo_feature_dim})
         return torch.sigmoid(self.color_net(geo))
 
     def semantic(self, geo: torch.Tensor) -> torch.Tensor:
-        """Semantic colour ``(N, 3)`` in [0, 1] from geometry features ``(N, G)``."""
+        """Semantic colour ``(N, 3)`` in [0, 1] from geometry features ``geo: (N, G)``."""
+        check_shape("SemanticSDFField.semantic", "geo", geo, ("N", "G"), {"G": self.spec.geo_feature_dim})
         return torch.sigmoid(self.semantic_net(geo))
 
     def forward(self, points: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """``sdf (N,)``, ``rgb (N, 3)`` and ``sem (N, 3)`` at local ``points: (N, 3)``."""
         sdf, geo = self.sdf_and_feature(points)
         return {"sdf": sdf, "rgb": self.color(geo), "sem": self.semantic(geo)}
 
@@ -96,6 +103,7 @@ class SemanticSDFField(nn.Module):
         Finite differences because the hash lookup gives no gradient to positions; ``eps`` in
         metres should be about a finest-level cell.
         """
+        check_shape("SemanticSDFField.sdf_gradient", "points", points, ("N", 3))
         offs = torch.eye(3, device=points.device, dtype=points.dtype) * eps
         p = torch.cat(
             [points + offs[0], points - offs[0], points + offs[1], points - offs[1], points + offs[2], points - offs[2]]

@@ -21,6 +21,8 @@ from typing import List, Tuple
 import torch
 from torch import nn
 
+from semslam.geometry.shapes import check_shape
+
 #: Instant-NGP hash primes for x, y, z.
 PRIMES = (1, 2654435761, 805459861)
 
@@ -94,6 +96,11 @@ def corner_indices_and_weights(
     first row of each level in the concatenated table. Level-major layout keeps every elementwise
     op contiguous, which is several times faster on CPU than broadcasting over a trailing corner axis.
     """
+    f = "corner_indices_and_weights"
+    dims = check_shape(f, "x", x, ("N", 3))
+    check_shape(f, "res", res, ("L",), dims)
+    check_shape(f, "strides", strides, ("L", 3), dims)
+    check_shape(f, "offsets", offsets, ("L",), dims)
     n, n_levels = x.shape[0], res.shape[0]
     pos = x.t().contiguous()[None] * res[:, None, None]  # (L, 3, N)
     # Clamp the lower corner so x == 1 interpolates inside the last cell instead of past it.
@@ -214,6 +221,7 @@ class HashGridEncoding(nn.Module):
 
     def trilinear_weights(self, x: torch.Tensor) -> torch.Tensor:
         """The weights of ``indices_and_weights`` ``(L, 8, N)`` as a differentiable function of ``x: (N, 3)``."""
+        check_shape("HashGridEncoding.trilinear_weights", "x", x, ("N", 3))
         pos = x.clamp(0.0, 1.0).t()[None] * self.res[:, None, None]  # (L, 3, N)
         lo = torch.minimum(pos.detach().floor(), (self.res - 1)[:, None, None]).clamp_min(0)
         frac = pos - lo
@@ -223,8 +231,7 @@ class HashGridEncoding(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Features ``(N, L * F)`` (level-major: level 0's F features first) of ``x: (N, 3)``."""
-        if x.ndim != 2 or x.shape[1] != 3:
-            raise ValueError(f"hash encoding expects points of shape (N, 3), got {tuple(x.shape)}")
+        check_shape("HashGridEncoding.forward", "x", x, ("N", 3))
         if not x.is_floating_point():
             raise TypeError(f"hash encoding expects floating-point points, got {x.dtype}")
         if x.device != self.table.device:

@@ -22,6 +22,7 @@ from semslam.errors import SemslamError
 from semslam.field.field import FieldSpec, SemanticSDFField
 from semslam.field.hashgrid import HashGridSpec
 from semslam.geometry import Intrinsics, check_rigid
+from semslam.geometry.shapes import check_shape
 from semslam.mapping.config import MappingConfig
 from semslam.render.image import RenderSettings, render_image
 from semslam.render.neus import render_rays
@@ -96,6 +97,7 @@ class _Keyframe:
 def pose_correction(xi: torch.Tensor) -> torch.Tensor:
     """``(4, 4)`` rigid transform of ``xi: (6,)`` = [rotation vector, translation] (Rodrigues;
     differentiable at 0)."""
+    check_shape("pose_correction", "xi", xi, (6,))
     w, tau = xi[:3], xi[3:]
     theta2 = (w * w).sum()
     theta = (theta2 + 1e-12).sqrt()
@@ -116,6 +118,7 @@ def depth_edge_pixels(depth: np.ndarray, jump: float, radius: int) -> np.ndarray
     ``(2 radius + 1)^2`` neighbourhood of valid depths spans more than ``jump`` metres: silhouettes
     and thin gaps, where a field fitted to uniformly drawn pixels stays blurred longest."""
     d = np.asarray(depth, dtype=np.float32)
+    check_shape("depth_edge_pixels", "depth", d, ("H", "W"))
     valid = d > 0
     kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
     hi = cv2.dilate(np.where(valid, d, 0.0).astype(np.float32), kernel)
@@ -324,7 +327,8 @@ class Mapper:
 
     def sample_batch(self) -> Dict[str, torch.Tensor]:
         """One iteration's rays: ``origins, dirs (N, 3)`` local frame, ``rgb (N, 3)``, ``depth (N,)``,
-        ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples."""
+        ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples,
+        ``exits (N,) bool`` (rays whose measured surface lies past the box)."""
         cfg = self.cfg
         kfs = self._pick_keyframes()
         self._picked = kfs
@@ -483,11 +487,10 @@ class Mapper:
             out["normal"] = r["normal"].cpu().numpy().astype(np.float32)
         return out
 
-    def _query(self, points_world, fn, chunk: int = 65536):
+    def _query(self, what: str, points_world, fn, chunk: int = 65536):
         is_np = isinstance(points_world, np.ndarray)
         p = torch.as_tensor(np.asarray(points_world) if is_np else points_world)
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise MapperError(f"query points must have shape (N, 3), got {tuple(p.shape)}")
+        check_shape(f"Mapper.{what}", "points_world", p, ("N", 3), error=MapperError)
         if not p.is_floating_point():
             raise MapperError(f"query points must be floating point, got {p.dtype}")
         src_device = p.device
@@ -503,15 +506,23 @@ class Mapper:
 
     def sdf(self, points_world):
         """SDF ``(N,)`` metres at world ``points_world: (N, 3)`` (numpy in -> numpy out, torch -> torch)."""
-        return self._query(points_world, self.field.sdf)
+        return self._query("sdf", points_world, self.field.sdf)
 
     def color(self, points_world):
         """RGB ``(N, 3)`` in [0, 1] at world ``points_world: (N, 3)``."""
-        return self._query(points_world, lambda p: self.field.color(self.field.sdf_and_feature(p)[1]))
+        return self._query("color", points_world, lambda p: self.field.color(self.field.sdf_and_feature(p)[1]))
 
     def semantic_color(self, points_world):
         """Semantic colour ``(N, 3)`` in [0, 1] at world ``points_world: (N, 3)``."""
-        return self._query(points_world, lambda p: self.field.semantic(self.field.sdf_and_feature(p)[1]))
+        return self._query(
+            "semantic_color", points_world, lambda p: self.field.semantic(self.field.sdf_and_feature(p)[1]))
+
+
+#: the arrays of a training batch (``Mapper.sample_batch``), as ``compute_losses`` checks them
+_BATCH_SHAPES = tuple((key, f"batch['{key}']", shape) for key, shape in (
+    ("origins", ("N", 3)), ("dirs", ("N", 3)), ("t", ("N", "S>=2")), ("depth", ("N",)), ("rgb", ("N", 3)),
+    ("sem", ("N", 3)), ("sem_mask", ("N",)), ("exits", ("N",)),
+))
 
 
 def compute_losses(
@@ -523,8 +534,14 @@ def compute_losses(
 ) -> Dict[str, torch.Tensor]:
     """Weighted loss terms of one batch (see ``MappingConfig``) and their sum ``total``.
 
+    ``batch`` as ``Mapper.sample_batch`` makes it: ``origins, dirs (N, 3)``, ``t (N, S)``, ``depth (N,)``,
+    ``sem_mask (N,) bool`` and, where the terms use them, ``rgb, sem (N, 3)`` and ``exits (N,) bool``.
     ``robust_semantics`` False keeps the semantic term L2 even when ``cfg.semantic_loss`` is
     ``robust`` (the mapper's warm start, before ``semantic_robust_after`` iterations)."""
+    dims: Dict[str, int] = {}
+    for key, name, shape in _BATCH_SHAPES:
+        if key in batch:
+            check_shape("compute_losses", name, batch[key], shape, dims)
     has_sem = bool(cfg.w_semantic > 0) and batch["sem_mask"].numel() > 0
     r = render_rays(
         field, batch["origins"], batch["dirs"], batch["t"], s,

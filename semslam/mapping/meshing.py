@@ -18,6 +18,7 @@ from skimage.measure import marching_cubes
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics
 from semslam.geometry.camera import backproject_depth
+from semslam.geometry.shapes import check_shape
 from semslam.semantics.palette import DEFAULT_MAX_DISTANCE, Palette
 
 PointFn = Callable[[np.ndarray], np.ndarray]
@@ -58,6 +59,7 @@ def _check_bounds(bounds_min, bounds_max, voxel_size):
 
 def evaluate_on_points(fn: PointFn, points: np.ndarray, out_dim: Optional[int], chunk: int, name: str) -> np.ndarray:
     """``fn`` over ``points: (N, 3)`` float32 in chunks; ``(N,)`` (out_dim None) or ``(N, out_dim)`` float32."""
+    check_shape("evaluate_on_points", "points", points, ("N", 3), error=MeshingError)
     n = len(points)
     shape = (n,) if out_dim is None else (n, out_dim)
     out = np.empty(shape, dtype=np.float32)
@@ -83,8 +85,7 @@ def observed_bounds(
     back-projected depth pixel (``0 < depth <= max_depth``, every ``pixel_stride``-th pixel) of
     ``depths: (K, H, W)`` at ``T_world_cams: (K, 4, 4)``, grown by ``margin`` on each side."""
     T = np.asarray(T_world_cams, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise MeshingError(f"T_world_cams must be (K, 4, 4), got {T.shape}")
+    check_shape("observed_bounds", "T_world_cams", T, ("K", 4, 4), error=MeshingError)
     depth_list = list(depths)
     if len(depth_list) != len(T):
         raise MeshingError(f"{len(depth_list)} depth maps but {len(T)} poses")
@@ -209,16 +210,14 @@ def cull_outside_frusta(
     one for all keyframes or one per keyframe. Unreferenced vertices are dropped; colours are kept.
     """
     T = np.asarray(T_world_cams, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise MeshingError(f"T_world_cams must be (K, 4, 4), got {T.shape}")
+    dims = check_shape("cull_outside_frusta", "T_world_cams", T, ("K", 4, 4), error=MeshingError)
     K = len(T)
     intr_list = [intrinsics] * K if isinstance(intrinsics, Intrinsics) else list(intrinsics)
     if len(intr_list) != K:
         raise MeshingError(f"{len(intr_list)} intrinsics for {K} keyframes")
     if depths is not None:
         depths = np.asarray(depths)
-        if depths.ndim != 3 or len(depths) != K:
-            raise MeshingError(f"depths must be (K={K}, H, W), got {depths.shape}")
+        check_shape("cull_outside_frusta", "depths", depths, ("K", "H", "W"), dims, error=MeshingError)
         for k, intr in enumerate(intr_list):
             if depths.shape[1:] != (intr.height, intr.width):
                 raise MeshingError(

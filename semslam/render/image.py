@@ -10,6 +10,7 @@ import torch
 
 from semslam.field.field import SemanticSDFField
 from semslam.geometry import Intrinsics
+from semslam.geometry.shapes import check_shape
 from semslam.render.neus import render_rays
 from semslam.render.rays import image_directions, rays_from_pose
 from semslam.render.sampling import band_samples, march, ray_box_exit
@@ -64,6 +65,13 @@ def find_surfaces(
     default all ``H * W``) of a full image's ``origins, dirs, near, far: (H * W, ...)`` (see
     ``RenderSettings``). Only the guide pixels around the asked ones are marched, so a pixel gets the
     same answer whether it is rendered alone or with the whole image."""
+    f = "find_surfaces"
+    dims = check_shape(f, "origins", origins, ("H * W", 3), {"H * W": intr.height * intr.width})
+    check_shape(f, "dirs", dirs, ("H * W", 3), dims)
+    check_shape(f, "near", near, ("H * W",), dims)
+    check_shape(f, "far", far, ("H * W",), dims)
+    if pixels is not None:
+        check_shape(f, "pixels", pixels, ("M",))
     full = lambda o, d, a, b: march(field.sdf, o, d, a, b, settings.n_coarse, settings.surface_eps)  # noqa: E731
     k = settings.guide_stride
     h, w = intr.height, intr.width
@@ -109,11 +117,16 @@ def pixels_crossing_box(intr: Intrinsics, T_box_cam: np.ndarray, lo: np.ndarray,
                         near: float = 0.0) -> np.ndarray:
     """``(H, W) bool``: the pixels whose ray from ``T_box_cam: (4, 4)`` (camera -> the box's frame)
     crosses the box ``[lo, hi]`` (``(3,)`` each) beyond ``near`` metres of z-depth."""
+    f = "pixels_crossing_box"
+    T_box_cam, lo, hi = np.asarray(T_box_cam), np.asarray(lo), np.asarray(hi)
+    check_shape(f, "T_box_cam", T_box_cam, (4, 4))
+    check_shape(f, "lo", lo, (3,))
+    check_shape(f, "hi", hi, (3,))
     dirs_cam = image_directions(intr, "cpu")
-    T = torch.as_tensor(np.asarray(T_box_cam), dtype=torch.float32)
+    T = torch.as_tensor(T_box_cam, dtype=torch.float32)
     origins, dirs = rays_from_pose(dirs_cam, T)
-    t0, t1 = ray_box_exit(origins, dirs, torch.as_tensor(np.asarray(lo), dtype=torch.float32),
-                          torch.as_tensor(np.asarray(hi), dtype=torch.float32))
+    t0, t1 = ray_box_exit(origins, dirs, torch.as_tensor(lo, dtype=torch.float32),
+                          torch.as_tensor(hi, dtype=torch.float32))
     return (t1 > t0.clamp_min(near)).numpy().reshape(intr.height, intr.width)
 
 
@@ -136,6 +149,9 @@ def render_image(
     ``T_local_cam: (4, 4)`` float32 camera-to-local pose on the field's device. ``pixels: (M,)``
     flat row-major indices of the pixels to render (default all); every other pixel is 0.
     """
+    check_shape("render_image", "T_local_cam", T_local_cam, (4, 4))
+    if pixels is not None:
+        check_shape("render_image", "pixels", pixels, ("M",))
     dev = field.bounds_min.device
     dirs_cam = image_directions(intr, dev)
     origins, dirs = rays_from_pose(dirs_cam, T_local_cam)

@@ -14,12 +14,12 @@ from typing import Dict
 import torch
 
 from semslam.field.field import SemanticSDFField
+from semslam.geometry.shapes import check_shape
 
 
 def neus_alpha(sdf: torch.Tensor, s: torch.Tensor | float) -> torch.Tensor:
-    """Interval opacities ``(N, S-1)`` from SDF samples ``sdf: (N, S)`` and sharpness ``s``."""
-    if sdf.ndim != 2 or sdf.shape[1] < 2:
-        raise ValueError(f"neus_alpha expects sdf of shape (N, S>=2), got {tuple(sdf.shape)}")
+    """Interval opacities ``(N, S-1)`` from SDF samples ``sdf: (N, S)`` (S >= 2) and sharpness ``s``."""
+    check_shape("neus_alpha", "sdf", sdf, ("N", "S>=2"))
     phi = torch.sigmoid(sdf * s)
     alpha = (phi[:, :-1] - phi[:, 1:]) / (phi[:, :-1] + 1e-6)
     return alpha.clamp(0.0, 1.0)
@@ -27,18 +27,20 @@ def neus_alpha(sdf: torch.Tensor, s: torch.Tensor | float) -> torch.Tensor:
 
 def transmittance(alpha: torch.Tensor) -> torch.Tensor:
     """Exclusive transmittance ``T_i = prod_{j<i} (1 - alpha_j)``, shape of ``alpha: (N, K)``."""
+    check_shape("transmittance", "alpha", alpha, ("N", "K"))
     ones = torch.ones_like(alpha[:, :1])
     return torch.cumprod(torch.cat([ones, 1.0 - alpha[:, :-1] + 1e-7], dim=-1), dim=-1)
 
 
 def render_weights(sdf: torch.Tensor, s: torch.Tensor | float) -> torch.Tensor:
-    """Volume-rendering weights ``w_i = T_i alpha_i: (N, S-1)`` of ``sdf: (N, S)``."""
+    """Volume-rendering weights ``w_i = T_i alpha_i: (N, S-1)`` of ``sdf: (N, S)`` (S >= 2)."""
     alpha = neus_alpha(sdf, s)
     return transmittance(alpha) * alpha
 
 
 def midpoints(values: torch.Tensor) -> torch.Tensor:
     """Interval values ``(N, S-1, ...)``: means of consecutive samples of ``values: (N, S, ...)``."""
+    check_shape("midpoints", "values", values, ("N", "S", ...))
     return 0.5 * (values[:, :-1] + values[:, 1:])
 
 
@@ -52,13 +54,16 @@ def render_rays(
     semantics: bool = True,
     weight_threshold: float = 0.0,
 ) -> Dict[str, torch.Tensor]:
-    """Render rays ``origins, dirs: (N, 3)`` at samples ``t: (N, S)`` (z-depth parameters).
+    """Render rays ``origins, dirs: (N, 3)`` at samples ``t: (N, S)`` (z-depth parameters, S >= 2).
 
     Returns ``rgb (N, 3)``, ``sem (N, 3)`` (if ``semantics``), ``depth (N,)`` (the weighted sum,
     not normalised), ``acc (N,)``, ``weights (N, S-1)``, ``sdf (N, S)`` and ``t``. Colour heads run
     only on samples next to an interval whose weight exceeds ``weight_threshold`` (their effect on
     the output, and on the gradient, is below that weight otherwise).
     """
+    dims = check_shape("render_rays", "origins", origins, ("N", 3))
+    check_shape("render_rays", "dirs", dirs, ("N", 3), dims)
+    check_shape("render_rays", "t", t, ("N", "S>=2"), dims)
     n, n_s = t.shape
     pts = origins[:, None, :] + t[..., None] * dirs[:, None, :]
     sdf, geo = field.sdf_and_feature(pts.reshape(-1, 3))

@@ -12,10 +12,13 @@ from typing import Tuple
 import torch
 
 from semslam.geometry import Intrinsics
+from semslam.geometry.shapes import check_shape
 
 
 def camera_directions(intr: Intrinsics, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Camera-frame directions ``(N, 3)`` with z = 1 for pixel coordinates ``u, v: (N,)``."""
+    dims = check_shape("camera_directions", "u", u, ("N",))
+    check_shape("camera_directions", "v", v, ("N",), dims)
     return torch.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, torch.ones_like(u)], dim=-1)
 
 
@@ -34,6 +37,9 @@ def rays_from_pose(dirs_cam: torch.Tensor, T_frame_cam: torch.Tensor) -> Tuple[t
 
     ``T_frame_cam: (4, 4)`` or ``(N, 4, 4)`` (one pose per ray), same dtype and device as dirs.
     """
+    dims = check_shape("rays_from_pose", "dirs_cam", dirs_cam, ("N", 3))
+    pose_shape = ("N", 4, 4) if getattr(T_frame_cam, "ndim", 0) == 3 else (4, 4)
+    check_shape("rays_from_pose", "T_frame_cam", T_frame_cam, pose_shape, dims)
     if T_frame_cam.ndim == 2:
         R, t = T_frame_cam[:3, :3], T_frame_cam[:3, 3]
         return t.expand_as(dirs_cam), dirs_cam @ R.T

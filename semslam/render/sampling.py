@@ -12,14 +12,21 @@ from typing import Callable, Optional, Tuple
 
 import torch
 
+from semslam.geometry.shapes import check_shape
+
 
 def ray_box_exit(
     origins: torch.Tensor, dirs: torch.Tensor, bmin: torch.Tensor, bmax: torch.Tensor
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Ray parameters ``(t_enter, t_exit): (N,)`` of the box ``[bmin, bmax]`` (t_enter >= 0).
 
-    Rays that miss the box get ``t_exit <= t_enter``.
+    ``origins, dirs: (N, 3)``; ``bmin, bmax: (3,)``. Rays that miss the box get ``t_exit <= t_enter``.
     """
+    f = "ray_box_exit"
+    dims = check_shape(f, "origins", origins, ("N", 3))
+    check_shape(f, "dirs", dirs, ("N", 3), dims)
+    check_shape(f, "bmin", bmin, (3,))
+    check_shape(f, "bmax", bmax, (3,))
     inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
     t0 = (bmin - origins) * inv
     t1 = (bmax - origins) * inv
@@ -31,7 +38,17 @@ def ray_box_exit(
 def stratified(
     t0: torch.Tensor, t1: torch.Tensor, n: int, perturb: bool, generator: Optional[torch.Generator] = None
 ) -> torch.Tensor:
-    """``n`` samples ``(N, n)`` per ray in ``[t0, t1]``: bin centres, or one random point per bin."""
+    """``n`` samples ``(N, n)`` per ray in ``[t0, t1]`` (``t0, t1: (N,)``): bin centres, or one random
+    point per bin."""
+    dims = check_shape("stratified", "t0", t0, ("N",))
+    check_shape("stratified", "t1", t1, ("N",), dims)
+    return _stratified(t0, t1, n, perturb, generator)
+
+
+def _stratified(
+    t0: torch.Tensor, t1: torch.Tensor, n: int, perturb: bool, generator: Optional[torch.Generator] = None
+) -> torch.Tensor:
+    # ``stratified`` without the shape check, for callers that checked their own arguments
     base = torch.arange(n, dtype=t0.dtype, device=t0.device)
     if perturb:
         u = torch.rand(t0.shape[0], n, dtype=t0.dtype, device=t0.device, generator=generator)
@@ -57,13 +74,17 @@ def depth_guided_samples(
     Valid rays: ``n_uniform`` stratified samples in ``[near, depth + band]`` plus ``n_band`` in
     ``[depth - band, depth + band]``; invalid rays: all samples stratified over ``[near, far]``.
     """
+    f = "depth_guided_samples"
+    dims = check_shape(f, "depth", depth, ("N",))
+    check_shape(f, "near", near, ("N",), dims)
+    check_shape(f, "far", far, ("N",), dims)
     valid = depth > 0
     far_v = torch.where(valid, torch.minimum(depth + band, far), far)
     far_v = torch.maximum(far_v, near + 1e-3)
-    uni = stratified(near, far_v, n_uniform, perturb, generator)
+    uni = _stratified(near, far_v, n_uniform, perturb, generator)
     band_lo = torch.where(valid, (depth - band).clamp_min(0.0), near)
     band_hi = torch.where(valid, depth + band, far_v)
-    extra = stratified(band_lo, torch.maximum(band_hi, band_lo + 1e-3), n_band, perturb, generator)
+    extra = _stratified(band_lo, torch.maximum(band_hi, band_lo + 1e-3), n_band, perturb, generator)
     t = torch.cat([uni, extra], dim=-1)
     return torch.sort(t, dim=-1).values
 
@@ -71,8 +92,15 @@ def depth_guided_samples(
 def first_zero_crossing(t: torch.Tensor, sdf: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """Linear interpolation of the first + to - crossing of ``sdf: (N, S)`` at samples ``t: (N, S)``.
 
-    Returns ``t_hit: (N,)`` and ``hit: (N,) bool`` (False where the SDF never crosses).
+    Returns ``t_hit: (N,)`` and ``hit: (N,) bool`` (False where the SDF never crosses). S >= 2.
     """
+    dims = check_shape("first_zero_crossing", "t", t, ("N", "S>=2"))
+    check_shape("first_zero_crossing", "sdf", sdf, ("N", "S"), dims)
+    return _first_zero_crossing(t, sdf)
+
+
+def _first_zero_crossing(t: torch.Tensor, sdf: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    # ``first_zero_crossing`` without the shape check (``march`` calls it once per chunk)
     cross = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
     hit = cross.any(-1)
     # argmax of a bool picks the first True.
@@ -97,20 +125,26 @@ def march(
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """First surface along each ray in ``[t0, t1]`` from ``n`` evenly spaced SDF evaluations.
 
-    Returns ``t_hit: (N,)`` (linear interpolation of the first + to - crossing) and ``hit: (N,)``.
+    ``origins, dirs: (N, 3)``, ``t0, t1: (N,)``; ``sdf_fn(points (M, 3)) -> (M,)``. Returns
+    ``t_hit: (N,)`` (linear interpolation of the first + to - crossing) and ``hit: (N,)``.
     A ray without a sign change whose smallest SDF is below ``surface_eps`` (a surface the march
     grazed, or whose far side is not yet carved negative) is placed at that minimum. The SDF is
     evaluated ``max_points`` at a time (the encoding's temporaries are ~100 bytes per point and
     level). Call under ``torch.no_grad``.
     """
+    f = "march"
+    dims = check_shape(f, "origins", origins, ("N", 3))
+    check_shape(f, "dirs", dirs, ("N", 3), dims)
+    check_shape(f, "t0", t0, ("N",), dims)
+    check_shape(f, "t1", t1, ("N",), dims)
     rays = max(1, max_points // n)
     t_out, h_out = [], []
     for a in range(0, origins.shape[0], rays):
         o, d = origins[a : a + rays], dirs[a : a + rays]
-        tc = stratified(t0[a : a + rays], t1[a : a + rays], n, perturb=False)
+        tc = _stratified(t0[a : a + rays], t1[a : a + rays], n, perturb=False)
         pts = (o[:, None, :] + tc[..., None] * d[:, None, :]).reshape(-1, 3)
         sdf = sdf_fn(pts).reshape(tc.shape)
-        t_hit, hit = first_zero_crossing(tc, sdf)
+        t_hit, hit = _first_zero_crossing(tc, sdf)
         if surface_eps > 0:
             smin, imin = sdf.min(-1, keepdim=True)
             near_miss = ~hit & (smin[:, 0] < surface_eps)
@@ -127,10 +161,15 @@ def band_samples(
     t_hit: torch.Tensor, hit: torch.Tensor, near: torch.Tensor, far: torch.Tensor, n: int, band: float
 ) -> torch.Tensor:
     """``n`` evenly spaced samples ``(N, n)`` in ``[t_hit - band, t_hit + band]``, or over
-    ``[near, far]`` where ``hit`` is False."""
+    ``[near, far]`` where ``hit`` is False; ``t_hit, hit, near, far: (N,)``."""
+    f = "band_samples"
+    dims = check_shape(f, "t_hit", t_hit, ("N",))
+    check_shape(f, "hit", hit, ("N",), dims)
+    check_shape(f, "near", near, ("N",), dims)
+    check_shape(f, "far", far, ("N",), dims)
     lo = torch.where(hit, (t_hit - band).clamp_min(0.0), near)
     hi = torch.where(hit, t_hit + band, far)
-    return stratified(lo, torch.maximum(hi, lo + 1e-3), n, perturb=False)
+    return _stratified(lo, torch.maximum(hi, lo + 1e-3), n, perturb=False)
 
 
 def surface_guided_samples(
@@ -145,11 +184,17 @@ def surface_guided_samples(
     surface_eps: float = 0.0,
     max_points: int = 65536,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Samples ``(N, n_fine)`` for rendering without measured depth, and ``hit: (N,)``.
+    """Samples ``(N, n_fine)`` for rendering without measured depth, and ``hit: (N,)``, of the rays
+    ``origins, dirs: (N, 3)`` over ``near, far: (N,)``.
 
     A coarse ``march`` of ``n_coarse`` SDF-only evaluations over ``[near, far]`` finds the first
     surface; ``n_fine`` samples then cover ``[t_hit - band, t_hit + band]`` (``[near, far]`` for
     rays that hit nothing). Call under ``torch.no_grad``.
     """
+    f = "surface_guided_samples"
+    dims = check_shape(f, "origins", origins, ("N", 3))
+    check_shape(f, "dirs", dirs, ("N", 3), dims)
+    check_shape(f, "near", near, ("N",), dims)
+    check_shape(f, "far", far, ("N",), dims)
     t_hit, hit = march(sdf_fn, origins, dirs, near, far, n_coarse, surface_eps, max_points)
     return band_samples(t_hit, hit, near, far, n_fine, band), hit

@@ -24,8 +24,7 @@ import numpy as np
 
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
-from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files
+from semslam.data.loader_utils import dataset_folder, intrinsics_override, numbered_files, read_rgbd
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, check_rigid
@@ -100,9 +99,7 @@ class AzureSequence(FrameSequence):
     """An Azure Kinect / Apartment sequence (see the module docstring)."""
 
     def __init__(self, folder: Path, name: str, options: AzureOptions) -> None:
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DatasetError(f"dataset folder '{folder}' does not exist")
+        folder = dataset_folder(folder)
         for sub in ("color", "depth"):
             if not (folder / sub).is_dir():
                 raise DatasetError(f"Azure/Apartment folder '{folder}' has no {sub}/ folder")
@@ -121,7 +118,6 @@ class AzureSequence(FrameSequence):
         self._color_paths = [colors[n] for n in self.frame_numbers]
         self._depth_paths = [depths[n] for n in self.frame_numbers]
         log = folder / "scene" / "trajectory.log"
-        self._poses: Optional[np.ndarray] = None
         if log.is_file():
             poses = read_trajectory_log(log)
             if len(poses) != len(self.frame_numbers):
@@ -139,22 +135,8 @@ class AzureSequence(FrameSequence):
         return len(self._color_paths)
 
     def _load_raw(self, raw_index: int) -> RGBDFrame:
-        cpath, dpath = self._color_paths[raw_index], self._depth_paths[raw_index]
-        rgb = read_rgb(cpath)
-        depth = read_depth(dpath, DEPTH_SCALE)
-        check_frame_sizes(rgb, depth, cpath, dpath, self.intrinsics)
-        return RGBDFrame(
-            index=raw_index,
-            timestamp=self.frame_numbers[raw_index] / self.fps,
-            rgb=rgb,
-            depth=depth,
-            T_world_cam=None if self._poses is None else self._poses[raw_index].copy(),
-        )
-
-    def reference_poses(self) -> Optional[np.ndarray]:
-        if self._poses is None:
-            return None
-        return self._poses[self.raw_indices].copy()
+        rgb, depth = read_rgbd(self._color_paths[raw_index], self._depth_paths[raw_index], DEPTH_SCALE, self.intrinsics)
+        return self._frame(raw_index, rgb, depth, self.frame_numbers[raw_index] / self.fps)
 
 
 def _is_int(s: str) -> bool:

@@ -38,6 +38,9 @@ class FrameSequence:
 
     #: nominal frame rate, used for timestamps where a dataset has none and for --realtime pacing
     fps: float = 30.0
+    #: ``(N_raw, 4, 4)`` float64 ``T_world_cam`` of the dataset's own frame list, for loaders that read
+    #: every pose up front (``_frame`` and ``reference_poses`` take them from here); None: no poses in memory
+    _poses: Optional[np.ndarray] = None
 
     def __init__(
         self,
@@ -69,6 +72,21 @@ class FrameSequence:
 
     def _load_raw(self, raw_index: int) -> RGBDFrame:
         raise NotImplementedError
+
+    def _frame(
+        self,
+        raw_index: int,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        timestamp: float,
+        semantic: Optional[np.ndarray] = None,
+        instance: Optional[np.ndarray] = None,
+    ) -> RGBDFrame:
+        """Frame ``raw_index`` of the dataset's own list from its images (``rgb: (H, W, 3)`` uint8,
+        ``depth: (H, W)`` float32 metres, labels ``(H, W)`` int32 or None), with a copy of its pose in
+        ``_poses`` (None without): a caller may edit the frame without touching the held poses."""
+        T = None if self._poses is None else self._poses[raw_index].copy()
+        return RGBDFrame(raw_index, timestamp, rgb, depth, semantic=semantic, instance=instance, T_world_cam=T)
 
     # --- sequence protocol --------------------------------------------------------------------
     @property
@@ -106,10 +124,12 @@ class FrameSequence:
     def reference_poses(self) -> Optional[np.ndarray]:
         """``(N, 4, 4)`` float64 reference ``T_world_cam`` of every frame, or None without poses.
 
-        Loaders that hold their poses in memory override this to avoid reading images.
+        Taken from ``_poses`` when the loader holds them (no image is read), else from the frames.
         """
         if not self.has_poses:
             return None
+        if self._poses is not None:
+            return self._poses[self.raw_indices].copy()
         return np.stack([self[i].T_world_cam for i in range(len(self))])
 
     def __repr__(self) -> str:

@@ -1,4 +1,5 @@
-"""Helpers every dataset loader shares: typed options, size checks, matrix files, numbered files."""
+"""Helpers every dataset loader shares: typed options, folders, image pairs and size checks, matrix files,
+numbered files."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Type, TypeVar
 import numpy as np
 
 from semslam.config.typed import from_dict
-from semslam.data.io import read_png16
+from semslam.data.io import read_depth, read_png16, read_rgb
 from semslam.errors import ConfigError, DatasetError
 from semslam.geometry import Intrinsics
 
@@ -24,6 +25,14 @@ def parse_options(cls: Type[OptionsT], fmt: str, options: Mapping[str, Any]) -> 
         raise DatasetError(f"dataset format '{fmt}': {e}") from None
 
 
+def dataset_folder(folder: Path) -> Path:
+    """``folder`` as a ``Path``; ``DatasetError`` when it is not an existing folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DatasetError(f"dataset folder '{folder}' does not exist")
+    return folder
+
+
 def check_frame_sizes(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_path: Path, intr: Intrinsics) -> None:
     """Raise ``DatasetError`` naming both files when colour and depth differ in size, or depth
     and the intrinsics do."""
@@ -37,6 +46,18 @@ def check_frame_sizes(rgb: np.ndarray, depth: np.ndarray, rgb_path: Path, depth_
             f"depth '{depth_path}' is {depth.shape[1]}x{depth.shape[0]} but the intrinsics say "
             f"{intr.width}x{intr.height}"
         )
+
+
+def read_rgbd(
+    rgb_path: Path, depth_path: Path, depth_scale: float, intr: Intrinsics, invalid_raw: Optional[int] = None
+) -> Tuple[np.ndarray, np.ndarray]:
+    """``(rgb: (H, W, 3) uint8, depth: (H, W) float32 metres)`` of one frame's two files (depth = raw /
+    ``depth_scale``, ``invalid_raw`` and 0 read as 0), checked against each other and ``intr`` by
+    ``check_frame_sizes``."""
+    rgb = read_rgb(rgb_path)
+    depth = read_depth(depth_path, depth_scale, invalid_raw=invalid_raw)
+    check_frame_sizes(rgb, depth, rgb_path, depth_path, intr)
+    return rgb, depth
 
 
 def read_matrix_txt(path: Path, shape: Tuple[int, int]) -> np.ndarray:

@@ -27,8 +27,8 @@ import numpy as np
 
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
-from semslam.data.io import read_depth, read_labels, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, intrinsics_override, numbered_files
+from semslam.data.io import read_labels
+from semslam.data.loader_utils import dataset_folder, intrinsics_override, numbered_files, read_rgbd
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, is_rigid
@@ -137,9 +137,7 @@ class ReplicaSequence(FrameSequence):
         name: str,
         options: ReplicaOptions,
     ) -> None:
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DatasetError(f"dataset folder '{folder}' does not exist")
+        folder = dataset_folder(folder)
         self.folder = folder
         intr, scale, self.cam_params_path = read_cam_params(folder)
         intr = intrinsics_override(intr, options.intrinsics, f"Replica scene '{folder}'")
@@ -148,7 +146,6 @@ class ReplicaSequence(FrameSequence):
         self.depth_scale = scale
         self.frame_numbers, self._color_files, self._depth_files = frame_files(folder / "results")
         traj = folder / "traj.txt"
-        self._poses: Optional[np.ndarray] = None
         if traj.is_file():
             poses = read_replica_traj(traj)
             if len(poses) != len(self.frame_numbers):
@@ -171,10 +168,8 @@ class ReplicaSequence(FrameSequence):
 
     def _load_raw(self, raw_index: int) -> RGBDFrame:
         n = self.frame_numbers[raw_index]
-        cpath, dpath = self._color_files[raw_index], self._depth_files[raw_index]
-        rgb = read_rgb(cpath)
-        depth = read_depth(dpath, self.depth_scale)
-        check_frame_sizes(rgb, depth, cpath, dpath, self.intrinsics)
+        dpath = self._depth_files[raw_index]
+        rgb, depth = read_rgbd(self._color_files[raw_index], dpath, self.depth_scale, self.intrinsics)
         labels = {}
         for folder, kind in ((self._class_dir, "semantic_class"), (self._instance_dir, "semantic_instance")):
             labels[kind] = None
@@ -188,16 +183,7 @@ class ReplicaSequence(FrameSequence):
                     )
                 labels[kind] = arr
         semantic, instance = labels["semantic_class"], labels["semantic_instance"]
-        return RGBDFrame(
-            index=raw_index, timestamp=n / self.fps, rgb=rgb, depth=depth, semantic=semantic, instance=instance,
-            T_world_cam=None if self._poses is None else self._poses[raw_index].copy(),
-        )
-
-    def reference_poses(self) -> Optional[np.ndarray]:
-        """``(N, 4, 4)`` float64 ``T_world_cam`` of the frames this sequence visits (from memory)."""
-        if self._poses is None:
-            return None
-        return self._poses[self.raw_indices].copy()
+        return self._frame(raw_index, rgb, depth, n / self.fps, semantic=semantic, instance=instance)
 
 
 @register_format("replica", ReplicaOptions)

@@ -29,6 +29,7 @@ from semslam.data.frame import RGBDFrame
 from semslam.data.io import read_depth, read_rgb
 from semslam.data.loader_utils import (
     check_frame_sizes,
+    dataset_folder,
     image_size,
     intrinsics_override,
     numbered_files,
@@ -74,9 +75,7 @@ class ScanNetSequence(FrameSequence):
         name: str,
         options: ScanNetOptions,
     ) -> None:
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DatasetError(f"dataset folder '{folder}' does not exist")
+        folder = dataset_folder(folder)
         dirs = {k: folder / "frames" / k for k in ("color", "depth", "pose")}
         for k, d in dirs.items():
             if not d.is_dir():
@@ -141,16 +140,7 @@ class ScanNetSequence(FrameSequence):
             )
         rgb = resize_to(rgb, w, h)
         check_frame_sizes(rgb, depth, cpath, dpath, self.intrinsics)
-        return RGBDFrame(
-            index=raw_index,
-            timestamp=self.frame_numbers[raw_index] / self.fps,
-            rgb=rgb,
-            depth=depth,
-            T_world_cam=self._poses[raw_index].copy(),
-        )
-
-    def reference_poses(self) -> Optional[np.ndarray]:
-        return self._poses[self.raw_indices].copy()
+        return self._frame(raw_index, rgb, depth, self.frame_numbers[raw_index] / self.fps)
 
 
 @register_format("scannet", ScanNetOptions)

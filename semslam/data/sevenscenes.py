@@ -25,13 +25,13 @@ import numpy as np
 
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
-from semslam.data.io import read_depth, read_rgb
 from semslam.data.loader_utils import (
-    check_frame_sizes,
+    dataset_folder,
     image_size,
     intrinsics_override,
     numbered_files,
     read_matrix_txt,
+    read_rgbd,
 )
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
@@ -97,9 +97,7 @@ class SevenScenesSequence(FrameSequence):
         options: SevenScenesOptions,
     ) -> None:
         color_intrinsics = options.color_intrinsics
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DatasetError(f"dataset folder '{folder}' does not exist")
+        folder = dataset_folder(folder)
         colors = numbered_files(folder, (".color.png", ".color.jpg"), prefix="frame-")
         if not colors:
             raise DatasetError(f"7-Scenes folder '{folder}' has no frame-NNNNNN.color.png/jpg files")
@@ -142,21 +140,10 @@ class SevenScenesSequence(FrameSequence):
 
     def _load_raw(self, raw_index: int) -> RGBDFrame:
         cpath, dpath = self._color_paths[raw_index], self._depth_paths[raw_index]
-        rgb = read_rgb(cpath)
-        depth = read_depth(dpath, DEPTH_SCALE, invalid_raw=DEPTH_INVALID_RAW)
-        check_frame_sizes(rgb, depth, cpath, dpath, self.intrinsics)
+        rgb, depth = read_rgbd(cpath, dpath, DEPTH_SCALE, self.intrinsics, invalid_raw=DEPTH_INVALID_RAW)
         if self._color_maps is not None:
             rgb = register_color(rgb, self._color_maps)
-        return RGBDFrame(
-            index=raw_index,
-            timestamp=self.frame_numbers[raw_index] / self.fps,
-            rgb=rgb,
-            depth=depth,
-            T_world_cam=self._poses[raw_index].copy(),
-        )
-
-    def reference_poses(self) -> Optional[np.ndarray]:
-        return self._poses[self.raw_indices].copy()
+        return self._frame(raw_index, rgb, depth, self.frame_numbers[raw_index] / self.fps)
 
 
 @register_format("7scenes", SevenScenesOptions)

@@ -29,8 +29,7 @@ import numpy as np
 
 from semslam.data.base import FrameSequence, SequenceOptions
 from semslam.data.frame import RGBDFrame
-from semslam.data.io import read_depth, read_rgb
-from semslam.data.loader_utils import check_frame_sizes, image_size
+from semslam.data.loader_utils import dataset_folder, image_size, read_rgbd
 from semslam.data.registry import register_format
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, T_from_tum, check_rigid
@@ -233,9 +232,7 @@ class TUMSequence(FrameSequence):
         options: TumOptions,
     ) -> None:
         max_dt, max_pose_dt, intrinsics = options.max_dt, options.max_pose_dt, options.intrinsics
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DatasetError(f"dataset folder '{folder}' does not exist")
+        folder = dataset_folder(folder)
         for f in ("rgb.txt", "depth.txt"):
             if not (folder / f).is_file():
                 raise DatasetError(f"TUM sequence '{folder}' has no {f}")
@@ -279,27 +276,13 @@ class TUMSequence(FrameSequence):
         return len(self._rgb_paths)
 
     def _load_raw(self, raw_index: int) -> RGBDFrame:
-        rgb_path, depth_path = self._rgb_paths[raw_index], self._depth_paths[raw_index]
-        rgb = read_rgb(rgb_path)
-        depth = read_depth(depth_path, DEPTH_SCALE)
-        check_frame_sizes(rgb, depth, rgb_path, depth_path, self.intrinsics)
+        rgb, depth = read_rgbd(self._rgb_paths[raw_index], self._depth_paths[raw_index], DEPTH_SCALE, self.intrinsics)
         if self._undistort_maps is not None:
             mx, my = self._undistort_maps
             rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             # nearest for depth: interpolating across a depth edge would invent surfaces
             depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
-        return RGBDFrame(
-            index=raw_index,
-            timestamp=float(self._timestamps[raw_index]),
-            rgb=rgb,
-            depth=depth,
-            T_world_cam=None if self._poses is None else self._poses[raw_index].copy(),
-        )
-
-    def reference_poses(self) -> Optional[np.ndarray]:
-        if self._poses is None:
-            return None
-        return self._poses[self.raw_indices].copy()
+        return self._frame(raw_index, rgb, depth, float(self._timestamps[raw_index]))
 
 
 def _data_lines(path: Path):

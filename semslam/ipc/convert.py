@@ -10,6 +10,9 @@ from semslam.ipc.messages import FrameMsg, KeyframeRemovedMsg, MapEventMsg, Mess
 from semslam.ipc.shm import FrameRing
 from semslam.tracking.base import TrackingOutput
 
+#: the image planes a frame and its message carry (labels optional)
+FRAME_ARRAYS = ("rgb", "depth", "semantic", "instance")
+
 
 def frame_to_message(
     frame: RGBDFrame,
@@ -20,30 +23,15 @@ def frame_to_message(
 
     Returns None when the ring writer was asked to stop while waiting for a free slot.
     """
-    if ring is None:
-        return FrameMsg(
-            index=frame.index,
-            timestamp=frame.timestamp,
-            rgb=frame.rgb,
-            depth=frame.depth,
-            semantic=frame.semantic,
-            instance=frame.instance,
-            T_world_cam=frame.T_world_cam,
-        )
-    slot = ring.write(frame, should_stop=should_stop)
-    if slot is None:
-        return None
-    refs = ring.array_refs(slot)
-    return FrameMsg(
-        index=frame.index,
-        timestamp=frame.timestamp,
-        rgb=refs["rgb"],
-        depth=refs["depth"],
-        semantic=refs.get("semantic"),
-        instance=refs.get("instance"),
-        T_world_cam=frame.T_world_cam,
-        slot=slot,
-    )
+    arrays = {k: getattr(frame, k) for k in FRAME_ARRAYS}
+    slot = None
+    if ring is not None:
+        slot = ring.write(frame, should_stop=should_stop)
+        if slot is None:
+            return None
+        arrays = ring.array_refs(slot)  # the label planes only where the frame has them
+    planes = {k: arrays.get(k) for k in FRAME_ARRAYS}
+    return FrameMsg(index=frame.index, timestamp=frame.timestamp, T_world_cam=frame.T_world_cam, slot=slot, **planes)
 
 
 def frame_from_message(
@@ -58,19 +46,9 @@ def frame_from_message(
     if ring is not None and msg.slot is not None:
         arrays = ring.read(msg.slot, ack=ack)
     else:
-        arrays = {
-            k: (None if v is None else to_array(v, cache))
-            for k, v in (("rgb", msg.rgb), ("depth", msg.depth), ("semantic", msg.semantic), ("instance", msg.instance))
-        }
-    return RGBDFrame(
-        index=msg.index,
-        timestamp=msg.timestamp,
-        rgb=arrays["rgb"],
-        depth=arrays["depth"],
-        semantic=arrays.get("semantic"),
-        instance=arrays.get("instance"),
-        T_world_cam=msg.T_world_cam,
-    )
+        arrays = {k: to_array(getattr(msg, k), cache) for k in FRAME_ARRAYS if getattr(msg, k) is not None}
+    planes = {k: arrays.get(k) for k in FRAME_ARRAYS}
+    return RGBDFrame(index=msg.index, timestamp=msg.timestamp, T_world_cam=msg.T_world_cam, **planes)
 
 
 def tracking_messages(out: TrackingOutput) -> List[Message]:

@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics
-from semslam.geometry.camera import backproject_depth
+from semslam.geometry.camera import frames_world_points
 
 
 class MeshMetricError(SemslamError):
@@ -139,25 +139,12 @@ def observed_reference_points(
     - ``pixel_stride``: back-project every n-th pixel in each direction (1 = all); at 2 the back-projected
       points of a 640x480 Kinect frame are ~1 cm apart at 3 m, well inside ``max_dist``.
     """
-    T = np.asarray(T_world_cams, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise MeshMetricError(f"T_world_cams must be (K, 4, 4), got {T.shape}")
-    depth_list = list(depths)
-    if len(depth_list) != len(T):
-        raise MeshMetricError(f"{len(depth_list)} depth maps but {len(T)} poses")
-    if len(T) == 0:
+    try:
+        clouds = frames_world_points(depths, T_world_cams, intrinsics, pixel_stride)
+    except ValueError as e:
+        raise MeshMetricError(str(e)) from None
+    if not clouds:
         raise MeshMetricError("observed_reference_points needs at least one frame")
-    clouds = []
-    for k, (depth, T_wc) in enumerate(zip(depth_list, T)):
-        depth = np.asarray(depth)
-        if depth.shape != (intrinsics.height, intrinsics.width):
-            raise MeshMetricError(
-                f"depth map {k} is {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]}, "
-                f"intrinsics say {intrinsics.width}x{intrinsics.height}"
-            )
-        pts = backproject_depth(depth, intrinsics)[::pixel_stride, ::pixel_stride].reshape(-1, 3)
-        pts = pts[pts[:, 2] > 0]
-        clouds.append(pts @ T_wc[:3, :3].T + T_wc[:3, 3])
     cloud = np.concatenate(clouds)
     if len(cloud) == 0:
         raise MeshMetricError("no valid depth pixel in any frame")

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Optional, Tuple
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from semslam.geometry.se3 import transform_points
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,37 @@ def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
     x = (u - intr.cx) / intr.fx * z
     y = (v - intr.cy) / intr.fy * z
     return np.stack([x, y, z], axis=-1)
+
+
+def frames_world_points(
+    depths: Union[np.ndarray, Sequence[np.ndarray]],
+    T_world_cams: np.ndarray,
+    intr: Intrinsics,
+    pixel_stride: int = 1,
+    max_depth: float = np.inf,
+) -> List[np.ndarray]:
+    """World points ``(M_k, 3) float64`` of each frame's valid pixels (``0 < depth <= max_depth``, every
+    ``pixel_stride``-th pixel in each direction).
+
+    ``depths``: ``(K, H, W)`` metres (0 = invalid) or a sequence of K ``(H, W)`` maps, all of ``intr``'s
+    size; ``T_world_cams: (K, 4, 4)`` camera-to-world. Raises ``ValueError`` naming what is off (callers
+    re-raise it as their own error).
+    """
+    T = np.asarray(T_world_cams, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"T_world_cams must be (K, 4, 4), got {T.shape}")
+    depth_list = list(depths)
+    if len(depth_list) != len(T):
+        raise ValueError(f"{len(depth_list)} depth maps but {len(T)} poses")
+    out = []
+    for k, (depth, T_wc) in enumerate(zip(depth_list, T)):
+        depth = np.asarray(depth)
+        if depth.shape != (intr.height, intr.width):
+            size = f"{depth.shape[1]}x{depth.shape[0]}" if depth.ndim == 2 else f"of shape {depth.shape}"
+            raise ValueError(f"depth map {k} is {size}, intrinsics say {intr.width}x{intr.height}")
+        pts = backproject_depth(depth, intr)[::pixel_stride, ::pixel_stride].reshape(-1, 3)
+        out.append(transform_points(T_wc, pts[(pts[:, 2] > 0) & (pts[:, 2] <= max_depth)]))
+    return out
 
 
 def project_points(points_cam: np.ndarray, intr: Intrinsics) -> Tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ from skimage.measure import marching_cubes
 
 from semslam.errors import SemslamError
 from semslam.geometry import Intrinsics
-from semslam.geometry.camera import backproject_depth
+from semslam.geometry.camera import frames_world_points
 from semslam.semantics.palette import DEFAULT_MAX_DISTANCE, Palette
 
 PointFn = Callable[[np.ndarray], np.ndarray]
@@ -82,23 +82,13 @@ def observed_bounds(
     """``(bounds_min, bounds_max)``, each (3,) float64 world metres: the box around every valid
     back-projected depth pixel (``0 < depth <= max_depth``, every ``pixel_stride``-th pixel) of
     ``depths: (K, H, W)`` at ``T_world_cams: (K, 4, 4)``, grown by ``margin`` on each side."""
-    T = np.asarray(T_world_cams, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise MeshingError(f"T_world_cams must be (K, 4, 4), got {T.shape}")
-    depth_list = list(depths)
-    if len(depth_list) != len(T):
-        raise MeshingError(f"{len(depth_list)} depth maps but {len(T)} poses")
+    try:
+        clouds = frames_world_points(depths, T_world_cams, intrinsics, pixel_stride, max_depth)
+    except ValueError as e:
+        raise MeshingError(str(e)) from None
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for k, (depth, T_wc) in enumerate(zip(depth_list, T)):
-        depth = np.asarray(depth, dtype=np.float64)
-        if depth.shape != (intrinsics.height, intrinsics.width):
-            raise MeshingError(
-                f"depth map {k} is {depth.shape}, intrinsics say {intrinsics.height}x{intrinsics.width} (H x W)"
-            )
-        pts = backproject_depth(depth, intrinsics)[::pixel_stride, ::pixel_stride].reshape(-1, 3)
-        pts = pts[(pts[:, 2] > 0) & (pts[:, 2] <= max_depth)]
-        if len(pts):
-            w = pts @ T_wc[:3, :3].T + T_wc[:3, 3]
+    for w in clouds:
+        if len(w):
             lo, hi = np.minimum(lo, w.min(axis=0)), np.maximum(hi, w.max(axis=0))
     if not np.all(np.isfinite(lo)):
         raise MeshingError("no valid depth pixel in any frame: cannot bound the observed space")

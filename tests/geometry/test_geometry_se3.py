@@ -14,7 +14,7 @@ from semslam.geometry import (
     transform_points,
     tum_from_T,
 )
-from semslam.geometry.camera import backproject_depth, project_points
+from semslam.geometry.camera import backproject_depth, frames_world_points, project_points
 
 
 def random_T(rng):
@@ -70,6 +70,26 @@ def test_backproject_then_project_is_identity():
     v, u = np.mgrid[0:48, 0:64]
     assert np.allclose(uv[:, 0], u.ravel()) and np.allclose(uv[:, 1], v.ravel())
     assert np.allclose(z, depth.ravel(), atol=1e-6)
+
+
+def test_frames_world_points_strides_filters_and_moves():
+    intr = Intrinsics(fx=10.0, fy=10.0, cx=1.5, cy=1.5, width=4, height=4)
+    depth = np.full((4, 4), 2.0, np.float32)
+    depth[0, 0], depth[2, 2] = 0.0, 50.0  # invalid, and beyond max_depth
+    T = make_T(np.eye(3), [1.0, 2.0, 3.0])
+    (near,) = frames_world_points(depth[None], T[None], intr, max_depth=10.0)
+    assert near.shape == (14, 3) and near.dtype == np.float64
+    assert np.allclose(near[:, 2], 5.0)  # z = 2 m in front of a camera at z = 3
+    (every,) = frames_world_points([depth], T[None], intr)
+    assert len(every) == 15 and every[:, 2].max() == pytest.approx(53.0)
+    (strided,) = frames_world_points(depth[None], T[None], intr, pixel_stride=2)
+    assert len(strided) == 3  # rows and columns 0 and 2, less the invalid (0, 0)
+    with pytest.raises(ValueError, match=r"\(K, 4, 4\)"):
+        frames_world_points(depth[None], T, intr)
+    with pytest.raises(ValueError, match="2 depth maps but 1 poses"):
+        frames_world_points(np.stack([depth, depth]), T[None], intr)
+    with pytest.raises(ValueError, match="depth map 0 is 4x2, intrinsics say 4x4"):
+        frames_world_points(depth[None, :2], T[None], intr)
 
 
 def test_intrinsics_validation_and_scaling():

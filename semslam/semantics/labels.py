@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Dict, Optional, Protocol, Sequence, runtime_checkable
+from typing import Dict, List, Optional, Protocol, Sequence, TypeVar, runtime_checkable
 
 import cv2
 import numpy as np
@@ -133,6 +133,16 @@ class InconsistentLabels:
 
 _TRAILING_INT = re.compile(r"(\d+)(?!.*\d)")
 
+ItemT = TypeVar("ItemT")
+
+
+def _item(items: List[ItemT], i: int, what: str) -> ItemT:
+    """``items[i]``; ``DatasetError(what)`` when ``i`` is outside (a negative ``i`` too: frame indices
+    never count from the end)."""
+    if not 0 <= i < len(items):
+        raise DatasetError(what)
+    return items[i]
+
 
 class FolderLabels:
     """Label PNGs from a folder, one per frame, single-channel 8- or 16-bit ids (0 = unknown).
@@ -174,9 +184,7 @@ class FolderLabels:
     def path_for(self, frame_index: int) -> Path:
         """The label file of ``frame_index``; ``DatasetError`` naming what was looked for when absent."""
         if self.stems is not None:
-            if not 0 <= frame_index < len(self.stems):
-                raise DatasetError(f"label folder: no colour file stem for frame {frame_index}")
-            stem = self.stems[frame_index]
+            stem = _item(self.stems, frame_index, f"label folder: no colour file stem for frame {frame_index}")
             p = self._by_stem.get(stem)
             if p is None:
                 # a segmenter may keep only the number: frame-000042.color -> 000042.png
@@ -190,9 +198,7 @@ class FolderLabels:
             return p
         number = frame_index
         if self.raw_indices is not None:
-            if not 0 <= frame_index < len(self.raw_indices):
-                raise DatasetError(f"label folder: frame {frame_index} is outside the sequence")
-            number = self.raw_indices[frame_index]
+            number = _item(self.raw_indices, frame_index, f"label folder: frame {frame_index} is outside the sequence")
         p = self._by_number.get(number)
         if p is None:
             raise DatasetError(f"label folder '{self.folder}' has no PNG numbered {number} (frame {frame_index})")

@@ -22,6 +22,25 @@ def redkitchen_dir() -> Path:
     return d
 
 
+@pytest.fixture
+def rejects(tmp_path):
+    """``rejects(read, error, match, content=None, name="bad")``: ``read(tmp_path / name)`` of a file
+    holding ``content`` (``str`` or ``bytes``; None: no such file) raises ``error`` matching ``match``.
+    Returns the path, for a check that reuses the file."""
+
+    def check(read, error, match, content=None, name="bad"):
+        path = tmp_path / name
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        elif content is not None:
+            path.write_text(content)
+        with pytest.raises(error, match=match):
+            read(path)
+        return path
+
+    return check
+
+
 _CACHE_DIR = None
 
 

@@ -126,13 +126,9 @@ def test_associate_nearest_within_max_diff():
     assert ir.tolist() == [0, 1, 3] and ie.tolist() == [0, 1, 3]
 
 
-def test_bad_files(tmp_path):
-    with pytest.raises(DatasetError, match="does not exist"):
-        read_tum(tmp_path / "missing.txt")
-    bad = tmp_path / "bad.txt"
-    bad.write_text("0 1 2 3\n")
-    with pytest.raises(DatasetError, match="line 1"):
-        read_tum(bad)
+def test_bad_files(rejects):
+    rejects(read_tum, DatasetError, "does not exist", name="missing.txt")
+    rejects(read_tum, DatasetError, "line 1", "0 1 2 3\n", name="bad.txt")
     ref = _walk(10, 6)
     late = Trajectory(ref.timestamps + 50.0, ref.poses)
     with pytest.raises(DatasetError, match="no estimated pose matches"):

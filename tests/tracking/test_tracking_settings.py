@@ -34,30 +34,19 @@ def test_monocular_and_distortion(tmp_path):
         validate_settings(path, monocular=False)
 
 
-def test_integer_where_real_is_needed(tmp_path):
-    bad = tmp_path / "bad.yaml"
-    bad.write_text(settings_text(KINECT, OrbSettings()).replace("Camera1.fx: 585.0", "Camera1.fx: 585"))
-    with pytest.raises(ConfigError, match=r"Camera1.fx must be a real number"):
-        validate_settings(bad)
+def test_integer_where_real_is_needed(rejects):
+    text = settings_text(KINECT, OrbSettings()).replace("Camera1.fx: 585.0", "Camera1.fx: 585")
+    rejects(validate_settings, ConfigError, r"Camera1.fx must be a real number", text, name="bad.yaml")
 
 
-def test_missing_parameter_and_bad_files(tmp_path):
-    bad = tmp_path / "missing.yaml"
-    bad.write_text(
-        "\n".join(line for line in settings_text(KINECT, OrbSettings()).splitlines() if "nFeatures" not in line) + "\n"
-    )
-    with pytest.raises(ConfigError, match="lacks the required parameter ORBextractor.nFeatures"):
-        validate_settings(bad)
-    with pytest.raises(ConfigError, match="does not exist"):
-        validate_settings(tmp_path / "none.yaml")
-    garbage = tmp_path / "garbage.yaml"
-    garbage.write_text("Camera.fx: [1, 2\n")
-    with pytest.raises(ConfigError, match="must start with '%YAML:1.0'"):
-        validate_settings(garbage)
-    old = tmp_path / "old.yaml"
-    old.write_text(settings_text(KINECT, OrbSettings()).replace('File.version: "1.0"\n', ""))
-    with pytest.raises(ConfigError, match="v1.0 format"):
-        validate_settings(old)
+def test_missing_parameter_and_bad_files(rejects):
+    text = settings_text(KINECT, OrbSettings())
+    without = "\n".join(line for line in text.splitlines() if "nFeatures" not in line) + "\n"
+    rejects(validate_settings, ConfigError, "lacks the required parameter ORBextractor.nFeatures", without,
+            name="missing.yaml")
+    rejects(validate_settings, ConfigError, "does not exist", name="none.yaml")
+    rejects(validate_settings, ConfigError, "must start with '%YAML:1.0'", "Camera.fx: [1, 2\n", name="garbage.yaml")
+    rejects(validate_settings, ConfigError, "v1.0 format", text.replace('File.version: "1.0"\n', ""), name="old.yaml")
 
 
 def test_size_mismatch(tmp_path):

@@ -98,17 +98,11 @@ def test_gz_is_decompressed_to_the_cache(tmp_path, monkeypatch):
     assert vocabulary_text_path(plain) == plain  # a .txt (e.g. the official ORBvoc.txt) is used in place
 
 
-def test_bad_vocabulary_files(tmp_path):
-    with pytest.raises(ConfigError, match="vocabulary file .* does not exist"):
-        vocabulary_text_path(tmp_path / "ORBvoc.txt")
-    bad = tmp_path / "bad.txt"
-    bad.write_text("this is not a vocabulary\n")
-    with pytest.raises(ConfigError, match="not a DBoW2 text vocabulary"):
-        vocabulary_text_path(bad)
-    notgz = tmp_path / "x.txt.gz"
-    notgz.write_bytes(b"plain text")
-    with pytest.raises(ConfigError, match="not a valid gzip"):
-        vocabulary_text_path(notgz)
+def test_bad_vocabulary_files(rejects):
+    rejects(vocabulary_text_path, ConfigError, "vocabulary file .* does not exist", name="ORBvoc.txt")
+    rejects(vocabulary_text_path, ConfigError, "not a DBoW2 text vocabulary", "this is not a vocabulary\n",
+            name="bad.txt")
+    rejects(vocabulary_text_path, ConfigError, "not a valid gzip", b"plain text", name="x.txt.gz")
     with pytest.raises(ConfigError, match="node line 2"):
         parse_vocabulary_text("10 2 0 0\n0 1 1 2 3")
     with pytest.raises(ConfigError, match="no ORB descriptors"):

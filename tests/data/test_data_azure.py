@@ -12,8 +12,9 @@ from semslam.data import open_dataset
 from semslam.data.azure import AZURE_DEFAULT, read_trajectory_log
 from semslam.data.io import write_depth, write_rgb
 from semslam.errors import DatasetError
-from semslam.geometry import make_T, quat_to_rot
+from semslam.geometry import Intrinsics, make_T, quat_to_rot
 
+FORMAT = "azure"
 W, H = 32, 24
 N = 4
 
@@ -51,16 +52,11 @@ def write_azure(folder: Path, n: int = N, log: bool = True, intrinsic_json: bool
     return folder
 
 
-@pytest.fixture
-def scene(tmp_path) -> Path:
-    return write_azure(tmp_path / "apartment")
+SCENE = (write_azure, "apartment")
 
 
-def test_values_units_poses(scene):
-    seq = open_dataset(scene, format="azure")
-    assert len(seq) == N and seq.has_poses
-    i = seq.intrinsics
-    assert (i.fx, i.fy, i.cx, i.cy, i.width, i.height) == (30.5, 30.25, 15.2, 11.7, W, H)
+def test_values_units_poses(opens_as):
+    seq = opens_as(N, Intrinsics(fx=30.5, fy=30.25, cx=15.2, cy=11.7, width=W, height=H))
     for k, f in enumerate(seq):
         assert f.rgb[3, 3].tolist() == [40 * k, 99, 40 * k]
         assert f.depth[3, 3] == pytest.approx(1.5 + 0.5 * k)  # raw / 1000
@@ -70,13 +66,13 @@ def test_values_units_poses(scene):
     np.testing.assert_allclose(seq.reference_poses(), np.stack([_pose(k) for k in range(N)]), atol=1e-9)
 
 
-def test_stride_max_frames_sparsity(scene):
-    seq = open_dataset(scene, format="azure", stride=3)
+def test_stride_max_frames_sparsity(open_scene):
+    seq = open_scene(stride=3)
     assert len(seq) == 2 and seq[1].depth[3, 3] == pytest.approx(3.0)
     np.testing.assert_allclose(seq.reference_poses()[1], _pose(3), atol=1e-9)
-    assert len(open_dataset(scene, format="azure", max_frames=1)) == 1
-    a = open_dataset(scene, format="azure", depth_sparsity=0.5, seed=11)[2].depth
-    b = open_dataset(scene, format="azure", depth_sparsity=0.5, seed=11)[2].depth
+    assert len(open_scene(max_frames=1)) == 1
+    a = open_scene(depth_sparsity=0.5, seed=11)[2].depth
+    b = open_scene(depth_sparsity=0.5, seed=11)[2].depth
     np.testing.assert_array_equal(a, b)
     assert 0.4 < np.mean(a[:-1] == 0) < 0.6
 
@@ -129,14 +125,12 @@ def _not_rigid(s):
         ),
     ],
 )
-def test_bad_input(scene, corrupt, match):
-    corrupt(scene)
-    with pytest.raises(DatasetError, match=match):
-        open_dataset(scene, format="azure")
+def test_bad_input(rejects_corrupt, corrupt, match):
+    rejects_corrupt(corrupt, match)
 
 
-def test_bad_images(scene):
-    seq = open_dataset(scene, format="azure")
+def test_bad_images(scene, open_scene):
+    seq = open_scene()
     (scene / "color" / "00001.png").write_bytes(b"")
     with pytest.raises(DatasetError, match=r"cannot read image '.*00001\.png'"):
         seq[1]

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from semslam.data import open_dataset
 from semslam.data.io import write_depth, write_rgb
 from semslam.errors import DatasetError
-from semslam.geometry import make_T, quat_to_rot
+from semslam.geometry import Intrinsics, make_T, quat_to_rot
 
+FORMAT = "scannet"
 W, H = 32, 24  # depth size; colour is twice as large, as in ScanNet (1296x968 vs 640x480)
 N = 5
 
@@ -47,16 +47,11 @@ def write_scannet(folder: Path, numbers=(0, 1, 2, 10, 11), color_scale: int = 2)
     return folder
 
 
-@pytest.fixture
-def scene(tmp_path) -> Path:
-    return write_scannet(tmp_path / "scene0000_00")
+SCENE = (write_scannet, "scene0000_00")
 
 
-def test_values_resize_and_poses(scene):
-    seq = open_dataset(scene, format="scannet")
-    assert len(seq) == N and seq.has_poses
-    intr = seq.intrinsics
-    assert (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height) == (28.9, 28.8, 15.7, 11.9, W, H)
+def test_values_resize_and_poses(opens_as):
+    seq = opens_as(N, Intrinsics(fx=28.9, fy=28.8, cx=15.7, cy=11.9, width=W, height=H))
     assert seq.frame_numbers == [0, 1, 2, 10, 11]  # numeric, not lexicographic, order
     for i, f in enumerate(seq):
         assert f.rgb.shape == (H, W, 3)  # colour resized to the depth grid
@@ -69,29 +64,29 @@ def test_values_resize_and_poses(scene):
     np.testing.assert_allclose(seq.reference_poses(), np.stack([_pose(i) for i in range(N)]), atol=1e-8)
 
 
-def test_stride_max_frames_sparsity(scene):
-    seq = open_dataset(scene, format="scannet", stride=2, max_frames=2)
+def test_stride_max_frames_sparsity(open_scene):
+    seq = open_scene(stride=2, max_frames=2)
     assert len(seq) == 2 and seq[1].depth[5, 5] == pytest.approx(1.0)
     np.testing.assert_allclose(seq.reference_poses()[1], _pose(2), atol=1e-8)
-    a = open_dataset(scene, format="scannet", depth_sparsity=0.25, seed=3)
-    b = open_dataset(scene, format="scannet", depth_sparsity=0.25, seed=3)
+    a = open_scene(depth_sparsity=0.25, seed=3)
+    b = open_scene(depth_sparsity=0.25, seed=3)
     np.testing.assert_array_equal(a[1].depth, b[1].depth)
-    valid = open_dataset(scene, format="scannet")[1].depth > 0
+    valid = open_scene()[1].depth > 0
     assert 0.15 < np.mean(a[1].depth[valid] == 0) < 0.35
 
 
-def test_invalid_poses_skipped_or_error(scene):
+def test_invalid_poses_skipped_or_error(scene, open_scene):
     bad = np.full((4, 4), -np.inf)
     (scene / "frames" / "pose" / "2.txt").write_text(_mat_text(bad))
-    seq = open_dataset(scene, format="scannet")
+    seq = open_scene()
     assert len(seq) == N - 1 and seq.frame_numbers == [0, 1, 10, 11]
     assert seq[2].depth[5, 5] == pytest.approx(1.25)
     with pytest.raises(DatasetError, match=r"pose '.*2\.txt' is not finite"):
-        open_dataset(scene, format="scannet", invalid_poses="error")
+        open_scene(invalid_poses="error")
 
 
-def test_intrinsics_override(scene):
-    seq = open_dataset(scene, format="scannet", intrinsics={"fx": 30.0})
+def test_intrinsics_override(open_scene):
+    seq = open_scene(intrinsics={"fx": 30.0})
     assert seq.intrinsics.fx == 30.0 and seq.intrinsics.fy == 28.8
 
 
@@ -124,14 +119,12 @@ def _not_rigid(scene):
         (lambda s: (s / "frames" / "pose").rename(s / "frames" / "poses"), "has no frames/pose folder"),
     ],
 )
-def test_bad_input(scene, corrupt, match):
-    corrupt(scene)
-    with pytest.raises(DatasetError, match=match):
-        open_dataset(scene, format="scannet")
+def test_bad_input(rejects_corrupt, corrupt, match):
+    rejects_corrupt(corrupt, match)
 
 
-def test_unreadable_and_mismatched_images(scene):
-    seq = open_dataset(scene, format="scannet")
+def test_unreadable_and_mismatched_images(scene, open_scene):
+    seq = open_scene()
     (scene / "frames" / "color" / "1.jpg").write_bytes(b"\xff\xd8 broken")
     with pytest.raises(DatasetError, match=r"cannot read image '.*1\.jpg'"):
         seq[1]
@@ -139,4 +132,4 @@ def test_unreadable_and_mismatched_images(scene):
     with pytest.raises(DatasetError, match=r"colour '.*2\.jpg' is 96x48 but depth '.*2\.png' is 32x24"):
         seq[2]
     with pytest.raises(DatasetError, match=r"'dataset\.options\.invalid_poses' must be one of 'skip', 'error', got"):
-        open_dataset(scene, format="scannet", invalid_poses="drop")
+        open_scene(invalid_poses="drop")

@@ -11,9 +11,10 @@ import pytest
 from semslam.data import open_dataset
 from semslam.data.io import write_rgb
 from semslam.errors import DatasetError
-from semslam.geometry import invert_T, make_T, quat_to_rot, transform_points
+from semslam.geometry import Intrinsics, invert_T, make_T, quat_to_rot, transform_points
 from semslam.geometry.camera import backproject_depth, project_points
 
+FORMAT = "7scenes"
 W, H = 32, 24
 FIRST = 5  # frame numbers need not start at 0
 
@@ -45,16 +46,11 @@ def write_7scenes(folder: Path, n: int = 5, ext: str = "png", K: np.ndarray | No
     return folder
 
 
-@pytest.fixture
-def scene(tmp_path) -> Path:
-    return write_7scenes(tmp_path / "chess")
+SCENE = (write_7scenes, "chess")
 
 
-def test_values_units_poses_and_order(scene):
-    seq = open_dataset(scene, format="7scenes")
-    assert len(seq) == 5 and seq.has_poses
-    intr = seq.intrinsics
-    assert (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height) == (585.0, 585.0, 320.0, 240.0, W, H)
+def test_values_units_poses_and_order(opens_as):
+    seq = opens_as(5, Intrinsics(fx=585.0, fy=585.0, cx=320.0, cy=240.0, width=W, height=H))
     assert seq.frame_numbers == [5, 6, 7, 8, 9]
     for k, f in enumerate(seq):
         assert f.timestamp == pytest.approx((FIRST + k) / 30.0)
@@ -74,12 +70,12 @@ def test_jpg_and_intrinsics_file(tmp_path):
     assert seq.intrinsics.cx == 16.0 and seq.intrinsics.fx == 30.0
 
 
-def test_stride_max_frames_sparsity(scene):
-    seq = open_dataset(scene, format="7scenes", stride=2, max_frames=2)
+def test_stride_max_frames_sparsity(open_scene):
+    seq = open_scene(stride=2, max_frames=2)
     assert len(seq) == 2 and seq[1].timestamp == pytest.approx(7 / 30.0)
     np.testing.assert_allclose(seq.reference_poses(), np.stack([_pose(0), _pose(2)]), atol=1e-8)
-    s1 = open_dataset(scene, format="7scenes", depth_sparsity=0.6, seed=1)[0].depth
-    s2 = open_dataset(scene, format="7scenes", depth_sparsity=0.6, seed=1)[0].depth
+    s1 = open_scene(depth_sparsity=0.6, seed=1)[0].depth
+    s2 = open_scene(depth_sparsity=0.6, seed=1)[0].depth
     np.testing.assert_array_equal(s1, s2)
     assert 0.5 < np.mean(s1[2:, 2:] == 0) < 0.7
 
@@ -143,14 +139,12 @@ def _not_rigid(s):
         ),
     ],
 )
-def test_bad_input(scene, corrupt, match):
-    corrupt(scene)
-    with pytest.raises(DatasetError, match=match):
-        open_dataset(scene, format="7scenes")
+def test_bad_input(rejects_corrupt, corrupt, match):
+    rejects_corrupt(corrupt, match)
 
 
-def test_bad_images(scene):
-    seq = open_dataset(scene, format="7scenes")
+def test_bad_images(scene, open_scene):
+    seq = open_scene()
     (scene / "frame-000006.color.png").write_bytes(b"garbage")
     with pytest.raises(DatasetError, match=r"cannot read image '.*frame-000006\.color\.png'"):
         seq[1]
@@ -164,10 +158,10 @@ def test_bad_images(scene):
         seq[3]
 
 
-def test_unknown_option(scene):
+def test_unknown_option(open_scene):
     with pytest.raises(DatasetError, match=r"format '7scenes': unknown config key 'dataset\.options\.colour_fx'.*"
                                             r"known keys here: color_intrinsics, depth_sparsity, intrinsics"):
-        open_dataset(scene, format="7scenes", colour_fx=530)
+        open_scene(colour_fx=530)
 
 
 # --- the real frames ------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from semslam.data.tum import TUM_CAMERAS, associate, interpolate_poses, read_tum
 from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, is_rigid, make_T, quat_to_rot, rot_to_quat
 
+FORMAT = "tum"
 W, H = 32, 24
 N = 6
 
@@ -66,13 +67,11 @@ def write_tum(folder: Path, n: int = N, gt: bool = True, rgb_ext: str = "png") -
     return folder
 
 
-@pytest.fixture
-def seq_dir(tmp_path) -> Path:
-    return write_tum(tmp_path / "rgbd_dataset_freiburg1_desk")
+SCENE = (write_tum, "rgbd_dataset_freiburg1_desk")  # the folder name says fr1
 
 
-def test_values_units_and_poses(seq_dir):
-    seq = open_dataset(seq_dir, format="tum")
+def test_values_units_and_poses(open_scene):
+    seq = open_scene()
     assert len(seq) == N and seq.has_poses
     intr = seq.intrinsics
     # the 640x480 calibration scaled to the 32x24 fixture
@@ -99,15 +98,15 @@ def test_values_units_and_poses(seq_dir):
     assert seq[1].timestamp - seq[0].timestamp == pytest.approx(1 / 30.0, abs=1e-5)
 
 
-def test_stride_max_frames_and_sparsity(seq_dir):
-    seq = open_dataset(seq_dir, format="tum", stride=2, max_frames=2)
+def test_stride_max_frames_and_sparsity(open_scene):
+    seq = open_scene(stride=2, max_frames=2)
     assert len(seq) == 2
     assert seq[1].depth[20, 20] == pytest.approx(1.2, abs=1e-4)  # raw frame 2
     np.testing.assert_allclose(seq.reference_poses()[1], _pose(2), atol=2e-3)
-    full = open_dataset(seq_dir, format="tum")[3].depth
-    a = open_dataset(seq_dir, format="tum", depth_sparsity=0.4, seed=7)[3].depth
-    b = open_dataset(seq_dir, format="tum", depth_sparsity=0.4, seed=7)[3].depth
-    c = open_dataset(seq_dir, format="tum", depth_sparsity=0.4, seed=8)[3].depth
+    full = open_scene()[3].depth
+    a = open_scene(depth_sparsity=0.4, seed=7)[3].depth
+    b = open_scene(depth_sparsity=0.4, seed=7)[3].depth
+    c = open_scene(depth_sparsity=0.4, seed=8)[3].depth
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     valid = full > 0
@@ -122,21 +121,21 @@ def test_without_groundtruth_has_no_poses(tmp_path):
     assert seq.intrinsics.fx == pytest.approx(TUM_CAMERAS["fr3"][0] / 20)
 
 
-def test_frames_without_a_pose_are_dropped(seq_dir):
-    gt = seq_dir / "groundtruth.txt"
+def test_frames_without_a_pose_are_dropped(scene, open_scene):
+    gt = scene / "groundtruth.txt"
     lines = gt.read_text().splitlines()
     # delete the ground truth around frame 2 (t0 + 2/30 = t0 + 0.0667 s): samples 5..9 -> nearest 30 ms away
     keep = [ln for k, ln in enumerate(lines) if not (2 + 5 <= k <= 2 + 9)]
     gt.write_text("\n".join(keep) + "\n")
-    seq = open_dataset(seq_dir, format="tum")
+    seq = open_scene()
     assert len(seq) == N - 1
     assert [round(f.depth[20, 20], 3) for f in seq] == [1.0, 1.1, 1.3, 1.4, 1.5]
 
 
-def test_association_bound(seq_dir):
+def test_association_bound(open_scene):
     # colour frames 5 ms from their depth: dropped when the bound is tighter than that
     with pytest.raises(DatasetError, match="no rgb.txt entry has a depth.txt entry within 0.001"):
-        open_dataset(seq_dir, format="tum", max_dt=0.001)
+        open_scene(max_dt=0.001)
 
 
 def test_associate_is_one_to_one():
@@ -184,14 +183,12 @@ def test_intrinsics_override_and_unknown_camera(tmp_path):
         (lambda d: next((d / "rgb").iterdir()).unlink(), r"cannot read image '.*rgb.*\.png' \(missing\)"),
     ],
 )
-def test_bad_input(seq_dir, corrupt, match):
-    corrupt(seq_dir)
-    with pytest.raises(DatasetError, match=match):
-        open_dataset(seq_dir, format="tum")
+def test_bad_input(rejects_corrupt, corrupt, match):
+    rejects_corrupt(corrupt, match)
 
 
-def test_unreadable_and_mismatched_images(seq_dir):
-    seq = open_dataset(seq_dir, format="tum")
+def test_unreadable_and_mismatched_images(open_scene):
+    seq = open_scene()
     bad = seq._rgb_paths[1]
     bad.write_bytes(b"not a png")
     with pytest.raises(DatasetError, match=f"cannot read image '{bad}'"):
@@ -202,13 +199,13 @@ def test_unreadable_and_mismatched_images(seq_dir):
         seq[2]
 
 
-def test_unknown_option(seq_dir):
+def test_unknown_option(open_scene):
     with pytest.raises(DatasetError, match=r"^dataset format 'tum': unknown config key 'dataset\.options\.strides'"):
-        open_dataset(seq_dir, format="tum", strides=2)
+        open_scene(strides=2)
     # a value of the wrong type is named too, on one line, before any file is read
     with pytest.raises(DatasetError, match=r"^dataset format 'tum': config key 'dataset\.options\.max_dt' must be a "
                                            r"number, got 'x'$"):
-        open_dataset(seq_dir, format="tum", max_dt="x")
+        open_scene(max_dt="x")
 
 
 def test_trajectory_reader_sorts(tmp_path):

@@ -29,32 +29,34 @@ def make_7scenes(folder: Path, n: int = 2) -> Path:
     return folder
 
 
+def write_frame(color: Path, depth: Path, depth_scale: float, color_scale: int = 1) -> None:
+    """One frame: black colour ``color_scale`` times the depth's H x W, and 1 m depth stored as raw =
+    metres * ``depth_scale`` (the folders are made)."""
+    for p in (color, depth):
+        p.parent.mkdir(parents=True, exist_ok=True)
+    write_rgb(color, np.zeros((color_scale * H, color_scale * W, 3), np.uint8))
+    write_depth(depth, np.ones((H, W), np.float32), depth_scale)
+
+
 def make_tum(folder: Path) -> Path:
-    (folder / "rgb").mkdir(parents=True)
-    (folder / "depth").mkdir()
-    write_rgb(folder / "rgb" / "1.0.png", np.zeros((H, W, 3), np.uint8))
-    write_depth(folder / "depth" / "1.01.png", np.ones((H, W), np.float32), 5000.0)
+    write_frame(folder / "rgb" / "1.0.png", folder / "depth" / "1.01.png", 5000.0)
     (folder / "rgb.txt").write_text("1.0 rgb/1.0.png\n")
     (folder / "depth.txt").write_text("1.01 depth/1.01.png\n")
     return folder
 
 
 def make_scannet(folder: Path) -> Path:
-    for sub in ("color", "depth", "pose"):
-        (folder / "frames" / sub).mkdir(parents=True)
+    frames = folder / "frames"
+    write_frame(frames / "color" / "0.jpg", frames / "depth" / "0.png", 1000.0, color_scale=2)
+    (frames / "pose").mkdir()
+    (frames / "pose" / "0.txt").write_text(EYE)
     (folder / "intrinsic").mkdir()
     (folder / "intrinsic" / "intrinsic_depth.txt").write_text("7 0 3.5 0\n0 7 2.5 0\n0 0 1 0\n0 0 0 1\n")
-    write_rgb(folder / "frames" / "color" / "0.jpg", np.zeros((2 * H, 2 * W, 3), np.uint8))
-    write_depth(folder / "frames" / "depth" / "0.png", np.ones((H, W), np.float32), 1000.0)
-    (folder / "frames" / "pose" / "0.txt").write_text(EYE)
     return folder
 
 
 def make_azure(folder: Path) -> Path:
-    (folder / "color").mkdir(parents=True)
-    (folder / "depth").mkdir()
-    write_rgb(folder / "color" / "00000.jpg", np.zeros((H, W, 3), np.uint8))
-    write_depth(folder / "depth" / "00000.png", np.ones((H, W), np.float32), 1000.0)
+    write_frame(folder / "color" / "00000.jpg", folder / "depth" / "00000.png", 1000.0)
     return folder
 
 

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import sys
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ipc_child_procs as child
@@ -18,17 +15,10 @@ from semslam.ipc.codec import decode, encode
 from semslam.ipc.errors import KeyframeMissingError, TransportError
 from semslam.ipc.keyframe_store import KeyframeStore, keyframe_arrays, read_keyframe
 from semslam.ipc.messages import KeyframeMsg
-from semslam.ipc.segment import list_segments, sweep_segments
+from semslam.ipc.segment import list_segments
 
 H, W = 480, 640
 KF_BYTES = 1024 + H * W * (3 + 4 + 4)  # header + rgb + depth + semantic (all 64-aligned at this size)
-
-
-@pytest.fixture
-def prefix():
-    p = f"sstest-{uuid.uuid4().hex[:8]}-"
-    yield p
-    sweep_segments(p)
 
 
 def _images(i: int):
@@ -99,26 +89,15 @@ def test_bad_images_are_rejected(prefix, tmp_path):
             KeyframeStore.attach(prefix, tmp_path).put(4, rgb, depth)
 
 
-def test_refs_travel_in_messages_and_resolve_in_another_process(prefix, tmp_path):
-    zctx = zmq.Context()
-    reply = zctx.socket(zmq.PULL)
-    reply.setsockopt(zmq.LINGER, 0)
-    reply.bind(f"ipc://{tmp_path}/reply")
+def test_refs_travel_in_messages_and_resolve_in_another_process(prefix, tmp_path, child_report):
     with KeyframeStore.create(prefix, tmp_path / "spill", ram_budget_bytes=KF_BYTES) as store:
         msgs = [
             encode(KeyframeMsg(i, 0, i / 30, np.eye(4), store.put(i, *_images(i)), {"fx": 525.0})) for i in range(2)
         ]
         assert store.location(0) == "disk" and store.location(1) == "shm"
-        p = mp.get_context("spawn").Process(target=child.read_keyframes, args=(msgs, f"ipc://{tmp_path}/reply"))
-        p.start()
-        try:
-            assert reply.poll(60000), "the child did not report"
-            sums = decode(reply.recv()).summary
-        finally:
-            p.join(30)
-            reply.close()
-            zctx.term()
-    assert p.exitcode == 0
+        report, exitcode = child_report.run(child.read_keyframes, msgs, child_report.endpoint("reply"))
+    assert exitcode == 0
+    sums = report.summary
     for i in range(2):
         expected = sum(float(a.astype(np.float64).sum()) for a in _images(i))
         assert sums[str(i)] == expected

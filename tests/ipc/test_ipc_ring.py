@@ -9,7 +9,6 @@ import signal
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -28,13 +27,6 @@ from semslam.ipc.segment import Segment, list_segments, segment_exists, sweep_se
 from semslam.ipc.shm import FrameRing
 
 H, W = 480, 640
-
-
-@pytest.fixture
-def prefix():
-    p = f"sstest-{uuid.uuid4().hex[:8]}-"
-    yield p
-    sweep_segments(p)  # whatever a failing test left
 
 
 def _frame(i: int, h: int = H, w: int = W, labels: bool = True) -> RGBDFrame:
@@ -140,35 +132,27 @@ def test_bad_frames_and_refs_are_rejected(prefix):
         FrameRing.attach(prefix + "absent")
 
 
-def test_ring_across_two_processes_over_zmq(prefix, tmp_path):
+def test_ring_across_two_processes_over_zmq(prefix, child_report):
     """Source here, reader in a spawned child: lossless (wait policy, 3 slots for 40 frames)."""
     n = 40
     ring = FrameRing.create(prefix + "ring", 3, H, W, with_labels=True, policy="wait", wait_timeout_s=60)
-    zctx = zmq.Context()
-    push, reply = zctx.socket(zmq.PUSH), zctx.socket(zmq.PULL)
-    for s in (push, reply):
-        s.setsockopt(zmq.LINGER, 0)
-    push.bind(f"ipc://{tmp_path}/frames")
-    reply.bind(f"ipc://{tmp_path}/reply")
-    p = mp.get_context("spawn").Process(
-        target=child.ring_reader, args=(ring.name, f"ipc://{tmp_path}/frames", f"ipc://{tmp_path}/reply", n)
-    )
-    p.start()
-    try:
+    push = child_report.socket(zmq.PUSH, "frames")
+
+    def send_frames():
         for i in range(n):
-            msg = frame_to_message(_frame(i), ring)
-            push.send(encode(msg))
-        assert reply.poll(60000), "the reader child did not report"
-        stats = decode(reply.recv()).values
+            push.send(encode(frame_to_message(_frame(i), ring)))
+
+    try:
+        report, exitcode = child_report.run(
+            child.ring_reader, ring.name, child_report.endpoint("frames"), child_report.endpoint("reply"), n,
+            parent=send_frames, what="the reader child",
+        )
     finally:
-        p.join(30)
-        push.close()
-        reply.close()
-        zctx.term()
         ring.close()
         ring.unlink()
+    stats = report.values
     assert stats["good"] == n and stats["bad"] == 0
-    assert p.exitcode == 0
+    assert exitcode == 0
     assert not list_segments(prefix)
 
 

@@ -33,7 +33,7 @@ from semslam.ipc.messages import (
     PoseUpdatesMsg,
     StatsMsg,
 )
-from semslam.keyframes.grid import budget_split, final_split
+from semslam.keyframes.grid import backfill_budget, budget_split, final_split
 from semslam.keyframes.manager import KeyframeManagerCore, Routing
 from semslam.keyframes.subspace import key_id, parse_key_id
 from semslam.mapping.worker_core import TurnTable
@@ -124,17 +124,24 @@ class KeyframesNode(AppNode):
 
     def _budgets(self, routing: Routing) -> Dict[Tuple[int, WorkerKey], int]:
         """Iterations each live worker owes each fresh keyframe of ``routing.added``: the keyframe's
-        budget split by its pixels in each cube (only over the workers it goes to)."""
+        budget split by its pixels in each cube (only over the workers it goes to); and each
+        backfilled one, its pixels' part of a budget in the cube placed after it."""
         by_kf: Dict[int, List[WorkerKey]] = {}
         for wk, ids in routing.added.items():
             for k in ids:
                 if k in self.fresh and self._role(wk) not in self.retired:
                     by_kf.setdefault(k, []).append(wk)
         out = {}
+        per_kf = self.cfg.runtime.iterations_per_keyframe
         for k, wks in by_kf.items():
             shares = self.core.keyframe(k).shares
-            split = budget_split(self.cfg.runtime.iterations_per_keyframe, {wk: shares.get(wk[1], 0.0) for wk in wks})
+            split = budget_split(per_kf, {wk: shares.get(wk[1], 0.0) for wk in wks})
             out.update({(k, wk): n for wk, n in split.items()})
+        for wk, ids in routing.backfilled.items():
+            if self._role(wk) in self.retired:
+                continue
+            for k in ids:
+                out.setdefault((k, wk), backfill_budget(per_kf, self.core.keyframe(k).shares.get(wk[1], 0.0)))
         return out
 
     def _route(self, routing: Routing, new_kf: Optional[int] = None) -> None:

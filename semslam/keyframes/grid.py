@@ -175,6 +175,13 @@ def budget_split(total: int, shares: Dict[Tuple, float]) -> Dict[Tuple, int]:
     return {k: int(p) for k, p in zip(keys, parts)}
 
 
+def backfill_budget(total: int, share: float) -> int:
+    """Iterations a network placed after a keyframe is owed on it: the part of the keyframe's
+    ``total`` budget that its ``share`` of pixels in that cube would have bought (at least 1, so the
+    worker acknowledges it; 0 when keyframes buy nothing)."""
+    return max(1, int(round(total * max(share, 0.0)))) if total > 0 else 0
+
+
 def final_split(total: int, keyframes: Dict[Tuple, int], iterations: Dict[Tuple, int],
                 balance: float = 0.5) -> Dict[Tuple, int]:
     """The final refinement's ``total`` iterations per worker: ``1 - balance`` of it in proportion

@@ -75,6 +75,8 @@ class Routing:
     - ``unknown``: ids in a pose update or removal that the manager does not hold.
     - ``deferred``: new keyframes waiting for their map's grid to be placed (nothing to train yet).
     - ``nearest``: keyframes that saw nothing inside any cube and went to the nearest one.
+    - ``backfilled``: earlier keyframes given to a cube placed after them (also in ``added``): their
+      budget for that network is still owed, since they bought theirs before it existed.
     """
 
     added: Dict[WorkerKey, List[int]] = field(default_factory=dict)
@@ -85,10 +87,12 @@ class Routing:
     unknown: List[int] = field(default_factory=list)
     deferred: List[int] = field(default_factory=list)
     nearest: List[int] = field(default_factory=list)
+    backfilled: Dict[WorkerKey, List[int]] = field(default_factory=dict)
 
     def merge(self, other: "Routing") -> "Routing":
         """Append ``other``'s entries to this routing (in place) and return it."""
-        for mine, theirs in ((self.added, other.added), (self.updated, other.updated), (self.removed, other.removed)):
+        for mine, theirs in ((self.added, other.added), (self.updated, other.updated), (self.removed, other.removed),
+                             (self.backfilled, other.backfilled)):
             for wk, ids in theirs.items():
                 mine.setdefault(wk, []).extend(ids)
         self.start_workers.extend(w for w in other.start_workers if w not in self.start_workers)
@@ -219,6 +223,27 @@ class KeyframeManagerCore:
         info = self.atlas.map(rec.map_id)
         for key in sorted_keys(a.shares):
             self._assign(info, key, rec.id, routing)
+        if a.new_cubes:
+            self._backfill(rec, a.new_cubes, routing)
+
+    def _backfill(self, rec: KeyframeRecord, new_cubes: List[SubspaceKey], routing: Routing) -> None:
+        """Give the map's earlier keyframes that see the cubes ``rec`` just placed to them: a cube is
+        placed once enough surface lies outside the others, and the keyframes that saw that surface
+        first (the room the camera started in, seen across a door) must train its network too."""
+        grid, info = self.grid(rec.map_id), self.atlas.map(rec.map_id)
+        for kf_id in self.keyframe_ids(rec.map_id):
+            other = self._keyframes[kf_id]
+            if kf_id == rec.id or not other.subspaces:  # not yet routed: its own routing sees every cube
+                continue
+            a = grid.assign(other.ends_cam, other.T_world_cam, other.has_depth, learn=False)
+            gained = [k for k in new_cubes if k in a.shares and k not in other.subspaces]
+            if a.nearest or not gained:
+                continue
+            other.shares = a.shares
+            other.subspaces = other.subspaces | frozenset(gained)
+            for key in sorted_keys(gained):
+                self._assign(info, key, kf_id, routing)
+                _add(routing.backfilled, (rec.map_id, key), kf_id)
 
     def update_poses(self, updates: Mapping[int, np.ndarray]) -> Routing:
         """Apply new poses ``{kf id: (4, 4) T_world_cam}`` and re-assign the moved keyframes."""

@@ -11,7 +11,7 @@ import pytest
 from semslam.eval.heldout import clip_to_cube, composite_nearest, heldout_indices
 from semslam.eval.trajectory import read_tum
 from semslam.geometry import T_from_tum
-from semslam.keyframes.grid import budget_split, final_split
+from semslam.keyframes.grid import backfill_budget, budget_split, final_split
 from semslam.mapping.worker_core import StreamGate, TurnTable, WorkerSchedule
 from semslam_app import runfolder
 from semslam_app.supervisor import Action, Supervisor, mapper_role, parse_mapper_role
@@ -150,6 +150,12 @@ def test_turns_go_to_the_most_owed_and_none_starves():
     t.settle("a")
     t.retire("c")
     assert "c" not in t.turns()[1] and t.owed("a") == 0
+
+
+def test_backfill_budget_is_the_share_of_a_keyframe_budget():
+    assert backfill_budget(50, 0.3) == 15
+    assert backfill_budget(50, 0.001) == 1  # acknowledged after at least one step
+    assert backfill_budget(0, 0.5) == 0 and backfill_budget(50, 1.0) == 50
 
 
 def test_budget_split_adds_up_and_reaches_everyone():

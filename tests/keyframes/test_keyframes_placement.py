@@ -85,6 +85,30 @@ def test_a_row_of_rooms_gets_several_cubes_each_fed():
     assert split and all(abs(sum(s.values()) - 1.0) < 1e-9 for s in split)
 
 
+def test_a_cube_placed_late_gets_the_earlier_keyframes_that_see_it():
+    """The camera turns in one room, then walks down a corridor: the corridor's cube is placed only
+    once enough of it was seen, and the earlier keyframes that saw its far end go to it too."""
+    from semslam.keyframes.manager import Routing
+
+    lo, hi = (-2.4, -2.0, 0.0), (9.0, 2.0, 2.8)
+    poses = _orbit(12, (0.0, 0.0, 1.4)) + [_look([x, 0.0, 1.4], 0.0) for x in np.linspace(1.0, 7.0, 8)]
+    m = KeyframeManagerCore(KeyframesConfig())
+    routing, started = Routing(), {}
+    for k, T in enumerate(poses):
+        r = m.add_keyframe(k, 0, float(k), T, INTR, _box_depth(T, lo, hi))
+        started.update({wk: k for wk in r.start_workers})
+        routing.merge(r)
+    late = (0, (1, 0, 0))
+    assert late in started and started[late] > 10  # placed during the walk, not at the start
+    early = [k for k in m.keyframes_of(*late) if k < started[late]]
+    assert early and routing.backfilled[late] == early
+    assert all(m.keyframe(k).shares[late[1]] > 0 for k in early)
+    assert all(abs(sum(m.keyframe(k).shares.values()) - 1.0) < 1e-9 for k in early)
+    # each keyframe is sent to each worker once
+    assert all(len(ids) == len(set(ids)) for ids in routing.added.values())
+    assert sorted(routing.added[late]) == m.keyframes_of(*late)
+
+
 def _wall(x0, x1, y, z0=0.0, z1=2.8, step=0.05):
     """Points ``(N, 3)`` of the wall patch x in [x0, x1], z in [z0, z1] at ``y``."""
     x, z = np.meshgrid(np.arange(x0, x1, step), np.arange(z0, z1, step))

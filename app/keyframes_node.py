@@ -155,6 +155,9 @@ class KeyframesNode(AppNode):
                 self.told_nearest.add(m)
                 self._log(f"map {m}: keyframe {k} sees nothing inside any subspace: it goes to the nearest one "
                           "(said once per map)")
+        for wk, ids in sorted(routing.backfilled.items()):
+            self._log(f"map {wk[0]}: subspace {key_id(wk[1])} placed after {len(ids)} keyframes that see it: "
+                      "they go to it too")
         budgets = self._budgets(routing)
         for (k, wk), n in budgets.items():
             self.assigned[(k, self._role(wk))] = n

@@ -3,7 +3,9 @@
 Training uses depth-guided sampling (uniform samples plus a band around the measured depth;
 uniform only where the depth is invalid). Rendering from an arbitrary pose must not use any
 measured depth: ``surface_guided_samples`` finds the first zero crossing of the SDF on a coarse
-uniform march and then samples a band around it.
+uniform march and then samples a band around it. Training without depth (``mapping.use_depth:
+false``) samples coarse to fine: ``hierarchical_samples`` draws importance samples from the NeuS
+weights of a stratified coarse pass (``sample_pdf``).
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ from __future__ import annotations
 from typing import Callable, Optional, Tuple
 
 import torch
+
+from semslam.render.neus import render_weights
 
 
 def ray_box_exit(
@@ -153,3 +157,68 @@ def surface_guided_samples(
     """
     t_hit, hit = march(sdf_fn, origins, dirs, near, far, n_coarse, surface_eps, max_points)
     return band_samples(t_hit, hit, near, far, n_fine, band), hit
+
+
+def sample_pdf(
+    bins: torch.Tensor,
+    weights: torch.Tensor,
+    n: int,
+    perturb: bool = True,
+    generator: Optional[torch.Generator] = None,
+    eps: float = 1e-5,
+) -> torch.Tensor:
+    """``n`` samples ``(N, n)`` per ray by inverse transform sampling of a piecewise-constant pdf.
+
+    ``bins: (N, K+1)`` sorted bin edges along each ray, ``weights: (N, K)`` >= 0 the (unnormalised)
+    mass of each bin. Each bin gets ``eps`` more mass, so a ray whose weights are all 0 (a field
+    with no surface yet) samples its range uniformly. ``u`` is stratified (one random draw per
+    ``1/n`` of the CDF with ``perturb``, their centres without), so the samples come out sorted.
+    No gradient flows to ``weights`` or ``bins`` (the samples are positions, not parameters).
+    """
+    bins, weights = bins.detach(), weights.detach()
+    rays, k = weights.shape
+    w = weights.clamp_min(0.0) + eps
+    cdf = torch.cumsum(w / w.sum(-1, keepdim=True), -1)
+    cdf = torch.cat([torch.zeros_like(cdf[:, :1]), cdf], -1)  # (N, K+1), 0 .. 1
+    cdf[:, -1] = 1.0  # exactly: a draw near 1 must not fall past the last edge by rounding
+    base = torch.arange(n, dtype=bins.dtype, device=bins.device)
+    if perturb:
+        jitter = torch.rand(rays, n, dtype=bins.dtype, device=bins.device, generator=generator)
+    else:
+        jitter = torch.full((rays, n), 0.5, dtype=bins.dtype, device=bins.device)
+    u = ((base + jitter) / n).contiguous()
+    hi = torch.searchsorted(cdf, u, right=True).clamp(1, k)  # the bin [hi - 1, hi] holding u
+    lo = hi - 1
+    c0, c1 = cdf.gather(1, lo), cdf.gather(1, hi)
+    b0, b1 = bins.gather(1, lo), bins.gather(1, hi)
+    frac = ((u - c0) / (c1 - c0).clamp_min(1e-12)).clamp(0.0, 1.0)
+    return b0 + frac * (b1 - b0)
+
+
+def hierarchical_samples(
+    t_coarse: torch.Tensor,
+    sdf_coarse: torch.Tensor,
+    s: torch.Tensor | float,
+    n_importance: int,
+    perturb: bool = True,
+    generator: Optional[torch.Generator] = None,
+) -> torch.Tensor:
+    """Coarse-to-fine samples ``(N, S + n_importance)``, sorted, for rays without measured depth.
+
+    ``t_coarse: (N, S)`` sorted coarse samples (stratified over each ray's range) and
+    ``sdf_coarse: (N, S)`` the SDF there (a no-grad pass); ``s`` the NeuS sharpness. The NeuS
+    weights of the coarse intervals ``[t_i, t_{i+1}]`` are the pdf that ``n_importance`` more samples
+    are drawn from (``sample_pdf``), so they gather where the coarse pass sees the first surface;
+    the union is returned (the coarse samples keep the rest of the ray, and its free space, seen).
+    Everything is detached: the samples are positions to render at.
+    """
+    if t_coarse.ndim != 2 or t_coarse.shape != sdf_coarse.shape or t_coarse.shape[1] < 2:
+        raise ValueError(f"hierarchical_samples expects t_coarse and sdf_coarse of one shape (N, S>=2), got "
+                         f"{tuple(t_coarse.shape)} and {tuple(sdf_coarse.shape)}")
+    t_coarse = t_coarse.detach()
+    if n_importance < 1:
+        return t_coarse
+    s = s.detach() if isinstance(s, torch.Tensor) else s
+    w = render_weights(sdf_coarse.detach(), s)  # (N, S-1)
+    fine = sample_pdf(t_coarse, w, n_importance, perturb, generator)
+    return torch.sort(torch.cat([t_coarse, fine], -1), -1).values

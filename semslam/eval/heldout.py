@@ -6,7 +6,9 @@ the networks that answer for what it sees, the renders are composited per pixel 
 surface, and the composite is scored against the frame's colour, depth and labels.
 
 - depth L1 is pixel-weighted: the mean absolute error over every valid reference pixel of every
-  evaluated frame (a frame with more valid depth counts more);
+  evaluated frame (a frame with more valid depth counts more); with ``depth_align="scale"`` (a map
+  learnt without depth, whose scale nothing fixed) after one least-squares scale of the rendered
+  depth over all those pixels (``semslam.eval.image.fit_depth_scale``), reported as ``depth_scale``;
 - PSNR, SSIM and LPIPS are means over frames;
 - semantics: the rendered colours decode to labels by the nearest palette colour within
   ``max_distance``; one confusion matrix over all frames gives the scores. Reference ids beyond
@@ -21,11 +23,11 @@ by) is dropped (there it extrapolates from the few keyframes that reached over t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict, Iterable, List, Optional, Sequence
+from typing import Callable, Dict, Iterable, List, Literal, Optional, Sequence
 
 import numpy as np
 
-from semslam.eval.image import DepthError, depth_error_cm, lpips, psnr, ssim
+from semslam.eval.image import DepthError, depth_error_cm, fit_depth_scale, lpips, psnr, scaled_depth_l1_cm, ssim
 from semslam.eval.semantic import SemanticAccumulator
 from semslam.geometry import Intrinsics
 from semslam.semantics.palette import DEFAULT_MAX_DISTANCE, Palette
@@ -218,18 +220,26 @@ def _finite_or_none(x: float) -> Optional[float]:
 def evaluate_heldout(frames: Iterable[HeldoutFrame], renderers: Callable[[HeldoutFrame], Sequence[RenderFn]],
                      intrinsics: Intrinsics, scale: float = 1.0, palette: Optional[Palette] = None,
                      max_distance: float = DEFAULT_MAX_DISTANCE,
-                     on_frame: Optional[Callable[[HeldoutResult], None]] = None) -> Dict[str, object]:
+                     on_frame: Optional[Callable[[HeldoutResult], None]] = None,
+                     depth_align: Literal["none", "scale"] = "none") -> Dict[str, object]:
     """The ``heldout`` block: ``frames`` (the count scored), ``resolution [w, h]``, ``depth_l1_cm``
-    (pixel-weighted), ``psnr_db``, ``ssim``, ``lpips`` (means over frames; None where nothing was
-    measured) and ``semantic`` (total/class accuracy, mIoU, fwIoU in %, or None).
+    (pixel-weighted), ``depth_aligned`` (``depth_align``), ``psnr_db``, ``ssim``, ``lpips`` (means
+    over frames; None where nothing was measured) and ``semantic`` (total/class accuracy, mIoU,
+    fwIoU in %, or None). With ``depth_align="scale"`` also ``depth_scale`` (the least-squares
+    factor of the rendered depth, over every scored pixel of every frame) and
+    ``depth_l1_unaligned_cm``; ``depth_l1_cm`` is then measured after that scale.
 
     ``frames`` is read once, in order (a generator keeps one frame in memory at a time);
     ``renderers(frame)`` gives the render functions that may see it, a frame none renders is
     skipped. Images are scored at ``scale`` times the camera resolution (the reference resized to
     match). ``on_frame`` gets each frame's ``HeldoutResult`` (progress, image grids).
     """
+    if depth_align not in ("none", "scale"):
+        raise ValueError(f"depth_align must be 'none' or 'scale', got {depth_align!r}")
     intr = intrinsics.scaled(scale) if scale != 1.0 else intrinsics
     depth_sum, depth_px = 0.0, 0
+    # (rendered, reference) depth at every scored pixel, for the one scale fitted after the last frame
+    pairs: List[np.ndarray] = []
     psnrs: List[float] = []
     ssims: List[float] = []
     lpipss: List[float] = []
@@ -243,6 +253,9 @@ def evaluate_heldout(frames: Iterable[HeldoutFrame], renderers: Callable[[Heldou
         if res.depth_error.pixels:
             depth_sum += res.depth_error.mean_cm * res.depth_error.pixels
             depth_px += res.depth_error.pixels
+            if depth_align == "scale":
+                ok = res.depth > 0
+                pairs.append(np.stack([np.asarray(res.render["depth"], np.float32)[ok], res.depth[ok]]))
         psnrs.append(res.psnr_db)
         ssims.append(res.ssim)
         if res.lpips is not None:
@@ -253,10 +266,18 @@ def evaluate_heldout(frames: Iterable[HeldoutFrame], renderers: Callable[[Heldou
         if on_frame is not None:
             on_frame(res)
     mean = lambda v: _finite_or_none(float(np.mean(v))) if v else None  # noqa: E731
+    depth_l1 = _finite_or_none(depth_sum / depth_px) if depth_px else None
+    aligned: Dict[str, object] = {"depth_aligned": depth_align}
+    if depth_align == "scale":
+        pr, gt = np.concatenate(pairs, 1) if pairs else np.zeros((2, 0), np.float32)
+        s = fit_depth_scale(pr, gt)
+        aligned.update(depth_scale=_finite_or_none(s), depth_l1_unaligned_cm=depth_l1)
+        depth_l1 = _finite_or_none(scaled_depth_l1_cm(pr, gt, s)) if pairs and np.isfinite(s) else None
     return {
         "frames": used,
         "resolution": [intr.width, intr.height],
-        "depth_l1_cm": _finite_or_none(depth_sum / depth_px) if depth_px else None,
+        "depth_l1_cm": depth_l1,
+        **aligned,
         "psnr_db": mean(psnrs),
         "ssim": mean(ssims),
         "lpips": mean(lpipss),

@@ -251,3 +251,27 @@ def lpips(pred: np.ndarray, gt: np.ndarray, search_dirs: Optional[List[Path]] = 
     net = _lpips_net(str(paths["alexnet"]), str(paths["lin"]))
     to_t = lambda x: torch.from_numpy(x.astype(np.float32)).permute(2, 0, 1)[None]  # noqa: E731
     return net(to_t(p), to_t(g))
+
+
+def fit_depth_scale(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Least-squares scale ``s = argmin sum (s pred - gt)^2 = sum(pred gt) / sum(pred^2)`` over the
+    pixels where both ``pred`` and ``gt`` (any equal shapes, metres) are valid (> 0, finite): the
+    one factor that takes a map of unknown scale (mapped without depth, or from monocular poses)
+    to metres. NaN where no pixel is valid in both."""
+    p = np.asarray(pred, dtype=np.float64)
+    g = np.asarray(gt, dtype=np.float64)
+    _same_shape(p, g, "depth")
+    ok = np.isfinite(p) & np.isfinite(g) & (p > 0) & (g > 0)
+    den = float(np.square(p[ok]).sum())
+    return float((p[ok] * g[ok]).sum() / den) if den > 0 else float("nan")
+
+
+def scaled_depth_l1_cm(pred: np.ndarray, gt: np.ndarray, scale: float) -> float:
+    """Mean ``|scale * pred - gt|`` in cm over the pixels with ``gt > 0`` of ``pred, gt`` (equal
+    shapes, metres); a pixel where nothing was rendered (``pred = 0``) counts with its whole
+    reference depth, as in ``depth_error_cm``. NaN where no pixel has ``gt > 0``."""
+    p = np.asarray(pred, dtype=np.float64)
+    g = np.asarray(gt, dtype=np.float64)
+    _same_shape(p, g, "depth")
+    ok = g > 0
+    return float(np.abs(scale * p[ok] - g[ok]).mean() * 100.0) if ok.any() else float("nan")

@@ -4,7 +4,8 @@ The dataclass defaults are the ``cpu`` profile: small enough for tests and the d
 CPU. A profile is a named overlay of the size-dependent fields (grid, MLP widths, rays and samples
 per step) that differ from those defaults (``paper``: 16 levels x 2^19 entries x 2 features, the
 paper's network). ``profile: auto`` means ``paper`` on CUDA and ``cpu`` otherwise.
-``resolved(device)`` returns a copy with the profile concrete and its overlay applied.
+``resolved(device)`` returns a copy with the profile concrete and its overlay applied, and, with
+``use_depth: false``, the ``RGB_ONLY`` overlay too.
 """
 
 from __future__ import annotations
@@ -27,8 +28,25 @@ PROFILES: Dict[str, Dict[str, object]] = {
         "rays_per_step": 4096,
         "n_uniform": 32,
         "n_band": 32,
+        "n_coarse": 64,
+        "n_importance": 64,
     },
 }
+
+#: What ``use_depth: false`` (mapping from colour and semantics alone) changes from the dataclass
+#: defaults: the terms that need depth are off; the eikonal term, on samples along whole rays, is
+#: what keeps the SDF a distance (NeuS uses 0.1); the NeuS sharpness starts lower (NeuS starts at
+#: about 20), so the early, blurry weights reach surfaces a few centimetres from the samples.
+RGB_ONLY: Dict[str, object] = {
+    "w_depth": 0.0,
+    "w_sdf": 0.0,
+    "w_free_space": 0.0,
+    "w_eikonal": 0.1,
+    "sharpness": 20.0,
+}
+
+#: the loss terms that read depth: with ``use_depth: false`` they must be 0
+DEPTH_TERMS = ("w_depth", "w_sdf", "w_free_space")
 
 
 @dataclass
@@ -40,7 +58,8 @@ class MappingConfig:
     Co-SLAM/ESLAM-style SDF supervision on samples of rays with valid depth (``w_sdf``: SDF = depth - t
     within ``truncation`` of the surface; ``w_free_space``: SDF = ``truncation`` in front of it, both
     in units of the truncation), and a finite-difference eikonal term (``w_eikonal``) on samples near
-    the surface.
+    the surface. Without depth (``use_depth: false``): colour, semantic colour and the eikonal term on
+    samples along the whole rays only (``semslam.mapping.rgb_only``).
 
     Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
     newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight
@@ -128,6 +147,28 @@ class MappingConfig:
     w_eikonal: float = 0.0
     truncation: float = 0.06
 
+    # --- mapping without depth (use_depth: false) ----------------------------------------------
+    #: False: train from colour (and semantic colour) alone, never reading the keyframes' depth;
+    #: rays are sampled coarse to fine over the whole ray inside the bounds and ``RGB_ONLY`` applies
+    use_depth: bool = True
+    #: without depth: stratified SDF-only samples per ray over its range inside the bounds (no gradient)
+    n_coarse: int = 32
+    #: without depth: samples per ray drawn from the coarse pass's NeuS weights, rendered with the coarse ones
+    n_importance: int = 32
+    #: without depth: the field's first state. ``box``: ``init_iters`` steps fit its SDF to the inside of its
+    #: box less ``init_inset`` (``rgb_only.fit_inside_out``: cameras in free space, one surface per ray);
+    #: ``flat``: free space everywhere
+    rgb_only_init: Literal["box", "flat"] = "box"
+    init_iters: int = 300
+    #: the initial surface lies this far (m) inside the box's faces (see ``rgb_only.fit_inside_out``)
+    init_inset: float = 0.1
+    #: without depth: keyframe cameras are taken to be at least this far (m) from any surface, and the SDF
+    #: around them is held above it (``w_camera_clearance``; see ``rgb_only.camera_clearance_loss``)
+    camera_clearance: float = 0.1
+    w_camera_clearance: float = 1.0
+    #: eikonal points per iteration: near the measured surfaces with depth, among the rays' samples without
+    eikonal_points: int = 512
+
     # --- optimiser ------------------------------------------------------------------------------
     lr: float = 1e-2
     #: Adam rate of a per-keyframe pose correction (rotation vector and translation in the camera
@@ -167,7 +208,8 @@ class MappingConfig:
                      "render_band"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr"):
+        for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr",
+                     "camera_clearance", "w_camera_clearance", "init_inset"):
             if getattr(self, name) < 0:
                 raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.lr_decay_factor <= 1.0:
@@ -178,15 +220,29 @@ class MappingConfig:
             raise ValueError(f"mapping.semantic_robust_after must be >= 0, got {self.semantic_robust_after}")
         if self.lr_warmup_iters < 0 or self.lr_decay_iters < 1 or self.sharpness_iters < 1:
             raise ValueError("mapping.lr_warmup_iters must be >= 0 and lr_decay_iters, sharpness_iters >= 1")
+        if self.n_coarse < 2 or self.n_importance < 0 or self.eikonal_points < 1 or self.init_iters < 0:
+            raise ValueError("mapping.n_coarse must be >= 2, n_importance, init_iters >= 0 and eikonal_points >= 1")
+        if not self.use_depth and (self.edge_ray_fraction > 0 or self.mined_samples > 0):
+            raise ValueError(
+                "mapping.edge_ray_fraction and mined_samples read depth: they must be 0 with use_depth false")
         if self.render_coarse_samples < 2 or self.render_fine_samples < 2 or self.render_chunk < 1:
             raise ValueError("mapping.render_coarse_samples and render_fine_samples must be >= 2, render_chunk >= 1")
 
     def resolved(self, device: str) -> "MappingConfig":
         """Copy with ``profile`` concrete (``auto``: paper on a CUDA device, else cpu) and its overlay
-        applied to the fields still at their dataclass default (a value set to another one wins)."""
+        applied to the fields still at their dataclass default (a value set to another one wins);
+        with ``use_depth: false`` the ``RGB_ONLY`` overlay the same way, after which a depth term
+        still on (set explicitly) is a ``ValueError``."""
         profile = self.profile
         if profile == "auto":
             profile = "paper" if str(device).startswith("cuda") else "cpu"
         defaults = MappingConfig()
-        changes = {k: v for k, v in PROFILES[profile].items() if getattr(self, k) == getattr(defaults, k)}
-        return dataclasses.replace(self, profile=profile, **changes)
+        overlay = dict(PROFILES[profile])
+        if not self.use_depth:
+            overlay.update(RGB_ONLY)
+        changes = {k: v for k, v in overlay.items() if getattr(self, k) == getattr(defaults, k)}
+        out = dataclasses.replace(self, profile=profile, **changes)
+        on = [k for k in DEPTH_TERMS if getattr(out, k) > 0]
+        if not out.use_depth and on:
+            raise ValueError(f"mapping.{on[0]} needs depth: it must be 0 with use_depth false")
+        return out

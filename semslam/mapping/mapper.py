@@ -23,6 +23,12 @@ from semslam.field.field import FieldSpec, SemanticSDFField
 from semslam.field.hashgrid import HashGridSpec
 from semslam.geometry import Intrinsics, check_rigid
 from semslam.mapping.config import MappingConfig
+from semslam.mapping.rgb_only import (
+    compute_losses_without_depth,
+    fit_inside_out,
+    render_band,
+    samples_without_depth,
+)
 from semslam.render.image import RenderSettings, render_image
 from semslam.render.neus import render_rays
 from semslam.render.rays import image_directions, rays_from_pose
@@ -82,7 +88,7 @@ class StepStats:
 @dataclass
 class _Keyframe:
     rgb: torch.Tensor  # (H*W, 3) uint8
-    depth: torch.Tensor  # (H*W,) float32
+    depth: Optional[torch.Tensor]  # (H*W,) float32, None with cfg.use_depth false (never kept then)
     sem: Optional[torch.Tensor]  # (H*W, 3) uint8 or None
     T_world_cam: np.ndarray  # (4, 4) float64
     T_local_cam: torch.Tensor  # (4, 4) float32 on device
@@ -183,6 +189,8 @@ class Mapper:
         self._dirs_cam = image_directions(intrinsics, self.device)  # (H*W, 3)
         self._picked: List[_Keyframe] = []  # the last batch's keyframes (their pose corrections step)
         self._iterations = 0
+        #: a mapper without depth fits its geometric initialisation at its first step
+        self._init_pending = not self.cfg.use_depth and self.cfg.rgb_only_init == "box" and self.cfg.init_iters > 0
 
     def _make_adam(self, params) -> torch.optim.Optimizer:
         # eps as small as Instant-NGP's: hash entries see rare, tiny gradients.
@@ -207,6 +215,7 @@ class Mapper:
         if n < 0:
             raise ValueError(f"iterations must be >= 0, got {n}")
         self._iterations = int(n)
+        self._init_pending = False  # the weights come from elsewhere (a checkpoint): keep them
 
     @property
     def num_parameters(self) -> int:
@@ -221,16 +230,19 @@ class Mapper:
         self,
         kf_id: int,
         rgb: np.ndarray,
-        depth: np.ndarray,
+        depth: Optional[np.ndarray],
         T_world_cam: np.ndarray,
         semantic_rgb: Optional[np.ndarray] = None,
     ) -> None:
         """Add keyframe ``kf_id``: ``rgb (H, W, 3) uint8``, ``depth (H, W) float32`` metres (0 invalid),
-        ``T_world_cam (4, 4)``, ``semantic_rgb (H, W, 3) uint8`` (black = unknown) or None."""
+        ``T_world_cam (4, 4)``, ``semantic_rgb (H, W, 3) uint8`` (black = unknown) or None. With
+        ``cfg.use_depth`` false ``depth`` is neither read nor kept (None is fine)."""
         h, w = self.intrinsics.height, self.intrinsics.width
         if kf_id in self._keyframes:
             raise MapperError(f"keyframe {kf_id} is already in the map")
         rgb = np.asarray(rgb)
+        if not self.cfg.use_depth:
+            depth = np.zeros((h, w), np.float32)  # a stand-in for the checks below; dropped after them
         depth = np.asarray(depth)
         if rgb.shape != (h, w, 3) or rgb.dtype != np.uint8:
             raise MapperError(f"keyframe {kf_id}: rgb must be ({h}, {w}, 3) uint8, got {rgb.shape} {rgb.dtype}")
@@ -249,7 +261,7 @@ class Mapper:
         xi, pose_opt = self._new_pose_correction() if self.cfg.pose_lr > 0 and self._keyframes else (None, None)
         self._keyframes[kf_id] = _Keyframe(
             rgb=torch.from_numpy(np.ascontiguousarray(rgb).reshape(-1, 3)).to(dev),
-            depth=torch.from_numpy(d.reshape(-1)).to(dev),
+            depth=torch.from_numpy(d.reshape(-1)).to(dev) if self.cfg.use_depth else None,
             sem=(None if semantic_rgb is None
                  else torch.from_numpy(np.ascontiguousarray(semantic_rgb).reshape(-1, 3)).to(dev)),
             T_world_cam=T.copy(),
@@ -324,7 +336,9 @@ class Mapper:
 
     def sample_batch(self) -> Dict[str, torch.Tensor]:
         """One iteration's rays: ``origins, dirs (N, 3)`` local frame, ``rgb (N, 3)``, ``depth (N,)``,
-        ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples."""
+        ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples.
+        With ``cfg.use_depth`` false there is no ``depth`` (nor ``exits``) and ``t`` covers whole rays
+        (``semslam.mapping.rgb_only.samples_without_depth``)."""
         cfg = self.cfg
         kfs = self._pick_keyframes()
         self._picked = kfs
@@ -342,7 +356,8 @@ class Mapper:
             o_l.append(o)
             d_l.append(d)
             rgb_l.append(kf.rgb.index_select(0, idx))
-            dep_l.append(kf.depth.index_select(0, idx))
+            if cfg.use_depth:
+                dep_l.append(kf.depth.index_select(0, idx))
             if kf.sem is not None:
                 s = kf.sem.index_select(0, idx)
                 sem_l.append(s)
@@ -351,6 +366,12 @@ class Mapper:
                 sem_l.append(torch.zeros(m, 3, dtype=torch.uint8, device=self.device))
                 msk_l.append(torch.zeros(m, dtype=torch.bool, device=self.device))
         origins, dirs = torch.cat(o_l), torch.cat(d_l)
+        if not cfg.use_depth:  # no depth key at all: nothing downstream can read one
+            return {
+                "origins": origins, "dirs": dirs, "rgb": torch.cat(rgb_l).float() / 255.0,
+                "sem": torch.cat(sem_l).float() / 255.0, "sem_mask": torch.cat(msk_l),
+                "t": samples_without_depth(self.field, origins, dirs, self.sharpness().detach(), cfg, self._gen),
+            }
         depth = torch.cat(dep_l)
         near, far = ray_box_exit(origins.detach(), dirs.detach(), self.field.bounds_min, self.field.bounds_max)
         near = near.clamp_min(cfg.near)
@@ -394,6 +415,8 @@ class Mapper:
     def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Loss terms (0-d tensors, already weighted) and their sum under ``total``."""
         robust = self._iterations >= self.cfg.semantic_robust_after  # after the L2 warm start
+        if not self.cfg.use_depth:
+            return compute_losses_without_depth(self.field, self.sharpness(), batch, self.cfg, robust, self._gen)
         return compute_losses(self.field, self.sharpness(), batch, self.cfg, robust_semantics=robust)
 
     def step(self, n: int = 1) -> StepStats:
@@ -404,6 +427,10 @@ class Mapper:
             raise MapperError("the mapper has no keyframes to train on")
         t0 = time.perf_counter()
         self.field.train()
+        if self._init_pending:  # in the first step, so a caller's training time includes it
+            c = self.cfg
+            fit_inside_out(self.field, c.init_iters, 4 * c.rays_per_step, c.lr, c.init_inset, self._gen)
+            self._init_pending = False
         terms: Dict[str, torch.Tensor] = {}
         lr = self.cfg.lr
         samples = 0
@@ -434,8 +461,9 @@ class Mapper:
     # --- queries --------------------------------------------------------------------------------
     def render_settings(self) -> RenderSettings:
         c = self.cfg
+        band = c.render_band if c.use_depth else render_band(c.render_band, float(self.sharpness().detach()))
         return RenderSettings(
-            n_coarse=c.render_coarse_samples, n_fine=c.render_fine_samples, band=c.render_band,
+            n_coarse=c.render_coarse_samples, n_fine=c.render_fine_samples, band=band,
             near=c.near, chunk=c.render_chunk, guide_stride=c.render_guide_stride,
         )
 
@@ -567,7 +595,7 @@ def compute_losses(
     if cfg.w_eikonal > 0:
         # Points within the truncation band of a few hundred measured surfaces: enough for a regulariser.
         with torch.no_grad():
-            sel = valid.nonzero()[:512, 0]
+            sel = valid.nonzero()[: cfg.eikonal_points, 0]
             jitter = (torch.rand(sel.shape[0], device=depth.device) * 2.0 - 1.0) * cfg.truncation
             pts = batch["origins"][sel] + (depth[sel] + jitter)[:, None] * batch["dirs"][sel]
         if pts.shape[0] > 0:

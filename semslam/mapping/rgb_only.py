@@ -1,0 +1,184 @@
+"""Mapping without depth (``mapping.use_depth: false``): the paper's RGB-only extension.
+
+A training batch carries no depth at all (``Mapper.sample_batch`` leaves the key out, and a mapper
+in this mode keeps none of its keyframes' depth maps), so nothing here can read one. Each ray is
+sampled over its whole range inside the field's box, coarse to fine: a stratified no-grad SDF pass,
+then importance samples from that pass's NeuS weights (``hierarchical_samples``), rendered together.
+The losses are the depth mode's colour L1 and semantic colour terms, and an eikonal term on points
+drawn from the rays' samples: without depth nothing else says the field is a distance.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional
+
+import torch
+
+from semslam.field.field import SemanticSDFField
+from semslam.mapping.config import MappingConfig
+from semslam.render.neus import render_rays
+from semslam.render.sampling import hierarchical_samples, ray_box_exit, stratified
+
+
+def ray_range(field: SemanticSDFField, origins: torch.Tensor, dirs: torch.Tensor, near: float):
+    """``(t0, t1): (N,)`` the part of each ray ``origins, dirs: (N, 3)`` (local frame) inside the
+    field's box, starting at least ``near`` m in front of the camera (a ray that misses the box
+    gets a 1 mm range at its entry: its samples see the box's edge, nothing else)."""
+    t0, t1 = ray_box_exit(origins.detach(), dirs.detach(), field.bounds_min, field.bounds_max)
+    t0 = t0.clamp_min(near)
+    return t0, torch.maximum(t1, t0 + 1e-3)
+
+
+def render_band(band: float, s: float) -> float:
+    """Half-width (m) of the band rendered around a surface at NeuS sharpness ``s``: at least ``band``
+    and ``4 / s``, which holds about 96 % of a surface's weight (the logistic density of ``s x``).
+    Without depth the learnt sharpness stays low for long (tens per metre: weights centimetres to
+    decimetres wide), and a band narrower than them renders a surface as half transparent."""
+    return max(float(band), 4.0 / max(float(s), 1e-6))
+
+
+def samples_without_depth(
+    field: SemanticSDFField,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    s: torch.Tensor | float,
+    cfg: MappingConfig,
+    generator: Optional[torch.Generator] = None,
+) -> torch.Tensor:
+    """Sorted samples ``(N, cfg.n_coarse + cfg.n_importance)`` of rays ``origins, dirs: (N, 3)``:
+    ``n_coarse`` stratified over each ray's range in the box, whose SDF (no gradient) at sharpness
+    ``s`` gives the weights the ``n_importance`` others are drawn from."""
+    t0, t1 = ray_range(field, origins, dirs, cfg.near)
+    tc = stratified(t0, t1, cfg.n_coarse, True, generator)
+    with torch.no_grad():
+        pts = origins.detach()[:, None, :] + tc[..., None] * dirs.detach()[:, None, :]
+        sdf = field.sdf(pts.reshape(-1, 3)).view(tc.shape)
+    return hierarchical_samples(tc, sdf, s, cfg.n_importance, True, generator)
+
+
+def eikonal_along_rays(
+    field: SemanticSDFField,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    t: torch.Tensor,
+    n_points: int,
+    eps: float,
+    generator: Optional[torch.Generator] = None,
+) -> torch.Tensor:
+    """Mean ``(|grad f| - 1)^2`` (0-d) at ``n_points`` samples drawn uniformly from all of
+    ``t: (N, S)`` on rays ``origins, dirs: (N, 3)``: free space and surfaces alike, since without
+    depth nothing says where the surface is. The gradient is a central difference of about a
+    finest grid cell (the hash lookup gives no gradient to positions)."""
+    with torch.no_grad():
+        n, n_s = t.shape
+        flat = torch.randint(0, n * n_s, (min(n_points, n * n_s),), device=t.device, generator=generator)
+        ray = flat // n_s
+        pts = origins.detach()[ray] + t.detach().reshape(-1)[flat, None] * dirs.detach()[ray]
+    g = field.sdf_gradient(pts, eps)
+    return ((g.norm(dim=-1) - 1.0) ** 2).mean()
+
+
+def camera_clearance_loss(
+    field: SemanticSDFField,
+    origins: torch.Tensor,
+    clearance: float,
+    n_points: int,
+    generator: Optional[torch.Generator] = None,
+) -> torch.Tensor:
+    """Mean squared shortfall (0-d, in units of ``clearance``) of the SDF below ``clearance - r`` at
+    ``n_points`` points a distance ``r < clearance`` from the camera centres among ``origins: (N, 3)``.
+
+    A keyframe's camera is in free space, at least ``clearance`` m from any surface, and the SDF is
+    1-Lipschitz. Without depth nothing else says which side of a surface the cameras are on: the
+    colour loss alone can turn the whole box "inside" (negative), where NeuS renders any decrease of
+    the SDF as opaque, and paint each view onto a fog in front of its own camera (no zero level
+    anywhere). This pins the cameras outside."""
+    with torch.no_grad():
+        centres = torch.unique(origins.detach(), dim=0)
+        pick = torch.randint(0, centres.shape[0], (n_points,), device=origins.device, generator=generator)
+        v = torch.randn(n_points, 3, device=origins.device, generator=generator)
+        r = clearance * torch.rand(n_points, 1, device=origins.device, generator=generator)
+        pts = centres[pick] + r * v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        target = clearance - r[:, 0]
+    return (torch.relu(target - field.sdf(pts)) / clearance).pow(2).mean()
+
+
+def box_interior_sdf(points: torch.Tensor, bmin: torch.Tensor, bmax: torch.Tensor) -> torch.Tensor:
+    """Distance ``(N,)`` of ``points: (N, 3)`` inside the box ``[bmin, bmax]`` to its nearest face
+    (positive inside, negative outside): the SDF of a room whose walls are the box's faces."""
+    return torch.minimum(points - bmin, bmax - points).amin(-1)
+
+
+def fit_inside_out(
+    field: SemanticSDFField, iters: int, points: int, lr: float, inset: float,
+    generator: Optional[torch.Generator] = None,
+) -> float:
+    """Fit the field's SDF to ``box_interior_sdf`` of its own box less ``inset`` (``iters`` Adam steps of
+    an L1 loss on ``points`` uniform points each); returns the last mean error (m).
+
+    The geometric initialisation of a mapper without depth (NeuS and MonoSDF start from a sphere,
+    inside out for rooms): the cameras start in free space and every ray has one surface, the box's
+    face behind everything, that the colour loss then pulls to where the views agree. From a flat
+    field (no surface anywhere) the first surfaces grow wherever one view's colour is cheapest to
+    explain, mostly right in front of its camera. The surface starts ``inset`` m inside the faces: a
+    ray must cross it (turn opaque) before it leaves the box, or the colour loss settles for a
+    half-opaque film at the face (the SDF there tends to 0 but never changes sign, which rendering
+    from a new view, by the first zero crossing, does not see)."""
+    opt = torch.optim.Adam(field.parameters(), lr=lr, betas=(0.9, 0.99), eps=1e-15)
+    lo, hi = field.bounds_min, field.bounds_max
+    err = torch.zeros(())
+    for _ in range(iters):
+        p = lo + (hi - lo) * torch.rand(points, 3, device=lo.device, generator=generator)
+        err = (field.sdf(p) - (box_interior_sdf(p, lo, hi) - inset)).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        err.backward()
+        opt.step()
+    return float(err.detach())
+
+
+def semantic_error(pred: torch.Tensor, target: torch.Tensor, cfg: MappingConfig, robust: bool) -> torch.Tensor:
+    """Per-ray semantic colour error ``(N,)`` of ``pred, target: (N, 3)``: squared distance, or its
+    Geman-McClure form with ``cfg.semantic_loss == "robust"`` and ``robust`` (the depth mode's term)."""
+    err = ((pred - target) ** 2).sum(-1)
+    if cfg.semantic_loss == "robust" and robust:
+        c2 = cfg.semantic_robust_scale**2
+        err = err / (err + c2)
+    return err
+
+
+def compute_losses_without_depth(
+    field: SemanticSDFField,
+    s: torch.Tensor,
+    batch: Dict[str, torch.Tensor],
+    cfg: MappingConfig,
+    robust_semantics: bool = True,
+    generator: Optional[torch.Generator] = None,
+) -> Dict[str, torch.Tensor]:
+    """Weighted loss terms (0-d tensors) of a depth-free ``batch`` and their sum ``total``.
+
+    ``batch``: ``origins, dirs (N, 3)``, ``t (N, S)``, ``rgb, sem (N, 3)`` in [0, 1], ``sem_mask
+    (N,)``; a ``depth`` key is refused (this mode must not see one). Terms: ``color`` (L1 over all
+    rays), ``semantic`` (non-black pixels; L2 or robust as in the depth mode), ``eikonal``
+    (``eikonal_along_rays`` on ``cfg.eikonal_points`` of the batch's samples) and
+    ``camera_clearance`` (``camera_clearance_loss`` around the batch's camera centres)."""
+    if "depth" in batch:
+        raise ValueError("a batch without depth must not carry 'depth' (mapping.use_depth is false)")
+    has_sem = bool(cfg.w_semantic > 0) and bool(batch["sem_mask"].any())
+    r = render_rays(field, batch["origins"], batch["dirs"], batch["t"], s, semantics=has_sem,
+                    weight_threshold=cfg.head_weight_threshold)
+    terms: Dict[str, torch.Tensor] = {}
+    if cfg.w_color > 0:
+        terms["color"] = cfg.w_color * (r["rgb"] - batch["rgb"]).abs().mean()
+    if has_sem:
+        m = batch["sem_mask"]
+        err = semantic_error(r["sem"], batch["sem"], cfg, robust_semantics)
+        terms["semantic"] = cfg.w_semantic * (err * m).sum() / m.sum().clamp_min(1)
+    if cfg.w_eikonal > 0:
+        terms["eikonal"] = cfg.w_eikonal * eikonal_along_rays(
+            field, batch["origins"], batch["dirs"], batch["t"], cfg.eikonal_points, max(field.finest_cell_m, 1e-3),
+            generator)
+    if cfg.w_camera_clearance > 0 and cfg.camera_clearance > 0:
+        terms["camera_clearance"] = cfg.w_camera_clearance * camera_clearance_loss(
+            field, batch["origins"], cfg.camera_clearance, cfg.eikonal_points // 8, generator)
+    terms["total"] = sum(terms.values(), r["acc"].sum() * 0.0)
+    return terms

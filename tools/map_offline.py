@@ -11,6 +11,13 @@ frames, every ``--eval-every``-th of them (1 = all): rendered from their referen
 depth, compared with their colour, depth and labels. Writes into DIR: ``mesh.ply``,
 ``mesh_semantic.ply``, ``grid_XXXXXX.png`` (real vs rendered colour, depth, semantics),
 ``checkpoint.pt`` and ``metrics.json``.
+
+``--mapping use_depth=false`` maps from colour (and labels) alone: the mapper never gets the
+keyframes' depth, the mesh is culled by the keyframes' frusta only, and the held-out depth L1 is
+measured after a least-squares scale of the rendered depth (``heldout.depth_aligned: scale``, the
+factor in ``heldout.depth_scale``; about 1 with the metric reference poses used here). The field's
+box is the keyframes' observed bounds (from their depth, the one use of it: the box a user would
+give) unless ``--bounds`` gives it.
 """
 
 from __future__ import annotations
@@ -73,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rendered semantic colours farther than this from every palette colour are unknown "
                         "(semantics.max_distance, default %(default)s)")
     p.add_argument("--mesh-voxel", type=float, default=0.02, help="marching-cubes voxel in metres (default 0.02)")
+    p.add_argument("--bounds", default=None, metavar="X0,Y0,Z0,X1,Y1,Z1",
+                   help="the field's box in world metres (default: the keyframes' observed bounds)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--from-checkpoint", default=None, metavar="PATH",
@@ -162,7 +171,8 @@ def heldout_metrics(mapper: Mapper, ds, held: List[int], palette: Palette, sourc
         write_grid(Path(grids_dir) / f"grid_{res.frame.index:06d}.png", rows)
 
     block = evaluate_heldout(frames(), lambda fr: [render], ds.intrinsics, 1.0, palette if has_sem else None,
-                             max_distance, on_frame=on_frame)
+                             max_distance, on_frame=on_frame,
+                             depth_align="none" if mapper.cfg.use_depth else "scale")
     if bar is not None:
         bar.close()
     if not has_gt_labels:
@@ -187,6 +197,26 @@ def open_posed_dataset(args):
     if not ds.has_poses:
         raise DatasetError(f"dataset '{args.dataset}' has no reference poses: offline mapping needs them")
     return ds
+
+
+def require_depth(dataset: str, frame) -> None:
+    """A ``DatasetError`` naming ``dataset`` when ``frame`` (its first keyframe) has no valid depth
+    pixel: mapping with depth (``mapping.use_depth``, the default) cannot train on it."""
+    d = np.asarray(frame.depth)
+    if not np.any(np.isfinite(d) & (d > 0)):
+        raise DatasetError(f"dataset '{dataset}' has no depth in its first keyframe (frame {frame.index}): "
+                           "map it with --mapping use_depth=false")
+
+
+def parse_bounds(text: str) -> Tuple[np.ndarray, np.ndarray]:
+    """``"x0,y0,z0,x1,y1,z1"`` -> ``(bmin, bmax)``, each ``(3,)`` float64, with max > min."""
+    try:
+        v = np.array([float(x) for x in text.split(",")], dtype=np.float64)
+    except ValueError:
+        v = np.zeros(0)
+    if v.shape != (6,) or not np.all(np.isfinite(v)) or not np.all(v[3:] > v[:3]):
+        raise SemslamError(f"--bounds '{text}' must be six numbers X0,Y0,Z0,X1,Y1,Z1 with each max > min")
+    return v[:3], v[3:]
 
 
 def split_frames(n: int, keyframe_every: int, eval_every: int) -> Tuple[List[int], List[int]]:
@@ -237,8 +267,10 @@ def build_mapper(cfg: MappingConfig, args, intr, kf_idx: List[int], kf_frames, l
     """A mapper over the keyframes' observed bounds, holding every keyframe."""
     poses = np.stack([f.T_world_cam for f in kf_frames])
     depths = [f.depth for f in kf_frames]
-    margin = max(0.15, 2 * cfg.truncation)
-    bmin, bmax = observed_bounds(depths, poses, intr, margin=margin)
+    if args.bounds:
+        bmin, bmax = parse_bounds(args.bounds)
+    else:
+        bmin, bmax = observed_bounds(depths, poses, intr, margin=max(0.15, 2 * cfg.truncation))
     centre = 0.5 * (bmin + bmax)
     mapper = Mapper(cfg, intr, bmin, bmax, centre=centre, device=args.device, seed=args.seed)
     palette = labels.palette
@@ -247,7 +279,7 @@ def build_mapper(cfg: MappingConfig, args, intr, kf_idx: List[int], kf_frames, l
         lab = labels.source.labels(f)
         sem_rgb = palette.encode(np.clip(lab, 0, palette.num_classes - 1)) if lab is not None else None
         has_sem = has_sem or sem_rgb is not None
-        mapper.add_keyframe(i, f.rgb, f.depth, f.T_world_cam, sem_rgb)
+        mapper.add_keyframe(i, f.rgb, f.depth if cfg.use_depth else None, f.T_world_cam, sem_rgb)
     _log(f"bounds {np.round(bmin, 2).tolist()} .. {np.round(bmax, 2).tolist()}, profile {mapper.cfg.profile}, "
          f"{mapper.num_parameters} parameters, device {mapper.device}")
     return Scene(mapper, bmin, bmax, poses, depths, has_sem)
@@ -312,7 +344,9 @@ def write_meshes(scene: Scene, intr, palette: Palette, voxel: float, out_dir: Pa
     mapper = scene.mapper
     mesh = extract_mesh(mapper.sdf, scene.bmin, scene.bmax, voxel)
     if len(mesh.faces):
-        mesh = cull_outside_frusta(mesh, scene.poses, intr, depths=np.stack(scene.depths))
+        # without depth the map never saw it: cut to the frusta alone, not to the measured surfaces
+        depths = np.stack(scene.depths) if mapper.cfg.use_depth else None
+        mesh = cull_outside_frusta(mesh, scene.poses, intr, depths=depths)
     if len(mesh.faces):
         mesh_rgb = color_vertices(mesh, mapper.color)
         mesh_rgb.export(out_dir / "mesh.ply")
@@ -342,6 +376,8 @@ def metrics_block(args, mapper: Mapper, info, train_seconds: float, keyframes: i
         "run": {
             "dataset": str(args.dataset), "keyframe_every": args.keyframe_every, "eval_every": args.eval_every,
             "labels": args.labels, "threads": args.threads, "mesh_voxel_m": args.mesh_voxel,
+            "bounds": [np.round(mapper.bounds_min, 4).tolist(), np.round(mapper.bounds_max, 4).tolist()],
+            "bounds_from": "--bounds" if args.bounds else "observed depth",
             "heldout_indices": held, "mapping": to_dict(mapper.cfg),
         },
     }
@@ -361,6 +397,8 @@ def run(args) -> Dict:
     kf_idx, held = split_frames(len(ds), args.keyframe_every, args.eval_every)
     _log(f"{ds!r}: {len(kf_idx)} keyframes, {len(held)} held-out frames to evaluate")
     kf_frames = [ds[i] for i in kf_idx]
+    if cfg.use_depth:
+        require_depth(args.dataset, kf_frames[0])
     labels = label_setup(args, ds, kf_frames)
     scene = build_mapper(cfg, args, ds.intrinsics, kf_idx, kf_frames, labels)
     train_seconds = train(scene.mapper, args)  # the timed part
@@ -385,7 +423,8 @@ def main(argv=None) -> int:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     h = metrics["heldout"]
-    print(json.dumps({k: h[k] for k in ("frames", "depth_l1_cm", "psnr_db", "ssim")} | {
+    print(json.dumps({k: h.get(k) for k in ("frames", "depth_l1_cm", "depth_aligned", "depth_scale", "psnr_db",
+                                           "ssim")} | {
         "miou": (h["semantic"] or {}).get("miou"), "input_miou": (h["semantic_input_labels"] or {}).get("miou"),
         "mesh": metrics.get("mesh"), "map": metrics["map"], "train": metrics["train"]}))
     return 0

@@ -1,0 +1,216 @@
+"""Mapping without depth (``mapping.use_depth: false``): the switch, depth never read, the depth-free
+terms, and a tiny scene whose surface comes out of colour and labels alone."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from semslam.config.typed import from_dict
+from semslam.data.frame import RGBDFrame
+from semslam.geometry import Intrinsics, make_T
+from semslam.mapping.config import RGB_ONLY, MappingConfig
+from semslam.mapping.mapper import Mapper
+from semslam.mapping.rgb_only import camera_clearance_loss, compute_losses_without_depth, eikonal_along_rays
+
+REPO = Path(__file__).resolve().parents[2]
+INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
+
+
+def look_at(eye, target):
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0.0, -1.0, 0.0])
+    x = x / np.linalg.norm(x)
+    return make_T(np.stack([x, np.cross(z, x), z], 1), eye)
+
+
+def orbit(n, radius=0.7, height=0.1):
+    """``n`` cameras on a circle around the origin, looking at it."""
+    return [look_at(np.array([radius * np.cos(a), height, radius * np.sin(a)]), np.zeros(3))
+            for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]
+
+
+def textured_ball_room(T, half=1.0, r=0.35):
+    """Analytic colour, depth and semantic colour of a textured ball of radius ``r`` at the origin inside
+    a textured box room ``[-half, half]^3``, seen from ``T (4, 4)``. Colour without texture would
+    say nothing about where a surface is (only silhouettes would)."""
+    v, u = np.mgrid[0 : INTR.height, 0 : INTR.width].astype(np.float64)
+    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    dw = d @ T[:3, :3].T
+    o = T[:3, 3]
+    with np.errstate(divide="ignore"):
+        tb = np.min(np.where(dw > 0, (half - o) / dw, (-half - o) / dw), axis=1)
+    b = dw @ o
+    a = (dw * dw).sum(1)
+    disc = b * b - a * (o @ o - r * r)
+    ts = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    ts = np.where(ts > 0, ts, np.inf)
+    t = np.minimum(tb, ts)
+    p = o + t[:, None] * dw
+    ball = ts < tb
+    walls = 128 + 100 * np.sin(3 * p)
+    ball_tex = 128 + 100 * np.sin(10 * p[:, [1, 2, 0]] + 1.0)
+    rgb = np.where(ball[:, None], ball_tex, walls).clip(0, 255).astype(np.uint8)
+    sem = np.where(ball[:, None], [255, 0, 0], [0, 0, 255]).astype(np.uint8)
+    h, w = INTR.height, INTR.width
+    return rgb.reshape(h, w, 3), t.reshape(h, w).astype(np.float32), sem.reshape(h, w, 3)
+
+
+def rgb_cfg(**kw) -> MappingConfig:
+    base = dict(profile="cpu", use_depth=False, rays_per_step=256, hash_levels=8, hash_log2_table_size=12,
+                hash_finest_resolution=96, n_coarse=16, n_importance=16, lr_warmup_iters=10, recent_fraction=0.0,
+                render_coarse_samples=48, render_fine_samples=16)
+    base.update(kw)
+    return MappingConfig(**base)
+
+
+def test_the_switch_and_its_overlay():
+    cfg = from_dict(MappingConfig, {"use_depth": False}, prefix="mapping").resolved("cpu")
+    assert not cfg.use_depth
+    assert (cfg.w_depth, cfg.w_sdf, cfg.w_free_space) == (0.0, 0.0, 0.0)
+    assert cfg.w_eikonal == RGB_ONLY["w_eikonal"] > 0 and cfg.sharpness == RGB_ONLY["sharpness"]
+    # with depth nothing changes; a value set explicitly wins over the overlay
+    assert MappingConfig().resolved("cpu").w_depth == 1.0
+    assert MappingConfig(use_depth=False, w_eikonal=0.3).resolved("cpu").w_eikonal == 0.3
+    assert MappingConfig(use_depth=False, profile="paper").resolved("cpu").n_coarse == 64
+    # resolving twice changes nothing (a checkpoint's saved config resolves again on load)
+    assert cfg.resolved("cpu") == cfg
+    with pytest.raises(ValueError, match="w_depth needs depth"):
+        MappingConfig(use_depth=False, w_depth=0.5).resolved("cpu")
+    with pytest.raises(ValueError, match="edge_ray_fraction and mined_samples read depth"):
+        MappingConfig(use_depth=False, mined_samples=4)
+    for bad in (dict(n_coarse=1), dict(n_importance=-1), dict(eikonal_points=0), dict(camera_clearance=-0.1)):
+        with pytest.raises(ValueError):
+            MappingConfig(**bad)
+
+
+def test_depth_is_never_read():
+    """Keyframe depth filled with NaN (or None): nothing the mapper computes is NaN, no keyframe keeps
+    a depth map, a batch carries no depth, and the depth-free losses refuse one that does."""
+    torch.set_num_threads(1)
+    m = Mapper(rgb_cfg(), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+    for i, T in enumerate(orbit(3)):
+        rgb, _, sem = textured_ball_room(T)
+        m.add_keyframe(i, rgb, np.full(rgb.shape[:2], np.nan, np.float32) if i else None, T, sem)
+    assert all(kf.depth is None for kf in m._keyframes.values())
+    batch = m.sample_batch()
+    assert "depth" not in batch and "exits" not in batch
+    t = batch["t"]
+    assert t.shape == (256, 32) and bool((t[:, 1:] >= t[:, :-1]).all())
+    # the samples cover the rays inside the box (from the cameras at 0.7 m, at most ~3 m of ray)
+    assert float(t.min()) >= m.cfg.near and float(t.max()) < 3.2
+    st = m.step(5)
+    assert np.isfinite(st.loss) and set(st.terms) == {"color", "semantic", "eikonal", "camera_clearance"}
+    assert all(bool(torch.isfinite(p).all()) for p in m.field.parameters())
+    out = m.render(orbit(3)[0], normals=False)
+    assert all(np.isfinite(v).all() for v in out.values())
+    with pytest.raises(ValueError, match="must not carry 'depth'"):
+        compute_losses_without_depth(m.field, m.sharpness(), {**batch, "depth": torch.zeros(256)}, m.cfg)
+
+
+def test_eikonal_and_camera_clearance_terms_on_analytic_fields():
+    """The eikonal term is 0 on a distance field and 1 on twice one; the clearance term is 0 where the
+    SDF around each camera is at least its clearance (minus the distance to it) and large where the
+    camera is "inside" (negative SDF)."""
+    m = Mapper(rgb_cfg(), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+    o = torch.zeros(64, 3)
+    d = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    t = torch.linspace(0.1, 2.0, 20).repeat(64, 1)
+    m.field.sdf = lambda p: p[:, 2] - 1.0  # a plane: |grad| = 1
+    assert float(eikonal_along_rays(m.field, o, d, t, 300, 0.01)) == pytest.approx(0.0, abs=1e-6)
+    m.field.sdf = lambda p: 2.0 * (p[:, 2] - 1.0)
+    assert float(eikonal_along_rays(m.field, o, d, t, 300, 0.01)) == pytest.approx(1.0, rel=1e-4)
+    cams = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]).repeat_interleave(32, 0)
+    m.field.sdf = lambda p: torch.full_like(p[:, 0], 0.5)  # 0.5 m from anything
+    assert float(camera_clearance_loss(m.field, cams, 0.1, 64)) == 0.0
+    m.field.sdf = lambda p: torch.full_like(p[:, 0], -0.1)  # inside
+    assert float(camera_clearance_loss(m.field, cams, 0.1, 64)) >= 1.0
+    # a surface 5 cm from the first camera: a shortfall only there, only within its 10 cm
+    m.field.sdf = lambda p: (p - torch.tensor([0.05, 0.0, 0.0])).norm(dim=-1)
+    assert 0.0 < float(camera_clearance_loss(m.field, cams, 0.1, 64)) < 0.5
+
+
+def test_a_tiny_scene_gets_its_surface_from_colour_and_labels_alone():
+    """Eight views of a textured ball in a textured room, no depth: 300 iterations move the surface seen
+    at a held-out view's centre pixels from the initial box (the far wall) to the ball, and the SDF
+    has the right sign in front of the ball and inside it."""
+    torch.set_num_threads(1)
+    m = Mapper(rgb_cfg(), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+    for i, T in enumerate(orbit(8)):
+        rgb, _, sem = textured_ball_room(T)
+        m.add_keyframe(i, rgb, None, T, sem)
+    a = np.pi / 8  # between two keyframes
+    T_view = look_at(np.array([0.6 * np.cos(a), 0.0, 0.6 * np.sin(a)]), np.zeros(3))
+    _, depth, _ = textured_ball_room(T_view)
+    centre = (slice(16, 32), slice(22, 42))  # the ball, about 0.25 m away
+
+    def centre_error():
+        d = m.render(T_view, semantics=False, normals=False)["depth"]
+        e = np.where(d > 0, np.abs(d - depth), depth)  # no surface: the whole depth is the error
+        return float(e[centre].mean())
+
+    m.step(1)  # the inside-out initialisation and one iteration
+    before = centre_error()
+    m.step(300)
+    after = centre_error()
+    assert before > 0.8 and after < 0.1 and after < before / 8, (before, after)
+    dirs = np.stack([np.cos(np.linspace(0, 2 * np.pi, 8, endpoint=False)), np.zeros(8),
+                     np.sin(np.linspace(0, 2 * np.pi, 8, endpoint=False))], 1)
+    free, inside = m.sdf(0.55 * dirs), m.sdf(0.1 * dirs)  # between the cameras and the ball; in the ball
+    assert (free > 0).mean() >= 0.75 and (inside < 0).all(), (free, inside)
+
+
+def load_tool():
+    spec = importlib.util.spec_from_file_location("map_offline", REPO / "tools" / "map_offline.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class _NoDepth:
+    """A posed sequence whose depth is all zeros (a colour-only recording)."""
+
+    intrinsics = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
+    has_poses = True
+
+    def __len__(self):
+        return 20
+
+    def __getitem__(self, i):
+        return RGBDFrame(index=i, timestamp=float(i), rgb=np.zeros((48, 64, 3), np.uint8),
+                         depth=np.zeros((48, 64), np.float32), T_world_cam=np.eye(4))
+
+
+def test_map_offline_needs_depth_unless_told_otherwise(tmp_path, capsys, monkeypatch):
+    tool = load_tool()
+    monkeypatch.setattr(tool, "open_posed_dataset", lambda args: _NoDepth())
+    rc = tool.main(["--dataset", "mine/colour_only", "--output", str(tmp_path / "x"), "--no-progress"])
+    assert rc == 2
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("[map_offline]")]
+    assert len(err) == 1 and err[0].startswith("map_offline: error: dataset 'mine/colour_only' has no depth")
+    assert "use_depth=false" in err[0]
+    assert tool.parse_bounds("-1,-2,-3,1,2,3")[1].tolist() == [1.0, 2.0, 3.0]
+    for bad in ("1,2,3", "0,0,0,1,1,0", "a,b,c,d,e,f"):
+        with pytest.raises(Exception, match="--bounds"):
+            tool.parse_bounds(bad)
+
+
+@pytest.mark.slow
+def test_map_offline_without_depth_reports_a_scale_aligned_depth(tmp_path):
+    tool = load_tool()
+    out = tmp_path / "run"
+    rc = tool.main(["--dataset", "synthetic/small", "--minutes", "0.5", "--max-iterations", "30", "--output",
+                    str(out), "--eval-every", "25", "--grids", "0", "--mesh-voxel", "0.1", "--no-progress",
+                    "--mapping", "use_depth=false"])
+    assert rc == 0
+    import json
+
+    m = json.loads((out / "metrics.json").read_text())
+    h = m["heldout"]
+    assert h["depth_aligned"] == "scale" and "depth_scale" in h and "depth_l1_unaligned_cm" in h
+    assert m["run"]["mapping"]["use_depth"] is False and m["run"]["mapping"]["w_depth"] == 0.0

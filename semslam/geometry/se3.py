@@ -17,6 +17,17 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def look_at(eye: np.ndarray, target: np.ndarray, down=(0.0, -1.0, 0.0)) -> np.ndarray:
+    """``T_world_cam: (4, 4)`` of an OpenCV camera (x right, y down, z forward) at ``eye: (3,)``
+    looking at ``target: (3,)``; ``down: (3,)`` the world direction the image's x axis is square to
+    (x = z cross down)."""
+    z = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, np.asarray(down, np.float64))
+    x = x / np.linalg.norm(x)
+    return make_T(np.stack([x, np.cross(z, x), z], 1), eye)
+
+
 def invert_T(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid transforms ``T: (..., 4, 4)`` using the transpose of the rotation."""
     T = np.asarray(T, dtype=np.float64)

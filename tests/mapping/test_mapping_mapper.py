@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from semslam.config.typed import from_dict
 from semslam.errors import ConfigError, SemslamError
-from semslam.geometry import Intrinsics, make_T
+from semslam.geometry import Intrinsics, look_at, make_T
 from semslam.mapping.config import PROFILES, MappingConfig
 from semslam.mapping.mapper import (
     Mapper,
@@ -22,14 +22,6 @@ from semslam.mapping.mapper import (
 )
 
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
-
-
-def look_at(eye, target):
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, [0.0, -1.0, 0.0])
-    x = x / np.linalg.norm(x)
-    return make_T(np.stack([x, np.cross(z, x), z], 1), eye)
 
 
 def cast(T, half=1.0, c=np.zeros(3), r=0.35):

@@ -12,21 +12,13 @@ import torch
 
 from semslam.config.typed import from_dict
 from semslam.data.frame import RGBDFrame
-from semslam.geometry import Intrinsics, make_T
+from semslam.geometry import Intrinsics, look_at
 from semslam.mapping.config import RGB_ONLY, MappingConfig
 from semslam.mapping.mapper import Mapper
 from semslam.mapping.rgb_only import camera_clearance_loss, compute_losses_without_depth, eikonal_along_rays
 
 REPO = Path(__file__).resolve().parents[2]
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
-
-
-def look_at(eye, target):
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, [0.0, -1.0, 0.0])
-    x = x / np.linalg.norm(x)
-    return make_T(np.stack([x, np.cross(z, x), z], 1), eye)
 
 
 def orbit(n, radius=0.7, height=0.1):

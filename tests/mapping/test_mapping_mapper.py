@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -21,26 +24,15 @@ from semslam.mapping.mapper import (
     pose_correction,
 )
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ball_room import cast_ball_room
+
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
 
 
 def cast(T, half=1.0, c=np.zeros(3), r=0.35):
     """Analytic RGB-D-semantics of a ball inside a box room [-half, half]^3."""
-    v, u = np.mgrid[0 : INTR.height, 0 : INTR.width].astype(np.float64)
-    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones_like(u)], -1).reshape(-1, 3)
-    dw = d @ T[:3, :3].T
-    o = T[:3, 3]
-    with np.errstate(divide="ignore"):
-        tb = np.min(np.where(dw > 0, (half - o) / dw, (-half - o) / dw), axis=1)
-    oc = o - c
-    b = dw @ oc
-    a = (dw * dw).sum(1)
-    disc = b * b - a * (oc @ oc - r * r)
-    ts = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
-    ts = np.where(ts > 0, ts, np.inf)
-    t = np.minimum(tb, ts)
-    p = o + t[:, None] * dw
-    ball = ts < tb
+    t, p, ball = cast_ball_room(T, INTR, half, c, r)
     rgb = np.where(ball[:, None], [220, 60, 60], (128 + 100 * np.sin(3 * p)).clip(0, 255)).astype(np.uint8)
     sem = np.where(ball[:, None], [255, 0, 0], [0, 0, 255]).astype(np.uint8)
     sem[::7] = 0  # some unknown (black) pixels

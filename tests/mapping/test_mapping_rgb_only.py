@@ -4,6 +4,7 @@ terms, and a tiny scene whose surface comes out of colour and labels alone."""
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,9 @@ from semslam.mapping.mapper import Mapper
 from semslam.mapping.rgb_only import camera_clearance_loss, compute_losses_without_depth, eikonal_along_rays
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ball_room import cast_ball_room  # noqa: E402
+
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
 
 
@@ -31,20 +35,7 @@ def textured_ball_room(T, half=1.0, r=0.35):
     """Analytic colour, depth and semantic colour of a textured ball of radius ``r`` at the origin inside
     a textured box room ``[-half, half]^3``, seen from ``T (4, 4)``. Colour without texture would
     say nothing about where a surface is (only silhouettes would)."""
-    v, u = np.mgrid[0 : INTR.height, 0 : INTR.width].astype(np.float64)
-    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones_like(u)], -1).reshape(-1, 3)
-    dw = d @ T[:3, :3].T
-    o = T[:3, 3]
-    with np.errstate(divide="ignore"):
-        tb = np.min(np.where(dw > 0, (half - o) / dw, (-half - o) / dw), axis=1)
-    b = dw @ o
-    a = (dw * dw).sum(1)
-    disc = b * b - a * (o @ o - r * r)
-    ts = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
-    ts = np.where(ts > 0, ts, np.inf)
-    t = np.minimum(tb, ts)
-    p = o + t[:, None] * dw
-    ball = ts < tb
+    t, p, ball = cast_ball_room(T, INTR, half, np.zeros(3), r)
     walls = 128 + 100 * np.sin(3 * p)
     ball_tex = 128 + 100 * np.sin(10 * p[:, [1, 2, 0]] + 1.0)
     rgb = np.where(ball[:, None], ball_tex, walls).clip(0, 255).astype(np.uint8)

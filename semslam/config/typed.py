@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import re
 import types
 import typing
 from typing import Any, Dict, Optional, Type, TypeVar
@@ -14,6 +15,9 @@ from typing import Any, Dict, Optional, Type, TypeVar
 from semslam.errors import ConfigError
 
 T = TypeVar("T")
+
+#: a decimal number in exponent form without a dot, which YAML 1.1 leaves a string
+_FLOAT_LITERAL = re.compile(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+")
 
 #: Maps a dotted key path ("mapping.lr") to the file (or "--set") that set it, for error messages.
 Origins = Dict[str, str]
@@ -89,6 +93,9 @@ def _convert(value: Any, tp: Any, path: str, origins: Origins) -> Any:
             raise ConfigError(f"config key '{path}' must be an integer, got {value!r}{_where(path, origins)}")
         return value
     if tp is float:
+        if isinstance(value, str) and _FLOAT_LITERAL.fullmatch(value.strip()):
+            # YAML 1.1 (PyYAML) reads ``3e-4`` and ``1e5`` (no dot) as strings
+            return float(value)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"config key '{path}' must be a number, got {value!r}{_where(path, origins)}")
         return float(value)

@@ -73,3 +73,13 @@ def test_saved_config_reloads_identically(tmp_path):
     cfg = load_config(overrides=["seed=11", "dataset.stride=3"])
     save_config(cfg, tmp_path / "config.yaml")
     assert load_config(tmp_path / "config.yaml") == cfg
+
+
+def test_exponent_numbers_without_a_dot_are_numbers(tmp_path):
+    # PyYAML (YAML 1.1) reads "3e-4" as a string; a user writes it in a file or in --set alike
+    (tmp_path / "lr.yaml").write_text("inherit_from: base\nmapping:\n  lr: 2e-3\n")
+    cfg = load_config(tmp_path / "lr.yaml", overrides=["mapping.pose_lr=3e-4"])
+    assert cfg.mapping.lr == pytest.approx(2e-3)
+    assert cfg.mapping.pose_lr == pytest.approx(3e-4)
+    with pytest.raises(ConfigError, match="mapping.lr.*number"):
+        load_config(overrides=["mapping.lr=3e"])

@@ -198,6 +198,9 @@ class MapperNode(AppNode):
                 self.sched.unpark()
             elif msg.command == "finish":
                 self.sched.finish(msg.iterations)
+                # the stream has ended: every keyframe alike from now on (half the final refinement on
+                # the last few keyframes left the rest of the map under-trained)
+                self.mapper.recent_fraction = 0.0
                 self.done_sent = False
             elif msg.command == "retire":
                 self.retiring = True

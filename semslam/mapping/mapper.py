@@ -203,6 +203,9 @@ class Mapper:
         self._dirs_cam = image_directions(intrinsics, self.device)  # (H*W, 3)
         self._picked: List[_Keyframe] = []  # the last batch's keyframes (their pose corrections step)
         self._iterations = 0
+        #: share of keyframe picks from the ``cfg.recent_window`` newest (``cfg.recent_fraction``);
+        #: a caller sets 0 once no keyframe will come (the final refinement: newest means nothing then)
+        self.recent_fraction = self.cfg.recent_fraction
         #: a mapper without depth fits its geometric initialisation at its first step
         self._init_pending = not self.cfg.use_depth and self.cfg.rgb_only_init == "box" and self.cfg.init_iters > 0
 
@@ -350,7 +353,7 @@ class Mapper:
 
     def _pick_keyframes(self) -> List[_Keyframe]:
         ids = self.keyframe_ids
-        p = keyframe_weights(len(ids), self.cfg.recent_window, self.cfg.recent_fraction)
+        p = keyframe_weights(len(ids), self.cfg.recent_window, self.recent_fraction)
         k = self.cfg.keyframes_per_step
         picks = self._rng.choice(len(ids), size=k, p=p, replace=True)
         return [self._keyframes[ids[i]] for i in picks]

@@ -155,6 +155,14 @@ def test_recent_keyframes_are_picked_more_often():
         counts[k] = counts.get(k, 0) + 1
     assert counts[5] + counts[4] > 0.75 * 600
     assert counts.get(0, 0) > 0
+    # once the stream has ended (the app's final refinement) every keyframe is picked alike
+    m.recent_fraction = 0.0
+    counts = {}
+    for _ in range(600):
+        kf = m._pick_keyframes()[0]
+        k = [i for i in ids if m._keyframes[i] is kf][0]
+        counts[k] = counts.get(k, 0) + 1
+    assert counts[5] + counts[4] < 0.45 * 600 and min(counts.get(k, 0) for k in ids) > 50
 
 
 def test_tiny_scene_converges_and_renders():

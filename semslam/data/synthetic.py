@@ -9,7 +9,11 @@ Variants (``synthetic/<name>``):
 - ``small``: the same room and orbit (one revolution, no second pass) at 320x240, 60 frames (fast,
   for tests);
 - ``apartment``: three rooms in a row (15 x 5 x 2.8 m) joined by doorways, 640x480, 900 frames on
-  a 27 m closed walk through all of them (spans several 5 m subspaces).
+  a 27 m closed walk through all of them (spans several 5 m subspaces);
+- ``room0_loss``: room0's room and orbit (1.3 revolutions) over 400 frames, with the lens covered
+  for frames 80-179 (3.3 s: a uniform near-black image, no valid depth, unknown labels) while the
+  camera goes on along the orbit: tracking is lost, a second map starts on ground not seen before,
+  and the orbit then comes back over the first map's ground (a tracker's map merge).
 
 A generated scene folder is in the Replica layout (``results/frame%06d.jpg``,
 ``results/depth%06d.png`` / 6553.5, ``traj.txt``, ``cam_params.json``,
@@ -61,6 +65,8 @@ GENERATOR_VERSION = "2"
 DEPTH_SCALE = 6553.5
 #: the largest depth a 16-bit PNG at DEPTH_SCALE holds; farther is stored as 0 (invalid)
 MAX_DEPTH = 65535.0 / DEPTH_SCALE
+#: the colour of a covered frame's every pixel (a lens covered by a hand: near-black, uniform)
+COVERED_RGB = 8
 #: minimum distance from the camera path to any surface (checked when the poses are built)
 MIN_CLEARANCE = 0.5
 #: triangles of flat faces are split to at most this edge length (m) so hidden parts can be cut
@@ -85,10 +91,18 @@ class Variant:
     path: str
     #: orbit only: the fraction of a revolution flown again after the start (see orbit_path)
     overlap: float = 0.0
+    #: frames ``covered_start .. covered_start + covered_frames - 1`` are covered (``covered_view``):
+    #: the camera goes on along its path but sees nothing (a tracking loss)
+    covered_start: int = 0
+    covered_frames: int = 0
 
     @property
     def intrinsics(self) -> Intrinsics:
         return Intrinsics(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy, width=self.width, height=self.height)
+
+    def is_covered(self, index: int) -> bool:
+        """Whether frame ``index`` is one of the covered (blank) frames."""
+        return self.covered_start <= int(index) < self.covered_start + self.covered_frames
 
 
 VARIANTS: Dict[str, Variant] = {
@@ -97,6 +111,13 @@ VARIANTS: Dict[str, Variant] = {
     "room0": Variant("room0", "room", 640, 480, 525.0, 525.0, 319.5, 239.5, 300, "orbit", overlap=0.3),
     "small": Variant("small", "room", 320, 240, 262.5, 262.5, 159.5, 119.5, 60, "orbit"),
     "apartment": Variant("apartment", "apartment", 640, 480, 525.0, 525.0, 319.5, 239.5, 900, "corridor"),
+    # a tracking loss: ORB-SLAM3 (RGB-D) relocalises in its map for 3 s of timestamps after losing
+    # track and only then starts a new map, so the cover lasts longer (100 frames, 3.3 s at 30 Hz)
+    # and no textured frame goes untracked; the orbit moves 117 degrees meanwhile, so the new map
+    # starts on ground the first did not see (frames 0-79 saw 94 degrees of the orbit), and reaches
+    # the first map's ground at frame 307 (the start) with about 90 frames left for the merge
+    "room0_loss": Variant("room0_loss", "room", 640, 480, 525.0, 525.0, 319.5, 239.5, 400, "orbit", overlap=0.3,
+                          covered_start=80, covered_frames=100),
 }
 
 
@@ -190,6 +211,13 @@ class SyntheticScene:
         """Ray-cast one view: ``rgb``, ``depth`` (z, metres), ``semantic``, ``instance``."""
         return render_view(self.primitives, intrinsics or self.intrinsics, T_world_cam)
 
+    def frame_view(self, index: int, T_world_cam: np.ndarray) -> Dict[str, np.ndarray]:
+        """What the camera records at frame ``index`` from pose ``T_world_cam``: ``render``, or the
+        ``covered_view`` of a covered frame."""
+        if self.variant.is_covered(index):
+            return covered_view(self.intrinsics)
+        return self.render(T_world_cam)
+
     def mesh(self) -> trimesh.Trimesh:
         """The exact surface of the free space as one mesh: every primitive's visible faces
         (parts hidden by a touching solid are cut at ``MESH_MAX_EDGE`` granularity), with
@@ -241,6 +269,19 @@ class SyntheticScene:
             "depth_scale": DEPTH_SCALE,
             "primitives": [p.to_dict() for p in self.primitives],
         }
+
+
+def covered_view(intrinsics: Intrinsics) -> Dict[str, np.ndarray]:
+    """A covered lens: ``rgb (H, W, 3) uint8`` uniform ``COVERED_RGB`` (no corner for a feature
+    detector), ``depth (H, W) float32`` all 0 (invalid), ``semantic`` / ``instance (H, W)`` all 0
+    (unknown), the dtypes of ``render_view``."""
+    H, W = intrinsics.height, intrinsics.width
+    return {
+        "rgb": np.full((H, W, 3), COVERED_RGB, dtype=np.uint8),
+        "depth": np.zeros((H, W), dtype=np.float32),
+        "semantic": np.zeros((H, W), dtype=np.int32),
+        "instance": np.zeros((H, W), dtype=np.int32),
+    }
 
 
 def class_palette() -> np.ndarray:
@@ -301,7 +342,7 @@ def _render_frames(
     seed = sc.seed
     out = Path(folder)
     for i in indices:
-        view = sc.render(poses[i])
+        view = sc.frame_view(i, poses[i])
         depth = view["depth"]
         depth[depth >= MAX_DEPTH] = 0.0
         depth = noise.apply(depth, (seed, int(i), 7))

@@ -309,3 +309,47 @@ def test_cache_key_follows_the_code_not_its_layout(monkeypatch, tmp_path):
     assert digest_of(tmp_path) == base
     target.write_text(target.read_text() + "\nEXTRA = 1\n")
     assert digest_of(tmp_path) != base
+
+
+def test_room0_loss_covers_a_stretch_of_the_orbit(tmp_path):
+    """``room0_loss``: room0's orbit over 400 frames with frames 80-179 covered (blank image, no
+    depth, unknown labels) while the camera goes on, written and read back like any frame."""
+    from semslam.data.io import read_depth, read_labels, read_rgb
+    from semslam.data.synthetic import COVERED_RGB, DEPTH_SCALE, _render_frames, cache_key
+
+    assert "room0_loss" in known_scenes()
+    sc = SyntheticScene("room0_loss")
+    v = sc.variant
+    assert (v.covered_start, v.covered_frames, v.frames) == (80, 100, 400)
+    # longer than ORB-SLAM3's 3 s of relocalisation attempts at 30 Hz
+    assert v.covered_frames / 30.0 > 3.0
+    covered = [i for i in range(v.frames) if v.is_covered(i)]
+    assert covered == list(range(80, 180))
+    poses = sc.poses()
+    # the reference keeps every frame: the camera moves on along room0's orbit while covered
+    np.testing.assert_allclose(poses, orbit_path(400, overlap=0.3), atol=1e-12)
+    assert np.linalg.norm(poses[179, :3, 3] - poses[80, :3, 3]) > 0.5
+    # after the cover the orbit comes back over the start (the first map's ground)
+    r = loop_return_index(400, 0.3)
+    assert 180 + 60 < r < 400 - 60
+    assert cache_key("room0_loss") != cache_key("room0") and cache_key("room0_loss") == cache_key("room0_loss")
+    for sub in ("results", "semantic_class", "semantic_instance"):
+        (tmp_path / sub).mkdir()
+    assert _render_frames(sc, poses, DepthNoise(), str(tmp_path), [79, 80, 179]) == 3
+
+    def frame(i):
+        return (read_rgb(tmp_path / "results" / f"frame{i:06d}.jpg"),
+                read_depth(tmp_path / "results" / f"depth{i:06d}.png", DEPTH_SCALE),
+                read_labels(tmp_path / "semantic_class" / f"semantic_class_{i}.png"),
+                read_labels(tmp_path / "semantic_instance" / f"semantic_instance_{i}.png"))
+
+    rgb, depth, sem, inst = frame(79)
+    assert rgb.std() > 10 and np.mean(depth > 0) > 0.9 and np.any(sem > 0)  # the last frame seen
+    for i in (80, 179):
+        rgb, depth, sem, inst = frame(i)
+        assert rgb.shape == (480, 640, 3) and np.all(np.abs(rgb.astype(int) - COVERED_RGB) <= 1)
+        assert depth.shape == (480, 640) and not np.any(depth) and not np.any(sem) and not np.any(inst)
+    # deterministic: the covered frame is the same bytes again
+    before = (tmp_path / "results" / "frame000080.jpg").read_bytes()
+    _render_frames(sc, poses, DepthNoise(), str(tmp_path), [80])
+    assert (tmp_path / "results" / "frame000080.jpg").read_bytes() == before

@@ -52,9 +52,13 @@ class Row:
 
 
 def map_ids(run: Path, traj: Trajectory) -> np.ndarray:
-    """Map id ``(N,)`` of each pose of ``traj``: the nearest-in-time frame's in frames.txt (all 0 without it)."""
+    """Map id ``(N,)`` of each pose of ``traj``: the nearest-in-time frame's in frames.txt (all 0 without
+    it), as it is at the end: a map a merge absorbed is the surviving map (merges.json), whose frame
+    trajectory.txt holds its poses in."""
     rows = runfolder.read_frames(run)
-    return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), np.array([r[2] for r in rows], dtype=np.int64))
+    merged_into = runfolder.read_merges(run)
+    maps = np.array([runfolder.final_map(r[2], merged_into) for r in rows], dtype=np.int64)
+    return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), maps)
 
 
 def _monocular(run: Path) -> bool:

@@ -15,7 +15,7 @@ import numpy as np
 from semslam.eval.heldout import HeldoutFrame, HeldoutResult, cube_renderer, evaluate_heldout, heldout_indices
 from semslam.keyframes.cube import Cube
 from semslam_app import runfolder
-from semslam_app.meshes import load_mesh, merged_map_mesh, submesh_in_map
+from semslam_app.meshes import load_mesh, merge_meshes, merged_map_mesh, submesh_in_map
 
 
 def _fmt(value: Optional[float], spec: str) -> str:
@@ -39,12 +39,17 @@ def map_cubes(run: Path, log) -> Dict[int, List[Tuple[Cube, Path]]]:
 
 
 def merge_run_meshes(
-    run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log, export: bool = True
+    run: Path, cubes: Dict[int, List[Tuple[Cube, Path]]], log, export: bool = True,
+    merged_into: Optional[Dict[int, int]] = None,
 ) -> Dict[str, object]:
     """Merge each map's sub-meshes into map-frame ``maps/<map>/mesh.ply`` (several maps) and the main
     map's (the one with the largest merged surface) into ``mesh.ply`` / ``mesh_semantic.ply``
-    (``export`` False: in memory only). Returns ``main_map`` (None without any sub-mesh), ``faces``
-    and ``mesh`` (its merged mesh)."""
+    (``export`` False: in memory only). Maps a merge welded together (``merged_into``: absorbed map
+    -> surviving map) are one map at the end: the absorbed map's networks were re-anchored into the
+    survivor's frame, so their meshes join the survivor's in ``mesh.ply`` (each map's sub-meshes are
+    cut by its own grid first: two maps' grids do not partition space together). Returns
+    ``main_map`` (None without any sub-mesh), ``faces``, ``mesh`` (its merged mesh) and ``maps``
+    (the maps in it)."""
     merged: Dict[int, Dict[str, object]] = {}
     parts_of: Dict[int, int] = {}
     for m, entries in sorted(cubes.items()):
@@ -63,17 +68,31 @@ def merge_run_meshes(
     if not merged:
         log("no sub-mesh to merge")
         return {"main_map": None}
-    main = max(merged, key=lambda m: merged[m][runfolder.MESH].area if runfolder.MESH in merged[m] else 0.0)
+    final = {m: runfolder.final_map(m, merged_into or {}) for m in merged}
+    groups: Dict[int, List[int]] = {}
+    for m in sorted(merged, key=lambda m: (m != final[m], m)):  # the surviving map first
+        groups.setdefault(final[m], []).append(m)
+    joined: Dict[int, Dict[str, object]] = {}
+    for f, members in groups.items():
+        for name in (runfolder.MESH, runfolder.MESH_SEMANTIC):
+            parts = [merged[m][name] for m in members if name in merged[m]]
+            if parts:
+                joined.setdefault(f, {})[name] = merge_meshes(parts)
+        if len(members) > 1:
+            log(f"meshes: maps {', '.join(map(str, members))} were merged into map {f}: one mesh in map {f}'s frame")
+    main = max(joined, key=lambda f: joined[f][runfolder.MESH].area if runfolder.MESH in joined[f] else 0.0)
     for m, d in merged.items() if export else ():
         for name, mesh in d.items():
             if len(merged) > 1:
                 mesh.export(runfolder.map_dir(run, m) / name)
-            if m == main:
-                mesh.export(run / name)
-    mesh = merged[main].get(runfolder.MESH)
+    for name, mesh in joined[main].items() if export else ():
+        mesh.export(run / name)
+    mesh = joined[main].get(runfolder.MESH)
     faces = len(mesh.faces) if mesh is not None else 0
-    log(f"merged mesh of map {main}: {faces} faces from {parts_of.get(main, 0)} subspace(s)")
-    return {"main_map": main, "faces": faces, "mesh": mesh}
+    n_sub = sum(parts_of.get(m, 0) for m in groups[main])
+    log(f"merged mesh of map {main}: {faces} faces from {n_sub} subspace(s)"
+        + (f" of maps {', '.join(map(str, groups[main]))}" if len(groups[main]) > 1 else ""))
+    return {"main_map": main, "faces": faces, "mesh": mesh, "maps": list(groups[main])}
 
 
 def ate_block(per_map) -> Optional[Dict[str, float]]:
@@ -301,7 +320,7 @@ def rescore_map(run: Path, per_map, log) -> Dict[str, object]:
     cfg = load_config(run / runfolder.CONFIG)
     seq = open_configured_dataset(cfg)
     cubes = map_cubes(run, log)
-    meshes = merge_run_meshes(run, cubes, log, export=False)
+    meshes = merge_run_meshes(run, cubes, log, export=False, merged_into=runfolder.read_merges(run))
     out: Dict[str, object] = {}
     h = heldout_block(cfg, run, seq, log, cubes)
     if h is not None:
@@ -333,9 +352,9 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -
     if not traj.is_file() and online.is_file():
         shutil.copyfile(online, traj)  # the tracker died before its final poses: the online ones are all there is
         log("trajectory.txt: the tracker ended early; written from trajectory_online.txt")
-    cubes = map_cubes(run, log)
-    meshes = merge_run_meshes(run, cubes, log)
     trk = result.summaries.get("tracker", {})
+    cubes = map_cubes(run, log)
+    meshes = merge_run_meshes(run, cubes, log, merged_into=runfolder.read_merges(run))
     frames = runfolder.read_frames(run)
     n_frames = int(trk.get("frames", len(frames)))
     tracked = int(trk.get("tracked", sum(1 for r in frames if r[3] == "ok")))

@@ -9,6 +9,7 @@ Layout (``--output``)::
     trajectory_online.txt    pose of every frame when it was tracked (TUM)
     frames.txt               one line per frame: index timestamp map_id state keyframe(0/1)
     keyframes.txt            final keyframe poses (TUM)
+    merges.json              {"merged_into": {absorbed map: surviving map}} of the tracker's map merges
     reference.txt            the dataset's reference poses (TUM), when it has them
     maps/<map>/<subspace>/{checkpoint.pt, mesh.ply, mesh_semantic.ply}
                              sub-meshes in the subspace's local frame (t_S = t_G - c)
@@ -51,6 +52,7 @@ TRAJECTORY_ONLINE = "trajectory_online.txt"
 FRAMES = "frames.txt"
 KEYFRAMES = "keyframes.txt"
 REFERENCE = "reference.txt"
+MERGES = "merges.json"
 METRICS = "metrics.json"
 RECORDING = "recording.rrd"
 MESH = "mesh.ply"
@@ -213,6 +215,32 @@ def read_frames(run: Path) -> List[Tuple[int, float, int, str, bool]]:
     return out
 
 
+def write_merges(run: Path, merged_into: Dict[int, int]) -> None:
+    """Write merges.json: ``merged_into`` maps each map a merge absorbed to the map it is part of
+    at the end (frames.txt keeps the map each frame was tracked in; this says what became of it)."""
+    write_json_atomic(Path(run) / MERGES, {"merged_into": {str(m): int(d) for m, d in sorted(merged_into.items())}})
+
+
+def read_merges(run: Path) -> Dict[int, int]:
+    """``{absorbed map: surviving map}`` of a run's merges.json (empty without one: no merge, or a
+    run from before it was written)."""
+    try:
+        d = json.loads((Path(run) / MERGES).read_text())
+        return {int(k): int(v) for k, v in (d.get("merged_into") or {}).items()}
+    except (OSError, ValueError, AttributeError, TypeError):
+        return {}
+
+
+def final_map(map_id: int, merged_into: Dict[int, int]) -> int:
+    """The map that ``map_id`` is part of at the end: itself, or the map a merge welded it into,
+    followed through later merges."""
+    m, seen = int(map_id), set()
+    while m in merged_into and m not in seen:  # the tracker writes no cycle; a bad file must not hang
+        seen.add(m)
+        m = int(merged_into[m])
+    return m
+
+
 class LineFile:
     """A text file written a line at a time, each line flushed (a crash keeps what was written);
     a failed write is a ``WriteError`` naming the file."""
@@ -252,7 +280,7 @@ def remove_temporary(run: Path) -> List[Path]:
 RUN_MARKERS = (CONFIG, RUN_LOG, PROCESSES_JSON, METRICS)
 #: every entry of the run layout: what ``clear_run`` removes (other files in the folder stay)
 RUN_ENTRIES = (CONFIG, PROCESSES_JSON, RUN_LOG, TRAJECTORY, TRAJECTORY_ONLINE, FRAMES, KEYFRAMES, REFERENCE,
-               METRICS, RECORDING, MESH, MESH_SEMANTIC, MAPS, SPILL)
+               MERGES, METRICS, RECORDING, MESH, MESH_SEMANTIC, MAPS, SPILL)
 
 
 def holds_run(folder: Path) -> bool:

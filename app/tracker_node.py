@@ -21,9 +21,9 @@ ORB-SLAM3 often closes the loop in the last frames) and what it changed is sent 
 
 Run-folder files: ``trajectory_online.txt`` grows by one line per tracked frame and ``frames.txt``
 by one line per frame (index, timestamp, map, state, keyframe flag), both flushed so a crash keeps
-them; ``trajectory.txt`` and ``keyframes.txt`` (the backend's final poses) and ``reference.txt``
-(the frames' reference poses, when the dataset has them) are written at the end of the stream, or
-at stop.
+them; ``trajectory.txt`` and ``keyframes.txt`` (the backend's final poses), ``merges.json`` (each
+map a merge absorbed and the map it is part of) and ``reference.txt`` (the frames' reference poses,
+when the dataset has them) are written at the end of the stream, or at stop.
 """
 
 from __future__ import annotations
@@ -165,6 +165,7 @@ class TrackerNode(AppNode):
         self.kf_map: Dict[int, int] = {}
         self.maps: Set[int] = set()
         self.merged: Set[int] = set()  # maps absorbed by a merge
+        self.merged_into: Dict[int, int] = {}  # absorbed map -> the map it is part of now
         self.frames = self.tracked = self.dropped = 0
         self.track_s = 0.0  # time inside the backend's track()
         self.loop_closures = 0
@@ -330,6 +331,9 @@ class TrackerNode(AppNode):
             poses = {}
             if ev.kind is MapEventKind.MAP_MERGE:
                 self.merged.add(from_map)
+                # a map merged earlier into the absorbed one is part of the survivor now too
+                self.merged_into = {m: (ev.map_id if d == from_map else d) for m, d in self.merged_into.items()}
+                self.merged_into[from_map] = int(ev.map_id)
                 poses = {int(k): T for k, T in out.pose_updates.items() if self.kf_map.get(k) == from_map}
                 for k, m in self.kf_map.items():  # the absorbed map's keyframes are the active map's now
                     if m == from_map:
@@ -381,6 +385,7 @@ class TrackerNode(AppNode):
         runfolder.write_tum(self.run_dir / runfolder.TRAJECTORY, [(t, T) for t, T, _ in traj])
         kfs = self.tracker.keyframe_poses()
         runfolder.write_tum(self.run_dir / runfolder.KEYFRAMES, [(t, T) for t, T, _ in kfs.values()])
+        runfolder.write_merges(self.run_dir, self.merged_into)
         if self.reference:
             runfolder.write_tum(self.run_dir / runfolder.REFERENCE, self.reference)
 

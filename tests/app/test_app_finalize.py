@@ -185,3 +185,61 @@ def test_one_map_gives_the_same_heldout_figures_through_the_app_and_map_offline(
     assert tool["semantic_input_labels"]["miou"] == pytest.approx(100.0)
     progress = [line.split(",")[0] for line in lines if "/3 frames" in line]
     assert progress == ["held-out 1/3 frames", "held-out 2/3 frames", "held-out 3/3 frames"]
+
+
+def test_a_merged_maps_meshes_join_the_survivors_in_mesh_ply(tmp_path):
+    """Map 1 was merged into map 0 (merges.json): its network, re-anchored into map 0's frame (its
+    cube's grid frame moved), meshes the part of the room map 0 did not see; mesh.ply holds both
+    parts in map 0's frame, each cut by its own map's grid only (the two grids overlap)."""
+    size, margin = 4.0, 0.3
+    T1 = make_T(Rotation.from_euler("z", 70, degrees=True).as_matrix(), np.array([0.4, -1.0, 0.2]))
+    # map 0's cube at the origin; map 1's grid sits at T1 in map 0's frame after its re-anchoring
+    cube0 = Cube(key=(0, 0, 0), center=np.zeros(3), size=size, margin=margin)
+    cube1 = Cube(key=(0, 0, 0), center=np.zeros(3), size=size, margin=margin).reanchored(T1)
+    run = tmp_path / "run"
+    wall0 = trimesh.creation.box(extents=(3.0, 0.1, 1.0))  # seen by map 0 (its frame)
+    wall0.apply_translation((0.0, 1.5, 0.0))
+    wall1 = trimesh.creation.box(extents=(0.1, 3.0, 1.0))  # seen by map 1 only, in map 0's frame
+    wall1.apply_translation((1.5, 0.0, 0.0))
+    for m, cube, wall in ((0, cube0, wall0), (1, cube1, wall1)):
+        folder = runfolder.subspace_dir(run, m, cube.id)
+        _write_worker(folder, cube)
+        local = wall.copy()
+        local.vertices = cube.map_to_grid(np.asarray(wall.vertices)) - cube.center
+        local.export(folder / runfolder.MESH)
+    lines = []
+    runfolder.write_merges(run, {1: 0})
+    assert runfolder.read_merges(run) == {1: 0}
+    out = merge_run_meshes(run, map_cubes(run, lines.append), lines.append, merged_into=runfolder.read_merges(run))
+    merged = trimesh.load(run / runfolder.MESH, process=False, force="mesh")
+    assert out["main_map"] == 0 and out["maps"] == [0, 1] and len(merged.faces) == 24
+    both = np.concatenate([np.asarray(wall0.vertices), np.asarray(wall1.vertices)])
+    d, _ = cKDTree(both).query(np.asarray(merged.vertices))
+    assert d.max() < 1e-6 and merged.area == pytest.approx(wall0.area + wall1.area, rel=1e-6)  # float32 PLY
+    assert any("maps 0, 1 were merged into map 0" in line for line in lines)
+    # each map's own mesh is still written; without the merge record the larger map alone is main
+    assert (runfolder.map_dir(run, 1) / runfolder.MESH).is_file()
+    alone = merge_run_meshes(run, map_cubes(run, lines.append), lines.append, export=False)
+    assert alone["maps"] == [alone["main_map"]] and alone["faces"] == 12
+
+
+def test_final_map_follows_merges():
+    assert runfolder.final_map(0, {}) == 0
+    assert runfolder.final_map(2, {1: 0, 2: 1}) == 0  # map 2 went into 1, which went into 0
+    assert runfolder.final_map(1, {1: 1}) == 1  # a bad file cannot hang it
+
+
+def test_map_ids_of_a_merged_run_are_the_surviving_map(tmp_path):
+    """ATE of a merged run is that of one map: frames tracked in map 1 before the merge count as
+    map 0's (trajectory.txt holds them in map 0's frame)."""
+    from semslam.eval.trajectory import Trajectory
+    from semslam_app.eval_cli import map_ids
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / runfolder.FRAMES).write_text("# index timestamp map_id state keyframe\n"
+                                        + "".join(f"{i} {i / 30:.6f} {0 if i < 4 else 1} ok 0\n" for i in range(8)))
+    traj = Trajectory(np.arange(8) / 30.0, np.tile(np.eye(4), (8, 1, 1)))
+    assert map_ids(run, traj).tolist() == [0] * 4 + [1] * 4
+    runfolder.write_merges(run, {1: 0})
+    assert map_ids(run, traj).tolist() == [0] * 8

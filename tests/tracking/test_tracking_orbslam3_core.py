@@ -5,6 +5,13 @@ pose, active-map keyframe list; no pixels) on the 7-Scenes redkitchen frames 0-1
 frames (tracking lost for > 3 s with 18 keyframes: ORB-SLAM3 starts a new map), frames 200-239,
 10 blank frames (lost with 6 keyframes: the map is reset), frames 260-299; timestamps k / 30.
 Recorded with ``OrbSlam3Tracker(..., record=True)`` and ``save_steps(path, tracker.steps)``.
+
+Fixture ``data/orbslam3_room0_loss_steps.npz``: the same binding on ``synthetic/room0_loss`` (400
+frames, frames 80-179 covered: a blank image and no depth while the camera goes on along its
+orbit), with its loop-closing announcements counted: ORB-SLAM3 lost track at frame 80, started map
+1 at frame 180 (the first frame after the cover, on ground map 0 did not see), announced
+"*Merge detected" when the orbit came back over map 0's ground at frame 306 and welded map 1 into
+map 0 (keeping map 0's frame).
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ from semslam.tracking.base import MapEventKind, TrackState
 from semslam.tracking.orbslam3_core import BindingStep, CoreParams, OrbSlam3Core, load_steps, save_steps
 
 FIXTURE = Path(__file__).parent / "data" / "orbslam3_kitchen_steps.npz"
+LOSS_FIXTURE = Path(__file__).parent / "data" / "orbslam3_room0_loss_steps.npz"
 
 
 @pytest.fixture(scope="module")
@@ -303,3 +311,41 @@ def test_a_merge_can_keep_the_active_maps_frame(steps):
     assert {m for _, _, m in core.keyframe_poses().values()} == {1} and core.map_of(0) == 1
     # a later new map is map 2, not an id already used
     assert core.map_of(2) == 2 and core._next_map == 2
+
+
+def test_a_real_merge_after_a_tracking_loss():
+    """ORB-SLAM3's own merge on synthetic/room0_loss: lost during the cover, a new map after it,
+    then its keyframes listed in map 0 in map 0's frame: one map, in the reference's shape."""
+    from semslam.data.synthetic import SyntheticScene
+    from semslam.eval.trajectory import Trajectory, ate, from_tracker
+
+    steps = load_steps(LOSS_FIXTURE)
+    assert len(steps) == 400
+    core, outs = _run(steps)
+    states = [s.state for s in steps]
+    assert all(st == TrackState.OK for st in states[:80]) and all(st == TrackState.OK for st in states[180:])
+    assert all(st != TrackState.OK for st in states[80:180])  # relocalising, then lost: no pose while covered
+    assert all(o.T_world_cam is None for o in outs[80:180])
+    events = [(o.frame_index, e) for o in outs for e in o.events]
+    assert [e.kind for _, e in events] == [MapEventKind.NEW_MAP, MapEventKind.MAP_MERGE]
+    (f_new, new), (f_merge, merge) = events
+    assert f_new == 180 and new.map_id == 1
+    # the merge lands when the orbit comes back over its start (frame 307), map 0 keeps its frame
+    assert 307 <= f_merge < 340 and (merge.map_id, merge.from_map) == (0, 1)
+    map1 = {o.keyframe_id for o in outs if o.is_keyframe and o.map_id == 1}
+    kept = map1 - {k for o in outs[:f_merge + 1] for k in o.removed_keyframes}  # less those ORB-SLAM3 culled
+    assert len(kept) >= 12 and merge.detail == f"map 1 merged into map 0: {len(kept)} keyframes moved"
+    assert kept <= set(outs[f_merge].pose_updates)
+    assert core.loop_closures == 0  # its "*Merge detected" is the merge, not a loop closure
+    assert [o.map_id for o in outs[f_new:f_merge]] == [1] * (f_merge - f_new)
+    assert all(o.map_id == 0 for o in outs[f_merge:])
+    # one map in one frame at the end: every keyframe and tracked frame is map 0's
+    assert {m for _, _, m in core.keyframe_poses().values()} == {0}
+    traj = core.trajectory()
+    assert len(traj) == 300 and {m for _, _, m in traj} == {0}
+    poses = SyntheticScene("room0_loss").poses()
+    ref = Trajectory(np.arange(400) / 30.0, poses)
+    assert ate(ref, from_tracker(traj)).stats.rmse < 0.02
+    # before the merge the two maps' frames differ by metres: one alignment cannot fit both
+    before, _ = _run(steps[:f_merge])
+    assert ate(ref, from_tracker(before.trajectory())).stats.rmse > 0.2

@@ -115,10 +115,15 @@ class KeyframesNode(AppNode):
             c = cube.local_to_map(np.zeros((1, 3)))[0]
             self._log(f"map {wk[0]}: subspace {key_id(wk[1])}, a {cube.size:g} m cube (+ {cube.margin:g} m margin) "
                       f"centred at ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}) in the map frame")
-            if self.viewer is not None:
-                self.publish(self.viewer, StatsMsg(role=self.role, values={
-                    "subspace": key_id(wk[1]), "map": int(wk[0]), "cube": json.dumps(cube.to_dict())}))
+            self._publish_cube(wk)
         return sock
+
+    def _publish_cube(self, wk: WorkerKey) -> None:
+        """Tell the viewer where worker ``wk``'s network is (its box): when it starts, and again when a
+        merge re-anchored its map."""
+        if self.viewer is not None:
+            self.publish(self.viewer, StatsMsg(role=self.role, values={
+                "subspace": key_id(wk[1]), "map": int(wk[0]), "cube": json.dumps(self.core.cube(*wk).to_dict())}))
 
     def _to_worker(self, wk: WorkerKey, msg) -> None:
         if self._role(wk) in self.retired or self._role(wk) in self.reviving:
@@ -241,6 +246,8 @@ class KeyframesNode(AppNode):
             # a live worker takes its moved cube now; a parked or reviving one gets it in its start spec
             self._to_worker(wk, AssignMsg(map_id=wk[0], subspace=key_id(wk[1]),
                                           keyframe_ids=self.core.keyframes_of(*wk), cube=self.core.cube(*wk).to_dict()))
+            if self._role(wk) in self.described:  # its box moves with its map (a worker not started yet has none)
+                self._publish_cube(wk)
         self._route(res.routing)
         t = res.T_new_old[:3, 3]
         angle = float(np.degrees(np.arccos(np.clip((np.trace(res.T_new_old[:3, :3]) - 1) / 2, -1, 1))))

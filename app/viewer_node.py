@@ -17,6 +17,7 @@ from semslam.ipc.arrays import to_array
 from semslam.ipc.messages import MapEventMsg, MeshMsg, PoseUpdatesMsg, PreviewMsg, StatsMsg, TrackMsg
 from semslam.keyframes.cube import Cube
 from semslam.keyframes.subspace import parse_key_id
+from semslam.tracking.base import MapEventKind
 from semslam_app import runfolder
 from semslam_app.appnode import AppNode
 from semslam_app.supervisor import parse_mapper_role
@@ -43,6 +44,7 @@ class ViewerNode(AppNode):
         self.kf_poses: Dict[int, np.ndarray] = {}
         self.kf_maps: Dict[int, int] = {}
         self.cubes: Dict[tuple, Cube] = {}  # (map, subspace key) -> where its network is
+        self.merged_into: Dict[int, int] = {}  # absorbed map -> the map a merge welded it into
         self.active_map = 0
         self.last_frame = 0
         # the camera images come at runtime.viewer_image_scale: the pinhole of every frame has their size
@@ -92,18 +94,23 @@ class ViewerNode(AppNode):
                     c = cube.local_to_map(np.zeros((1, 3)))[0]
                     v.log_text(f"map {wk[0]}: network {cube.id} started, a {cube.size:g} m cube (+ {cube.margin:g} m "
                                f"margin) centred at ({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f})", frame_index=self.last_frame)
-                self.cubes[wk] = cube
-                v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=self.last_frame)
+                self.cubes[wk] = cube  # a merge re-anchored its map: the box moves
+                v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=self.last_frame,
+                                merged_into=self.merged_into)
         elif isinstance(msg, MapEventMsg):
             event = (msg.event.value, msg.map_id, msg.frame_index)
             if event in self.events_seen:  # the same event from the tracker and from the manager: one line
                 return
             self.events_seen.add(event)
             changed = msg.map_id != self.active_map
+            if msg.event is MapEventKind.MAP_MERGE and msg.from_map is not None and msg.from_map >= 0:
+                self.merged_into[int(msg.from_map)] = int(msg.map_id)
+                changed = True
             self.active_map = msg.map_id
             v.log_active_map(msg.map_id, msg.frame_index, f"{msg.event.value} {msg.detail}".strip())
             if changed and self.cubes:  # the new active map's boxes highlighted, the old ones grey
-                v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=msg.frame_index)
+                v.log_subspaces(self.cubes, active_map=self.active_map, frame_index=msg.frame_index,
+                                merged_into=self.merged_into)
         elif isinstance(msg, PoseUpdatesMsg):
             for k, T in msg.poses.items():
                 self.kf_poses[k] = T

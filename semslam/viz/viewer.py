@@ -436,15 +436,15 @@ class Viewer:
                                                   show_labels=False, radii=0.03), static=static)
 
     def log_subspaces(self, cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = None,
-                      frame_index: Optional[int] = None) -> None:
+                      frame_index: Optional[int] = None, merged_into: Optional[Mapping[int, int]] = None) -> None:
         """The ``(map, subspace) -> Cube`` workers' networks as labelled outlines where they are: each
         box is the cube grown by its margin (what the network covers, its mesh included), in the map
-        frame, rotated with the grid. The active map's boxes are drawn thicker in its colour, the
-        other maps' thin and grey (see ``subspace_boxes``)."""
+        frame, rotated with the grid. The active map's boxes (those of maps merged into it included)
+        are drawn thicker in its colour, the other maps' thin and grey (see ``subspace_boxes``)."""
         if not self.enabled:
             return
         static = self._time_or_static(frame_index)
-        b = subspace_boxes(cubes, active_map)
+        b = subspace_boxes(cubes, active_map, merged_into)
         self.rec.log(paths.SUBSPACES, rr.Boxes3D(centers=b["centers"], half_sizes=b["half_sizes"],
                                                  quaternions=[rr.Quaternion(xyzw=q) for q in b["quaternions"]] or None,
                                                  colors=b["colors"], labels=b["labels"], radii=b["radii"],
@@ -587,19 +587,27 @@ def view_coordinates_for_up(up: Sequence[float]):
     return getattr(rr.ViewCoordinates, f"RIGHT_HAND_{'XYZ'[axis]}_{sign}")
 
 
-def subspace_boxes(cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = None) -> Dict[str, list]:
+def subspace_boxes(cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = None,
+                   merged_into: Optional[Mapping[int, int]] = None) -> Dict[str, list]:
     """The boxes ``log_subspaces`` draws, as plain arrays (``centers``, ``half_sizes``,
     ``quaternions`` xyzw, ``colors``, ``labels``, ``radii``), one per worker in key order: the cube
-    grown by its margin around ``Cube.local_to_map(0)``, rotated by ``T_map_grid``."""
+    grown by its margin around ``Cube.local_to_map(0)``, rotated by ``T_map_grid``. ``merged_into``:
+    absorbed map -> the map it is part of now (its boxes take that map's colour; a merge moved them
+    into its frame)."""
     out: Dict[str, list] = {k: [] for k in ("centers", "half_sizes", "quaternions", "colors", "labels", "radii")}
+    merged_into = dict(merged_into or {})
     for wk in sorted(cubes):
         c = cubes[wk]
         m = wk[0]
-        active = active_map is None or m == active_map
+        final = m
+        while final in merged_into and merged_into[final] != final:
+            final = merged_into[final]
+        active = active_map is None or final == active_map
         out["centers"].append(c.local_to_map(np.zeros((1, 3)))[0].astype(np.float32))
         out["half_sizes"].append([0.5 * c.size + c.margin] * 3)
         out["quaternions"].append(np.asarray(rot_to_quat(c.T_map_grid[:3, :3]), np.float32))
-        out["colors"].append(_map_colour(m) if active else np.array([128, 128, 128], np.uint8))
-        out["labels"].append(f"map {m} / {key_id(wk[1])}" + (" (active)" if active and active_map is not None else ""))
+        out["colors"].append(_map_colour(final) if active else np.array([128, 128, 128], np.uint8))
+        out["labels"].append(f"map {m} / {key_id(wk[1])}" + (f" (in map {final})" if final != m else "")
+                             + (" (active)" if active and active_map is not None else ""))
         out["radii"].append(0.015 if active else 0.006)
     return out

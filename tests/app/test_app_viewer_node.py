@@ -81,3 +81,35 @@ def test_feed_to_recording(tmp_path):
     assert len(eyes) == 2
     assert {str(c.entity_path).lstrip("/") for c in rr.chunk.RrdReader(str(rrd)).store().stream().to_chunks()} >= {
         paths.mesh_path(0, (0, 0, 0)), paths.mesh_path(0, (0, 0, 0), semantic=True), paths.SUBSPACES}
+
+
+def test_a_merge_moves_the_absorbed_maps_boxes(tmp_path):
+    """After map 1 was merged into map 0 the manager sends map 1's re-anchored cube again: its box
+    moves into map 0's frame and takes map 0's (active) colour."""
+    from semslam.viz.viewer import subspace_boxes
+
+    rrd = tmp_path / "recording.rrd"
+    node = _node(rrd)
+    cube0 = Cube((0, 0, 0), [0.0, 0.0, 1.0], 5.0, 0.5)
+    cube1 = Cube((0, 0, 0), [1.0, 0.0, 1.0], 5.0, 0.5)
+    T = make_T(np.eye(3), [3.0, -2.0, 0.0])
+
+    def announce(m, cube):
+        node._on(StatsMsg(role="keyframes", values={"subspace": "0_0_0", "map": m, "cube": json.dumps(cube.to_dict())}))
+
+    announce(0, cube0)
+    node._on(MapEventMsg(event=MapEventKind.NEW_MAP, map_id=1, frame_index=5, detail="map 1 started"))
+    announce(1, cube1)
+    before = subspace_boxes(node.cubes, node.active_map, node.merged_into)
+    assert before["labels"] == ["map 0 / 0_0_0", "map 1 / 0_0_0 (active)"]
+    node._on(MapEventMsg(event=MapEventKind.MAP_MERGE, map_id=0, frame_index=9, detail="map 1 merged into map 0",
+                         from_map=1))
+    announce(1, cube1.reanchored(T))
+    after = subspace_boxes(node.cubes, node.active_map, node.merged_into)
+    np.testing.assert_allclose(after["centers"][1], np.array(before["centers"][1]) + T[:3, 3], atol=1e-6)
+    assert after["labels"] == ["map 0 / 0_0_0 (active)", "map 1 / 0_0_0 (in map 0) (active)"]
+    np.testing.assert_array_equal(after["colors"][0], after["colors"][1])
+    node.teardown()
+    boxes = [r for r in _rows(rrd, paths.SUBSPACES) if r.get("Boxes3D:centers")]
+    assert len(boxes) >= 3
+    np.testing.assert_allclose(boxes[-1]["Boxes3D:centers"][1], after["centers"][1], atol=1e-5)

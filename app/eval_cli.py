@@ -134,9 +134,12 @@ def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[st
     if len(rows) > 1:
         s = pooled_stats(per_map)
         rows.append(Row("all maps", s.n, len(ref), t.align, s, None, None, float("nan")))
+    # the online poses stay in the frame of the map each frame was tracked in (a merge moves only the
+    # final ones): one alignment fits them only when every frame was tracked in one map
+    online_maps = {r[2] for r in runfolder.read_frames(run)}
     for name, fname in (("keyframes", runfolder.KEYFRAMES), ("online", runfolder.TRAJECTORY_ONLINE)):
         p = run / fname
-        if p.is_file() and not several:
+        if p.is_file() and not several and (name != "online" or len(online_maps) <= 1):
             other = read_tum(p)
             if len(other) >= 3:
                 res = ate(ref, other, align=t.align, max_diff=max_diff)  # type: ignore[arg-type]

@@ -243,3 +243,15 @@ def test_map_ids_of_a_merged_run_are_the_surviving_map(tmp_path):
     assert map_ids(run, traj).tolist() == [0] * 4 + [1] * 4
     runfolder.write_merges(run, {1: 0})
     assert map_ids(run, traj).tolist() == [0] * 8
+    # semslam-eval: one map's row; the online poses, still in map 1's frame for frames 4-7, get none
+    from semslam_app.eval_cli import evaluate_run
+
+    poses = np.stack([make_T(np.eye(3), [0.1 * i, 0.02 * i * i, 0.0]) for i in range(8)])
+    runfolder.write_tum(run / runfolder.TRAJECTORY, zip(traj.timestamps, poses))
+    runfolder.write_tum(run / runfolder.REFERENCE, zip(traj.timestamps, poses))
+    online = poses.copy()
+    online[4:, :3, 3] -= online[4, :3, 3]  # map 1's frame: its first camera at the origin
+    runfolder.write_tum(run / runfolder.TRAJECTORY_ONLINE, zip(traj.timestamps, online))
+    rows, per_map = evaluate_run(run)
+    assert [r.name for r in rows] == ["frames"]  # no keyframes.txt here; no online row
+    assert list(per_map) == [0] and per_map[0].stats.rmse < 1e-6

@@ -451,8 +451,13 @@ def test_a_merge_reanchors_the_absorbed_network_and_leaves_one_map(tmp_path_fact
     assert "map merge at frame 40 (map 0): map 1 merged into map 0: 2 keyframes moved" in log
     merged = [ln for ln in log.splitlines() if "keyframes: map 1 merged into map 0 at frame 40" in ln]
     assert len(merged) == 1 and "re-anchored: mapper/1/" in merged[0], merged
-    run = json.loads((out / "metrics.json").read_text())["run"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    run = metrics["run"]
     assert (run["maps"], run["maps_started"], run["merges"]) == (1, 2, 1)
+    # one map at the end: merges.json says so, the ATE aligns one trajectory, mesh.ply holds both maps
+    assert json.loads((out / "merges.json").read_text()) == {"merged_into": {"1": 0}}
+    assert metrics["ate"]["maps_aligned"] == 1
+    assert "meshes: maps 0, 1 were merged into map 0" in log and "subspace(s) of maps 0, 1" in log
     # the gt tracker's map 0 is the dataset's frame: after the merge every final pose is the reference
     traj, ref = read_tum(out / "trajectory.txt"), read_tum(out / "reference.txt")
     ref_at = {round(t, 6): T for t, T in zip(ref.timestamps, ref.poses)}

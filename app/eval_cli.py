@@ -52,9 +52,13 @@ class Row:
 
 
 def map_ids(run: Path, traj: Trajectory) -> np.ndarray:
-    """Map id ``(N,)`` of each pose of ``traj``: the nearest-in-time frame's in frames.txt (all 0 without it)."""
+    """Map id ``(N,)`` of each pose of ``traj``: the nearest-in-time frame's in frames.txt (all 0 without
+    it), as it is at the end: a map a merge absorbed is the surviving map (merges.json), whose frame
+    trajectory.txt holds its poses in."""
     rows = runfolder.read_frames(run)
-    return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), np.array([r[2] for r in rows], dtype=np.int64))
+    merged_into = runfolder.read_merges(run)
+    maps = np.array([runfolder.final_map(r[2], merged_into) for r in rows], dtype=np.int64)
+    return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), maps)
 
 
 def _monocular(run: Path) -> bool:
@@ -130,9 +134,12 @@ def evaluate_run(run: Path, reference: Optional[Path] = None, align: Optional[st
     if len(rows) > 1:
         s = pooled_stats(per_map)
         rows.append(Row("all maps", s.n, len(ref), t.align, s, None, None, float("nan")))
+    # the online poses stay in the frame of the map each frame was tracked in (a merge moves only the
+    # final ones): one alignment fits them only when every frame was tracked in one map
+    online_maps = {r[2] for r in runfolder.read_frames(run)}
     for name, fname in (("keyframes", runfolder.KEYFRAMES), ("online", runfolder.TRAJECTORY_ONLINE)):
         p = run / fname
-        if p.is_file() and not several:
+        if p.is_file() and not several and (name != "online" or len(online_maps) <= 1):
             other = read_tum(p)
             if len(other) >= 3:
                 res = ate(ref, other, align=t.align, max_diff=max_diff)  # type: ignore[arg-type]

@@ -50,10 +50,12 @@ class Budget:
     guess_minutes: Dict[str, float] = field(default_factory=lambda: {"app": 5.0, "offline": 5.0})
 
 
+#: 60 frames; about 850 iterations an app run and 500 an offline run: at 150 / 300 the semantic
+#: heads had learnt nothing yet (mIoU 0 in every row) and the depth figures were noise
 QUICK = Budget(
     "quick", max_frames=60,
-    app_args=("--set", "runtime.iterations_per_keyframe=5", "--set", "runtime.final_iterations=150"),
-    offline_iterations=150, offline_minutes=20.0, eval_every=3, offline_args=("--mesh-voxel", "0.05"),
+    app_args=("--set", "runtime.iterations_per_keyframe=15", "--set", "runtime.final_iterations=450"),
+    offline_iterations=500, offline_minutes=20.0, eval_every=3, offline_args=("--mesh-voxel", "0.05"),
     guess_minutes={"app": 3.0, "offline": 2.5},
 )
 FULL = Budget("full", max_frames=None, app_args=(), offline_iterations=4000, offline_minutes=180.0, eval_every=1,

@@ -66,6 +66,11 @@ def test_the_switch_and_its_overlay():
         MappingConfig(use_depth=False, w_depth=0.5).resolved("cpu")
     with pytest.raises(ValueError, match="edge_ray_fraction and mined_samples read depth"):
         MappingConfig(use_depth=False, mined_samples=4)
+    # the depth-edge rays are on by default and off without depth, unless a user sets them
+    assert MappingConfig().edge_ray_fraction > 0
+    assert MappingConfig(use_depth=False).resolved("cpu").edge_ray_fraction == 0.0
+    with pytest.raises(ValueError, match="edge_ray_fraction and mined_samples read depth"):
+        MappingConfig(use_depth=False, edge_ray_fraction=0.1).resolved("cpu")
     for bad in (dict(n_coarse=1), dict(n_importance=-1), dict(eikonal_points=0), dict(camera_clearance=-0.1)):
         with pytest.raises(ValueError):
             MappingConfig(**bad)

@@ -32,6 +32,7 @@ from semslam.eval.trajectory import (
     read_tum,
     rpe,
 )
+from semslam.keyframes.atlas import merged_root
 from semslam_app import runfolder
 
 PROG = "semslam-eval"
@@ -57,7 +58,7 @@ def map_ids(run: Path, traj: Trajectory) -> np.ndarray:
     trajectory.txt holds its poses in."""
     rows = runfolder.read_frames(run)
     merged_into = runfolder.read_merges(run)
-    maps = np.array([runfolder.final_map(r[2], merged_into) for r in rows], dtype=np.int64)
+    maps = np.array([merged_root(r[2], merged_into) for r in rows], dtype=np.int64)
     return map_ids_at(traj.timestamps, np.array([r[1] for r in rows]), maps)
 
 

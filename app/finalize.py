@@ -13,6 +13,7 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 import numpy as np
 
 from semslam.eval.heldout import HeldoutFrame, HeldoutResult, cube_renderer, evaluate_heldout, heldout_indices
+from semslam.keyframes.atlas import merged_root
 from semslam.keyframes.cube import Cube
 from semslam_app import runfolder
 from semslam_app.meshes import load_mesh, merge_meshes, merged_map_mesh, submesh_in_map
@@ -68,7 +69,7 @@ def merge_run_meshes(
     if not merged:
         log("no sub-mesh to merge")
         return {"main_map": None}
-    final = {m: runfolder.final_map(m, merged_into or {}) for m in merged}
+    final = {m: merged_root(m, merged_into or {}) for m in merged}
     groups: Dict[int, List[int]] = {}
     for m in sorted(merged, key=lambda m: (m != final[m], m)):  # the surviving map first
         groups.setdefault(final[m], []).append(m)

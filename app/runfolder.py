@@ -231,16 +231,6 @@ def read_merges(run: Path) -> Dict[int, int]:
         return {}
 
 
-def final_map(map_id: int, merged_into: Dict[int, int]) -> int:
-    """The map that ``map_id`` is part of at the end: itself, or the map a merge welded it into,
-    followed through later merges."""
-    m, seen = int(map_id), set()
-    while m in merged_into and m not in seen:  # the tracker writes no cycle; a bad file must not hang
-        seen.add(m)
-        m = int(merged_into[m])
-    return m
-
-
 class LineFile:
     """A text file written a line at a time, each line flushed (a crash keeps what was written);
     a failed write is a ``WriteError`` naming the file."""

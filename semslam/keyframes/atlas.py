@@ -13,7 +13,7 @@ map becomes the active one (its workers resume if it was parked).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Set, Tuple
+from typing import Dict, List, Mapping, Set, Tuple
 
 from semslam.keyframes.subspace import SubspaceKey, sorted_keys
 
@@ -56,6 +56,16 @@ class AtlasChange:
         return self.previous_active != self.active or bool(self.discard_workers or self.removed_keyframes)
 
 
+def merged_root(map_id: int, merged_into: Mapping[int, int]) -> int:
+    """The map that ``map_id`` is part of: itself, or the map a merge welded it into, followed
+    through later merges (``merged_into``: absorbed map -> the map it went into)."""
+    m, seen = int(map_id), set()
+    while m in merged_into and m not in seen:  # a tracker writes no cycle; a bad merges.json must not hang
+        seen.add(m)
+        m = int(merged_into[m])
+    return m
+
+
 @dataclass
 class Atlas:
     """Maps by id and the active one. Map 0 is active from the start (a tracker's first map)."""
@@ -66,9 +76,7 @@ class Atlas:
 
     def root(self, map_id: int) -> int:
         """The map ``map_id`` is part of (itself unless merged)."""
-        while map_id in self.merged_into:
-            map_id = self.merged_into[map_id]
-        return map_id
+        return merged_root(map_id, self.merged_into)
 
     def group(self, map_id: int) -> List[int]:
         """``map_id``'s root map and every map merged into it, sorted."""

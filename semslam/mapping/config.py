@@ -48,6 +48,8 @@ RGB_ONLY: Dict[str, object] = {
 
 #: the loss terms that read depth: with ``use_depth: false`` they must be 0
 DEPTH_TERMS = ("w_depth", "w_sdf", "w_free_space")
+_DEPTH_SAMPLING_NEEDS_DEPTH = ("mapping.edge_ray_fraction and mined_samples read depth: "
+                               "they must be 0 with use_depth false")
 
 
 @dataclass
@@ -246,8 +248,7 @@ class MappingConfig:
         if self.frames not in ("keyframes", "all"):
             raise ValueError(f"mapping.frames must be keyframes or all, got {self.frames!r}")
         if not self.use_depth and self.mined_samples > 0:
-            raise ValueError(
-                "mapping.edge_ray_fraction and mined_samples read depth: they must be 0 with use_depth false")
+            raise ValueError(_DEPTH_SAMPLING_NEEDS_DEPTH)
         if self.render_coarse_samples < 2 or self.render_fine_samples < 2 or self.render_chunk < 1:
             raise ValueError("mapping.render_coarse_samples and render_fine_samples must be >= 2, render_chunk >= 1")
 
@@ -269,6 +270,5 @@ class MappingConfig:
         if not out.use_depth and on:
             raise ValueError(f"mapping.{on[0]} needs depth: it must be 0 with use_depth false")
         if not out.use_depth and out.edge_ray_fraction > 0:  # set explicitly: the overlay turns the default off
-            raise ValueError(
-                "mapping.edge_ray_fraction and mined_samples read depth: they must be 0 with use_depth false")
+            raise ValueError(_DEPTH_SAMPLING_NEEDS_DEPTH)
         return out

@@ -55,7 +55,7 @@ import rerun as rr
 
 from semslam.geometry import Intrinsics
 from semslam.geometry.se3 import rot_to_quat
-from semslam.keyframes.atlas import WorkerKey
+from semslam.keyframes.atlas import WorkerKey, merged_root
 from semslam.keyframes.cube import Cube
 from semslam.keyframes.subspace import SubspaceKey, key_id
 from semslam.viz import paths
@@ -599,9 +599,7 @@ def subspace_boxes(cubes: Mapping[WorkerKey, Cube], active_map: Optional[int] = 
     for wk in sorted(cubes):
         c = cubes[wk]
         m = wk[0]
-        final = m
-        while final in merged_into and merged_into[final] != final:
-            final = merged_into[final]
+        final = merged_root(m, merged_into)
         active = active_map is None or final == active_map
         out["centers"].append(c.local_to_map(np.zeros((1, 3)))[0].astype(np.float32))
         out["half_sizes"].append([0.5 * c.size + c.margin] * 3)

@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from semslam.data.frame import RGBDFrame
 from semslam.geometry import Intrinsics, make_T, transform_points
+from semslam.keyframes.atlas import merged_root
 from semslam.keyframes.cube import Cube
 from semslam_app import runfolder
 from semslam_app.finalize import heldout_block, map_cubes, merge_run_meshes, workers_block
@@ -224,9 +225,9 @@ def test_a_merged_maps_meshes_join_the_survivors_in_mesh_ply(tmp_path):
 
 
 def test_final_map_follows_merges():
-    assert runfolder.final_map(0, {}) == 0
-    assert runfolder.final_map(2, {1: 0, 2: 1}) == 0  # map 2 went into 1, which went into 0
-    assert runfolder.final_map(1, {1: 1}) == 1  # a bad file cannot hang it
+    assert merged_root(0, {}) == 0
+    assert merged_root(2, {1: 0, 2: 1}) == 0  # map 2 went into 1, which went into 0
+    assert merged_root(1, {1: 1}) == 1  # a bad file cannot hang it
 
 
 def test_map_ids_of_a_merged_run_are_the_surviving_map(tmp_path):

@@ -119,6 +119,10 @@ class MappingConfig:
     #: never corrected, though rendering from a new view finds it. 0: off.
     mined_samples: int = 0
     mining_march: int = 32
+    #: which rays get the mined samples: ``all`` (each ray gets ``mined_samples`` more) or ``edges``
+    #: (only the depth-edge rays, where grown silhouettes are, and there they take the place of as
+    #: many uniform samples: the march runs on a fifth of the rays and no ray costs more to train)
+    mined_rays: Literal["all", "edges"] = "all"
 
     # --- rendering ------------------------------------------------------------------------------
     #: NeuS sharpness s: learnable (init ``sharpness``) or scheduled geometrically to ``sharpness_final``
@@ -225,6 +229,11 @@ class MappingConfig:
             raise ValueError("mapping.edge_depth_jump must be > 0 and edge_radius_px >= 1")
         if self.mined_samples < 0 or self.mining_march < 2:
             raise ValueError("mapping.mined_samples must be >= 0 and mining_march >= 2")
+        if self.mined_rays not in ("all", "edges"):
+            raise ValueError(f"mapping.mined_rays must be all or edges, got {self.mined_rays!r}")
+        if self.mined_rays == "edges" and self.mined_samples >= self.n_uniform:
+            raise ValueError(f"mapping.mined_rays: edges puts mined_samples in the place of uniform ones: "
+                             f"mined_samples ({self.mined_samples}) must be < n_uniform ({self.n_uniform})")
         if self.recent_window < 1:
             raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
         for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr",

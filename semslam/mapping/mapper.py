@@ -369,14 +369,17 @@ class Mapper:
         self._picked = kfs
         n_pix = self._dirs_cam.shape[0]
         per = [cfg.rays_per_step // len(kfs) + (1 if i < cfg.rays_per_step % len(kfs) else 0) for i in range(len(kfs))]
-        o_l, d_l, rgb_l, dep_l, sem_l, msk_l = [], [], [], [], [], []
+        o_l, d_l, rgb_l, dep_l, sem_l, msk_l, edge_l = [], [], [], [], [], [], []
         for kf, m in zip(kfs, per):
             idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
+            is_edge = torch.zeros(m, dtype=torch.bool, device=self.device)
             if kf.edges is not None:
                 # the first part of the rays comes from the keyframe's depth-edge pixels
                 m_edge = int(round(m * cfg.edge_ray_fraction))
                 pick = torch.randint(0, kf.edges.shape[0], (m_edge,), device=self.device, generator=self._gen)
                 idx[:m_edge] = kf.edges.index_select(0, pick)
+                is_edge[:m_edge] = True
+            edge_l.append(is_edge)
             if kf.rare is not None:
                 # the next part from the pixels of its rare labels
                 a = int(round(m * cfg.edge_ray_fraction)) if kf.edges is not None else 0
@@ -408,8 +411,16 @@ class Mapper:
         near = near.clamp_min(cfg.near)
         far = torch.maximum(far, near + 1e-3)
         t = depth_guided_samples(depth, near, far, cfg.n_uniform, cfg.n_band, cfg.band, True, self._gen)
-        if cfg.mined_samples > 0:
+        if cfg.mined_samples > 0 and cfg.mined_rays == "all":
             t = torch.sort(torch.cat([t, self._mined_samples(origins, dirs, depth, near, far)], -1), -1).values
+        elif cfg.mined_samples > 0:
+            ie = torch.cat(edge_l).nonzero()[:, 0]
+            if len(ie):
+                # the edge rays trade uniform samples for mined ones: same sample count per ray
+                te = depth_guided_samples(depth[ie], near[ie], far[ie], cfg.n_uniform - cfg.mined_samples, cfg.n_band,
+                                          cfg.band, True, self._gen)
+                mined = self._mined_samples(origins[ie], dirs[ie], depth[ie], near[ie], far[ie])
+                t = t.index_copy(0, ie, torch.sort(torch.cat([te, mined], -1), -1).values)
         return {
             "origins": origins, "dirs": dirs, "t": t, "depth": depth,
             # a ray whose measured surface lies past the box leaves it through free space: it

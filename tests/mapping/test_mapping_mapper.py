@@ -361,6 +361,32 @@ def test_mined_samples_go_to_a_surface_in_front_of_the_measured_depth():
         MappingConfig(mined_samples=-1)
 
 
+def test_mined_samples_on_edge_rays_only_take_the_place_of_uniform_ones():
+    """``mined_rays: edges``: a depth step at the image's middle column and a spurious slab at z = 1
+    in front of both walls. Only the rays drawn from the step's pixels get mined samples (at the
+    slab), in the place of uniform ones: every ray keeps n_uniform + n_band samples."""
+    h, w = INTR.height, INTR.width
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[:, w // 2:] = 2.5
+    m = Mapper(small_cfg(mined_samples=6, mined_rays="edges", edge_ray_fraction=0.3, rare_label_ray_fraction=0.0,
+                         rays_per_step=400), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+    m.add_keyframe(0, np.full((h, w, 3), 128, np.uint8), depth, np.eye(4))
+    m.field.sdf = lambda p: (p[:, 2] - 1.0).abs() - 0.01  # an analytic field: the march only queries the SDF
+    b = m.sample_batch()
+    t = b["t"]
+    assert t.shape == (400, 8 + 12)
+    assert torch.all(t[:, 1:] >= t[:, :-1])
+    u = INTR.fx * b["dirs"][:, 0] / b["dirs"][:, 2] + INTR.cx  # the rays' pixel columns (identity pose)
+    near_step = (u - (w // 2 - 0.5)).abs() <= m.cfg.edge_radius_px + 1
+    at_slab = ((t > 0.9) & (t < 1.1)).sum(1)
+    edge_rays = at_slab >= 6
+    assert 0.25 < edge_rays.float().mean() < 0.4, edge_rays.float().mean()  # about edge_ray_fraction
+    assert bool(torch.all(near_step[edge_rays]))
+    assert at_slab[~near_step].float().mean() < 2.0  # uniform rays: as without mining
+    with pytest.raises(ValueError, match="mined_rays"):
+        MappingConfig(mined_samples=12, n_uniform=12, mined_rays="edges")
+
+
 def test_rays_leaving_the_box_before_their_surface_teach_free_space_only():
     """A wall at z = 2 seen through a box that ends at z = 1 (a subspace network whose keyframe looks
     at the next cube's wall): those rays are flagged as exiting and give no colour, depth or label

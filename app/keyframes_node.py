@@ -331,7 +331,7 @@ class KeyframesNode(AppNode):
                 self.fresh.discard(k)
             self._route(routing)
         elif isinstance(msg, EndOfStreamMsg):
-            self._route(self.core.place_pending())  # a map with fewer keyframes than placement needs
+            self._route(self.core.end_of_stream())  # grids still waiting, surface outside every cube
             self.ended = True
             live = [wk for wk in self.core.workers() if self._role(wk) not in self.retired]
             self.finishing = {self._role(wk) for wk in live}

@@ -31,6 +31,9 @@ class KeyframesConfig:
     - ``min_share``: ``auto`` starts a further cube when at least this fraction of the map's
       observed surface lies in it and outside every existing cube.
     - ``keyframe_share``: a keyframe feeds each cube that holds at least this fraction of its pixels.
+    - ``final_cubes``: ``auto`` at the end of the stream also places a cube for surface outside
+      every cube below ``min_share`` (at least 0.5 m^2 of it in one lattice cell): the last views
+      of a short run must not fall outside the map (``MapGrid.close_stream``).
     """
 
     subspace_size: float = 5.0
@@ -43,6 +46,7 @@ class KeyframesConfig:
     placement_keyframes: int = 3
     min_share: float = 0.05
     keyframe_share: float = 0.02
+    final_cubes: bool = True
 
     def __post_init__(self) -> None:
         if not self.subspace_size > 0:

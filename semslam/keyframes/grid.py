@@ -155,6 +155,22 @@ class MapGrid:
         out.shares = {k: v / total for k, v in kept.items()}
         return out
 
+    def close_stream(self) -> List[SubspaceKey]:
+        """The end of the stream (``auto``, ``final_cubes``): a cube for each lattice cell that holds
+        at least the tally's ``min_voxels`` (0.5 m^2) of surface outside every cube, whatever its
+        share. During the run a new cube waits for a real share of the surface, so that a strip
+        seen in passing gets no network; at the end nothing more will come, and surface left
+        outside every cube (the far wall of a short run's last views) would be missing from the
+        map. Returns the new keys."""
+        if self.cfg.placement != "auto" or not self.cfg.final_cubes or self.tally is None:
+            return []
+        new: List[SubspaceKey] = []
+        while (k := self.tally.best_new(list(self.cubes), min_share=0.0)) is not None:
+            self.cubes[k] = self._cube(k, self.tally.center_of(k))
+            self.tally.cover(self.cubes[k].contains)
+            new.append(k)
+        return new
+
     def _covered(self, pts_grid: np.ndarray) -> np.ndarray:
         cov = np.zeros(len(pts_grid), dtype=bool)
         for c in self.cubes.values():

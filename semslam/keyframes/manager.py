@@ -262,6 +262,16 @@ class KeyframeManagerCore:
                 routing.merge(self._place(map_id))
         return routing
 
+    def end_of_stream(self) -> Routing:
+        """The stream ended: place the grids still waiting (``place_pending``), then the cubes of the
+        surface that no cube holds yet (``MapGrid.close_stream``) in the active map and the maps
+        merged into it, each given the keyframes that see it."""
+        routing = self.place_pending()
+        for map_id in self.atlas.group(self.active_map):
+            if map_id in self._grids and (new := self._grids[map_id].close_stream()):
+                self._backfill(map_id, new, routing)
+        return routing
+
     def _place(self, map_id: int) -> Routing:
         grid = self.grid(map_id)
         waiting = [p.kf_id for p in grid.pending if p.kf_id in self._keyframes]
@@ -282,16 +292,18 @@ class KeyframeManagerCore:
         for key in sorted_keys(a.shares):
             self._assign(info, key, rec.id, routing)
         if a.new_cubes:
-            self._backfill(rec, a.new_cubes, routing)
+            self._backfill(rec.map_id, a.new_cubes, routing, placed_by=rec.id)
 
-    def _backfill(self, rec: KeyframeRecord, new_cubes: List[SubspaceKey], routing: Routing) -> None:
-        """Give the map's earlier keyframes that see the cubes ``rec`` just placed to them: a cube is
-        placed once enough surface lies outside the others, and the keyframes that saw that surface
-        first (the room the camera started in, seen across a door) must train its network too."""
-        grid, info = self.grid(rec.map_id), self.atlas.map(rec.map_id)
-        for kf_id in self.keyframe_ids(rec.map_id):
+    def _backfill(self, map_id: int, new_cubes: List[SubspaceKey], routing: Routing,
+                  placed_by: Optional[int] = None) -> None:
+        """Give the map's earlier keyframes that see the cubes just placed (by keyframe ``placed_by``,
+        or at the end of the stream) to them: a cube is placed once enough surface lies outside the
+        others, and the keyframes that saw that surface first (the room the camera started in, seen
+        across a door) must train its network too."""
+        grid, info = self.grid(map_id), self.atlas.map(map_id)
+        for kf_id in self.keyframe_ids(map_id):
             other = self._keyframes[kf_id]
-            if kf_id == rec.id or not other.subspaces:  # not yet routed: its own routing sees every cube
+            if kf_id == placed_by or not other.subspaces:  # not yet routed: its own routing sees every cube
                 continue
             a = grid.assign(other.ends_cam, other.T_world_cam, other.has_depth, learn=False)
             gained = [k for k in new_cubes if k in a.shares and k not in other.subspaces]
@@ -301,7 +313,7 @@ class KeyframeManagerCore:
             other.subspaces = other.subspaces | frozenset(gained)
             for key in sorted_keys(gained):
                 self._assign(info, key, kf_id, routing)
-                _add(routing.backfilled, (rec.map_id, key), kf_id)
+                _add(routing.backfilled, (map_id, key), kf_id)
 
     def update_poses(self, updates: Mapping[int, np.ndarray]) -> Routing:
         """Apply new poses ``{kf id: (4, 4) T_world_cam}`` and re-assign the moved keyframes."""

@@ -203,12 +203,14 @@ class SurfaceTally:
         inside = cube_contains(self._centres(vox))
         self._uncovered = {v for v, i in zip(vox, np.asarray(inside).tolist()) if not i}
 
-    def best_new(self, existing: Sequence[SubspaceKey]) -> Optional[SubspaceKey]:
+    def best_new(self, existing: Sequence[SubspaceKey], min_share: Optional[float] = None) -> Optional[SubspaceKey]:
         """The lattice cell that deserves a network now (the one holding the most uncovered
-        surface, if that is enough), or None."""
+        surface, if that is enough: ``min_voxels`` and ``min_share``, or the ``min_share`` given),
+        or None."""
         if not self._uncovered:
             return None
-        need = max(self.min_voxels, self.min_share * self.total)
+        share = self.min_share if min_share is None else min_share
+        need = max(self.min_voxels, share * self.total)
         if len(self._uncovered) < need:
             return None
         pts = self._centres(self._uncovered)

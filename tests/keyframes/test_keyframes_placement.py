@@ -109,6 +109,31 @@ def test_a_cube_placed_late_gets_the_earlier_keyframes_that_see_it():
     assert sorted(routing.added[late]) == m.keyframes_of(*late)
 
 
+def test_surface_outside_every_cube_at_the_end_of_the_stream_gets_a_cube():
+    """A short run's last views see past the first cube, too little of the surface for a cube
+    during the run (here ``min_share`` 0.5): the end of the stream places it anyway and gives it
+    the keyframes that see it; ``final_cubes: false`` leaves that surface out of the map."""
+    lo, hi = (-2.4, -2.0, 0.0), (9.0, 2.0, 2.8)
+    poses = _orbit(12, (0.0, 0.0, 1.4)) + [_look([x, 0.0, 1.4], 0.0) for x in np.linspace(1.0, 7.0, 8)]
+    for final_cubes in (True, False):
+        m = KeyframeManagerCore(KeyframesConfig(min_share=0.5, final_cubes=final_cubes))
+        for k, T in enumerate(poses):
+            m.add_keyframe(k, 0, float(k), T, INTR, _box_depth(T, lo, hi))
+        before = set(m.workers())
+        left = m.grid(0).tally.uncovered
+        assert left >= 50  # voxels of surface outside every cube
+        r = m.end_of_stream()
+        if not final_cubes:
+            assert r.empty and set(m.workers()) == before
+            continue
+        late = sorted(set(m.workers()) - before)
+        assert late and set(r.start_workers) == set(late)
+        assert m.grid(0).tally.uncovered < 50
+        for wk in late:
+            assert r.backfilled[wk] == m.keyframes_of(*wk) and len(r.backfilled[wk]) >= 2
+        assert m.end_of_stream().empty  # nothing left outside: a second call places nothing
+
+
 def _wall(x0, x1, y, z0=0.0, z1=2.8, step=0.05):
     """Points ``(N, 3)`` of the wall patch x in [x0, x1], z in [z0, z1] at ``y``."""
     x, z = np.meshgrid(np.arange(x0, x1, step), np.arange(z0, z1, step))
@@ -125,6 +150,11 @@ def test_a_sliver_gets_no_network_a_real_share_does():
         tally.add(pts, cube.contains(pts))
         assert tally.uncovered > 0
         assert tally.best_new([(0, 0, 0)]) == expect
+    # at the end of the stream the share no longer counts, the size still does: the sliver stays out
+    tally = SurfaceTally(cfg.subspace_size, cfg.margin, np.array([0.0, 0.0, 1.4]), min_share=cfg.min_share)
+    pts = np.concatenate([room, _wall(2.8, 3.1, 2.0)])
+    tally.add(pts, Cube((0, 0, 0), [0.0, 0.0, 1.4], cfg.subspace_size, cfg.margin).contains(pts))
+    assert tally.best_new([(0, 0, 0)], min_share=0.0) is None
     # a strip just past a face counts for the cube beside it, never for a sliver cube beyond the corner
     tally = SurfaceTally(5.0, 0.25, np.zeros(3), min_share=0.0, min_voxels=1)
     pts = _wall(2.8, 7.0, -2.6, -1.0, 1.0)  # past x = 2.75 and just past y = -2.5 (within the margin)

@@ -44,6 +44,7 @@ RGB_ONLY: Dict[str, object] = {
     "w_eikonal": 0.1,
     "sharpness": 20.0,
     "edge_ray_fraction": 0.0,  # depth edges: there is no depth
+    "mined_samples": 0,  # mined against the measured depth: there is none
 }
 
 #: the loss terms that read depth: with ``use_depth: false`` they must be 0
@@ -117,12 +118,16 @@ class MappingConfig:
     #: when it is below ``truncation / 2``). Depth-guided samples are sparse in front of the surface,
     #: so a spurious surface there (a thin gap filled in, a silhouette grown) is seldom sampled and
     #: never corrected, though rendering from a new view finds it. 0: off.
-    mined_samples: int = 0
+    #: Offline on a Quick-start run's keyframes and poses (5,000 iterations, its 10 held-out
+    #: frames): 8 on the edge rays gave depth L1 0.42 against 0.55 cm, PSNR 32.4 against 30.5 dB,
+    #: for 1.08x the time (1.11x per iteration in a bench; 2.04x with ``mined_rays: all``).
+    mined_samples: int = 8
     mining_march: int = 32
     #: which rays get the mined samples: ``all`` (each ray gets ``mined_samples`` more) or ``edges``
     #: (only the depth-edge rays, where grown silhouettes are, and there they take the place of as
-    #: many uniform samples: the march runs on a fifth of the rays and no ray costs more to train)
-    mined_rays: Literal["all", "edges"] = "all"
+    #: many uniform samples, keeping two: the march runs on a fifth of the rays and no ray costs
+    #: more to train; ``edges_mined`` is how many)
+    mined_rays: Literal["all", "edges"] = "edges"
 
     # --- rendering ------------------------------------------------------------------------------
     #: NeuS sharpness s: learnable (init ``sharpness``) or scheduled geometrically to ``sharpness_final``
@@ -231,9 +236,6 @@ class MappingConfig:
             raise ValueError("mapping.mined_samples must be >= 0 and mining_march >= 2")
         if self.mined_rays not in ("all", "edges"):
             raise ValueError(f"mapping.mined_rays must be all or edges, got {self.mined_rays!r}")
-        if self.mined_rays == "edges" and self.mined_samples >= self.n_uniform:
-            raise ValueError(f"mapping.mined_rays: edges puts mined_samples in the place of uniform ones: "
-                             f"mined_samples ({self.mined_samples}) must be < n_uniform ({self.n_uniform})")
         if self.recent_window < 1:
             raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
         for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr",
@@ -256,10 +258,14 @@ class MappingConfig:
             raise ValueError("mapping.n_coarse must be >= 2, n_importance, init_iters >= 0 and eikonal_points >= 1")
         if self.frames not in ("keyframes", "all"):
             raise ValueError(f"mapping.frames must be keyframes or all, got {self.frames!r}")
-        if not self.use_depth and self.mined_samples > 0:
-            raise ValueError(_DEPTH_SAMPLING_NEEDS_DEPTH)
         if self.render_coarse_samples < 2 or self.render_fine_samples < 2 or self.render_chunk < 1:
             raise ValueError("mapping.render_coarse_samples and render_fine_samples must be >= 2, render_chunk >= 1")
+
+    @property
+    def edges_mined(self) -> int:
+        """Mined samples per edge ray with ``mined_rays: edges``: ``mined_samples``, less where fewer
+        than two uniform samples would be left (``n_uniform`` 6 gives 4)."""
+        return max(0, min(self.mined_samples, self.n_uniform - 2))
 
     def resolved(self, device: str) -> "MappingConfig":
         """Copy with ``profile`` concrete (``auto``: paper on a CUDA device, else cpu) and its overlay
@@ -278,6 +284,7 @@ class MappingConfig:
         on = [k for k in DEPTH_TERMS if getattr(out, k) > 0]
         if not out.use_depth and on:
             raise ValueError(f"mapping.{on[0]} needs depth: it must be 0 with use_depth false")
-        if not out.use_depth and out.edge_ray_fraction > 0:  # set explicitly: the overlay turns the default off
+        if not out.use_depth and (out.edge_ray_fraction > 0 or out.mined_samples > 0):
+            # set explicitly: the overlay turns the defaults off
             raise ValueError(_DEPTH_SAMPLING_NEEDS_DEPTH)
         return out

@@ -412,14 +412,15 @@ class Mapper:
         far = torch.maximum(far, near + 1e-3)
         t = depth_guided_samples(depth, near, far, cfg.n_uniform, cfg.n_band, cfg.band, True, self._gen)
         if cfg.mined_samples > 0 and cfg.mined_rays == "all":
-            t = torch.sort(torch.cat([t, self._mined_samples(origins, dirs, depth, near, far)], -1), -1).values
-        elif cfg.mined_samples > 0:
+            t = torch.sort(torch.cat([t, self._mined_samples(origins, dirs, depth, near, far, cfg.mined_samples)],
+                                     -1), -1).values
+        elif cfg.edges_mined > 0:
             ie = torch.cat(edge_l).nonzero()[:, 0]
             if len(ie):
                 # the edge rays trade uniform samples for mined ones: same sample count per ray
-                te = depth_guided_samples(depth[ie], near[ie], far[ie], cfg.n_uniform - cfg.mined_samples, cfg.n_band,
+                te = depth_guided_samples(depth[ie], near[ie], far[ie], cfg.n_uniform - cfg.edges_mined, cfg.n_band,
                                           cfg.band, True, self._gen)
-                mined = self._mined_samples(origins[ie], dirs[ie], depth[ie], near[ie], far[ie])
+                mined = self._mined_samples(origins[ie], dirs[ie], depth[ie], near[ie], far[ie], cfg.edges_mined)
                 t = t.index_copy(0, ie, torch.sort(torch.cat([te, mined], -1), -1).values)
         return {
             "origins": origins, "dirs": dirs, "t": t, "depth": depth,
@@ -431,8 +432,8 @@ class Mapper:
             "sem_mask": torch.cat(msk_l),
         }
 
-    def _mined_samples(self, origins, dirs, depth, near, far) -> torch.Tensor:
-        """``cfg.mined_samples`` samples ``(N, m)`` per ray around the smallest SDF of a no-grad march
+    def _mined_samples(self, origins, dirs, depth, near, far, m: int) -> torch.Tensor:
+        """``m`` samples ``(N, m)`` per ray around the smallest SDF of a no-grad march
         over the free space in front of the measured depth, where it is below ``truncation / 2``;
         elsewhere (no violation, invalid depth) stratified over the ray's sampled range."""
         cfg = self.cfg
@@ -452,7 +453,7 @@ class Mapper:
         lo = torch.where(bad, torch.maximum(t_star - half, near), near)
         hi = torch.where(bad, torch.minimum(t_star + half, free_hi),
                          torch.where(valid, torch.minimum(depth + cfg.band, far), far))
-        return stratified(lo, torch.maximum(hi, lo + 1e-3), cfg.mined_samples, True, self._gen)
+        return stratified(lo, torch.maximum(hi, lo + 1e-3), m, True, self._gen)
 
     def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Loss terms (0-d tensors, already weighted) and their sum under ``total``."""

@@ -348,7 +348,8 @@ def test_mined_samples_go_to_a_surface_in_front_of_the_measured_depth():
     depth = np.full((h, w), 2.0, np.float32)
     counts = {}
     for name, sdf in {"slab": lambda p: (p[:, 2] - 1.0).abs() - 0.01, "clean": lambda p: 2.0 - p[:, 2]}.items():
-        m = Mapper(small_cfg(mined_samples=6, mining_march=32, rays_per_step=300), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+        m = Mapper(small_cfg(mined_samples=6, mined_rays="all", mining_march=32, rays_per_step=300), INTR,
+                   [-3.0] * 3, [3.0] * 3, seed=0)
         m.add_keyframe(0, np.full((h, w, 3), 128, np.uint8), depth, np.eye(4))
         m.field.sdf = sdf  # an analytic field: the march only queries the SDF
         t = m.sample_batch()["t"]
@@ -383,8 +384,9 @@ def test_mined_samples_on_edge_rays_only_take_the_place_of_uniform_ones():
     assert 0.25 < edge_rays.float().mean() < 0.4, edge_rays.float().mean()  # about edge_ray_fraction
     assert bool(torch.all(near_step[edge_rays]))
     assert at_slab[~near_step].float().mean() < 2.0  # uniform rays: as without mining
+    assert MappingConfig(mined_samples=8, n_uniform=6).edges_mined == 4  # two uniform samples stay
     with pytest.raises(ValueError, match="mined_rays"):
-        MappingConfig(mined_samples=12, n_uniform=12, mined_rays="edges")
+        MappingConfig(mined_rays="some")
 
 
 def test_rays_leaving_the_box_before_their_surface_teach_free_space_only():

@@ -65,7 +65,8 @@ def test_the_switch_and_its_overlay():
     with pytest.raises(ValueError, match="w_depth needs depth"):
         MappingConfig(use_depth=False, w_depth=0.5).resolved("cpu")
     with pytest.raises(ValueError, match="edge_ray_fraction and mined_samples read depth"):
-        MappingConfig(use_depth=False, mined_samples=4)
+        MappingConfig(use_depth=False, mined_samples=4).resolved("cpu")
+    assert MappingConfig(use_depth=False).resolved("cpu").mined_samples == 0  # the overlay's
     # the depth-edge rays are on by default and off without depth, unless a user sets them
     assert MappingConfig().edge_ray_fraction > 0
     assert MappingConfig(use_depth=False).resolved("cpu").edge_ray_fraction == 0.0

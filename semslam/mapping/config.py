@@ -49,8 +49,6 @@ RGB_ONLY: Dict[str, object] = {
 
 #: the loss terms that read depth: with ``use_depth: false`` they must be 0
 DEPTH_TERMS = ("w_depth", "w_sdf", "w_free_space")
-_DEPTH_SAMPLING_NEEDS_DEPTH = ("mapping.edge_ray_fraction and mined_samples read depth: "
-                               "they must be 0 with use_depth false")
 
 
 @dataclass
@@ -286,5 +284,6 @@ class MappingConfig:
             raise ValueError(f"mapping.{on[0]} needs depth: it must be 0 with use_depth false")
         if not out.use_depth and (out.edge_ray_fraction > 0 or out.mined_samples > 0):
             # set explicitly: the overlay turns the defaults off
-            raise ValueError(_DEPTH_SAMPLING_NEEDS_DEPTH)
+            raise ValueError("mapping.edge_ray_fraction and mined_samples read depth: "
+                             "they must be 0 with use_depth false")
         return out

@@ -373,6 +373,7 @@ class Mapper:
         for kf, m in zip(kfs, per):
             idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
             is_edge = torch.zeros(m, dtype=torch.bool, device=self.device)
+            m_edge = 0
             if kf.edges is not None:
                 # the first part of the rays comes from the keyframe's depth-edge pixels
                 m_edge = int(round(m * cfg.edge_ray_fraction))
@@ -382,10 +383,9 @@ class Mapper:
             edge_l.append(is_edge)
             if kf.rare is not None:
                 # the next part from the pixels of its rare labels
-                a = int(round(m * cfg.edge_ray_fraction)) if kf.edges is not None else 0
                 m_rare = int(round(m * cfg.rare_label_ray_fraction))
                 pick = torch.randint(0, kf.rare.shape[0], (m_rare,), device=self.device, generator=self._gen)
-                idx[a:a + m_rare] = kf.rare.index_select(0, pick)
+                idx[m_edge:m_edge + m_rare] = kf.rare.index_select(0, pick)
             o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), self._train_pose(kf))
             o_l.append(o)
             d_l.append(d)

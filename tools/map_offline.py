@@ -46,7 +46,7 @@ import yaml
 from semslam.config.typed import from_dict, to_dict
 from semslam.data.registry import open_dataset
 from semslam.errors import DatasetError, SemslamError
-from semslam.eval.heldout import HeldoutFrame, HeldoutResult, evaluate_heldout
+from semslam.eval.heldout import HeldoutFrame, HeldoutResult, evaluate_heldout, heldout_render_settings
 from semslam.eval.mesh import dataset_mesh_scores
 from semslam.eval.semantic import SemanticAccumulator
 from semslam.mapping.checkpoint import load_weights, save_checkpoint
@@ -163,8 +163,9 @@ def heldout_metrics(mapper: Mapper, ds, held: List[int], palette: Palette, sourc
             yield HeldoutFrame(index=i, map_id=0, T_world_cam=f.T_world_cam, rgb=f.rgb, depth=f.depth,
                                semantic=f.semantic)
 
-    def render(T, intr):
-        return mapper.render(T, intr, semantics=has_sem, normals=False, uint8=False)
+    def render(T, intr):  # sampled as the app's held-out renders are
+        return mapper.render(T, intr, semantics=has_sem, normals=False, uint8=False,
+                             settings=heldout_render_settings(mapper.render_settings()))
 
     bar = None
     if progress:

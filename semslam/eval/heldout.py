@@ -15,15 +15,18 @@ surface, and the composite is scored against the frame's colour, depth and label
   the palette count as unknown (0, not scored): no network can have learnt them.
 
 A subspace network answers only for the surface it owns (``cube_renderer``): it renders only the
-pixels whose rays cross its cube grown by the overlap margin, and a surface it renders where another
-cube of its map owns space (``semslam.keyframes.cube.owner_of``, the rule the merged mesh is cut
-by) is dropped (there it extrapolates from the few keyframes that reached over the border).
+pixels whose rays cross its cube grown by the overlap margin, marching only the span of each ray
+that its cube owns (``semslam.keyframes.cube.owner_of``, the rule the merged mesh is cut by), and a
+surface it renders where another cube owns space is dropped (there it extrapolates from the few
+keyframes that reached over the border). Every pixel is marched on its own
+(``heldout_render_settings``): the figures are the map's, not a preview renderer's shortcuts.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Callable, Dict, Iterable, List, Literal, Optional, Sequence
+from typing import TYPE_CHECKING, Callable, Dict, Iterable, List, Literal, Optional, Sequence
 
 import numpy as np
 
@@ -31,6 +34,9 @@ from semslam.eval.image import DepthError, depth_error_cm, fit_depth_scale, lpip
 from semslam.eval.semantic import SemanticAccumulator
 from semslam.geometry import Intrinsics
 from semslam.semantics.palette import DEFAULT_MAX_DISTANCE, Palette
+
+if TYPE_CHECKING:
+    from semslam.render.image import RenderSettings
 
 #: a network that renders a view: ``(T_world_cam (4, 4), intrinsics) -> {"rgb", "depth", "acc",
 #: "semantic_rgb"?}``, or None when it has nothing to say about that view
@@ -115,6 +121,61 @@ def clip_to_cube(render: Dict[str, np.ndarray], T_world_cam: np.ndarray, intrins
     return out
 
 
+#: samples per ray of the first-surface march of a held-out render, every pixel marched on its own
+HELDOUT_MARCH_SAMPLES = 128
+
+
+def heldout_render_settings(settings: RenderSettings, march_samples: int = HELDOUT_MARCH_SAMPLES) -> RenderSettings:
+    """``settings`` (a network's own, ``Mapper.render_settings()``) for a held-out render: every pixel
+    marched on its own over ``march_samples`` samples (at least the network's). A guided march (a
+    viewer's preview) takes a pixel's surface from guide pixels a few pixels apart and steps over a
+    shelf's bars or a chair's legs between them, an error of the renderer, not of the map: on the
+    apartment's held-out frames it was a fifth of the depth error."""
+    return dataclasses.replace(settings, guide_stride=1, n_coarse=max(int(march_samples), settings.n_coarse))
+
+
+def owned_ray_span(intr: Intrinsics, T_grid_cam: np.ndarray, cubes: Sequence, index: int,
+                   samples: int = 64, refine: int = 10, pad: float = 0.02) -> tuple:
+    """``(t_lo, t_hi, owned)``, ``(H, W)`` each: the z-depth span of each pixel's ray from
+    ``T_grid_cam: (4, 4)`` that lies inside ``cubes[index]`` grown by its margin and where
+    ``semslam.keyframes.cube.owner_of`` names that cube, and whether there is any (``owned``).
+
+    ``samples`` points along the grown cube's part of each ray find the owned samples; each end of
+    the span is then bisected ``refine`` times between an owned and a foreign point, and widened by
+    ``pad`` m, so that a surface on a face between two cubes lies in both spans and its band is not
+    cut. One span per ray: the part a cube owns of a straight line is one piece (the cubes of a map
+    are boxes, and the owner of a point outside them is the nearest)."""
+    import torch
+
+    from semslam.keyframes.cube import owner_of
+    from semslam.render.rays import image_directions, rays_from_pose
+    from semslam.render.sampling import ray_box_exit
+
+    lo, hi = cubes[index].bounds(grown=True)
+    o, d = rays_from_pose(image_directions(intr, "cpu"), torch.as_tensor(np.asarray(T_grid_cam), dtype=torch.float32))
+    t0, t1 = ray_box_exit(o, d, torch.as_tensor(lo, dtype=torch.float32), torch.as_tensor(hi, dtype=torch.float32))
+    o, d, t0, t1 = (x.numpy().astype(np.float64) for x in (o, d, t0, t1))
+    step = np.maximum(t1 - t0, 0.0) / samples  # (HW,)
+    t = t0[:, None] + step[:, None] * (np.arange(samples) + 0.5)  # (HW, S)
+    mine = (owner_of((o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3), cubes) == index).reshape(t.shape)
+    owned = mine.any(axis=1) & (t1 > t0)
+    first = np.argmax(mine, axis=1)
+    last = samples - 1 - np.argmax(mine[:, ::-1], axis=1)
+
+    def bisect(inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
+        for _ in range(refine):
+            mid = 0.5 * (inside + outside)
+            own = owner_of(o + mid[:, None] * d, cubes) == index
+            inside, outside = np.where(own, mid, inside), np.where(own, outside, mid)
+        return 0.5 * (inside + outside)
+
+    t_lo = bisect(t0 + step * (first + 0.5), np.where(first > 0, t0 + step * (first - 0.5), t0)) - pad
+    t_hi = bisect(t0 + step * (last + 0.5), np.where(last < samples - 1, t0 + step * (last + 1.5), t1)) + pad
+    shape = (intr.height, intr.width)
+    return (np.where(owned, t_lo, 0.0).reshape(shape).astype(np.float32),
+            np.where(owned, t_hi, 0.0).reshape(shape).astype(np.float32), owned.reshape(shape))
+
+
 def cube_renderer(mapper, cube, semantics: bool = True, cubes: Optional[Sequence] = None) -> RenderFn:
     """The ``RenderFn`` of a subspace network: ``mapper`` (a ``semslam.mapping.mapper.Mapper`` trained
     in its map's grid frame) answering for ``cube`` (a ``semslam.keyframes.cube.Cube``). A map-frame
@@ -124,7 +185,10 @@ def cube_renderer(mapper, cube, semantics: bool = True, cubes: Optional[Sequence
     among them), where ``semslam.keyframes.cube.owner_of`` names it, the rule the merged mesh is
     cut by. A network's free space near its faces is seen by few of its keyframes (those looking
     across a face mostly feed the next cube), and a surface it invents there would hide the next
-    network's true one from the nearest-surface composite."""
+    network's true one from the nearest-surface composite. So with ``cubes`` each network also
+    marches only the span of each ray that it owns (``owned_ray_span``): the next network's march
+    starts at its own face, past the first one's floaters, and a floater of its own margin cannot
+    hide the surface behind it (the pixel would be left with no surface at all)."""
     from semslam.keyframes.cube import owner_of
     from semslam.render.image import pixels_crossing_box
 
@@ -138,9 +202,15 @@ def cube_renderer(mapper, cube, semantics: bool = True, cubes: Optional[Sequence
     def render(T_world_cam: np.ndarray, intr: Intrinsics) -> Optional[Dict[str, np.ndarray]]:
         T_grid_cam = cube.pose_to_grid(T_world_cam)
         mask = pixels_crossing_box(intr, T_grid_cam, lo, hi, near=mapper.cfg.near)
+        span = None
+        if keep is not None and mask.any():
+            t_lo, t_hi, owned = owned_ray_span(intr, T_grid_cam, cubes, index)
+            mask &= owned
+            span = (t_lo, t_hi)
         if not mask.any():
             return None
-        r = mapper.render(T_grid_cam, intr, semantics=semantics, normals=False, uint8=False, pixels=mask)
+        r = mapper.render(T_grid_cam, intr, semantics=semantics, normals=False, uint8=False, pixels=mask,
+                          t_range=span, settings=heldout_render_settings(mapper.render_settings()))
         return clip_to_cube(r, T_grid_cam, intr, lo, hi, keep)
 
     return render

@@ -519,6 +519,8 @@ class Mapper:
         normals: bool = True,
         uint8: bool = True,
         pixels: Optional[np.ndarray] = None,
+        t_range: Optional[Tuple[np.ndarray, np.ndarray]] = None,
+        settings: Optional[RenderSettings] = None,
     ) -> Dict[str, np.ndarray]:
         """Render a view from ``T_world_cam (4, 4)`` with ``intrinsics`` (default: the keyframes').
 
@@ -527,6 +529,9 @@ class Mapper:
         ``semantic_rgb (H, W, 3)`` (like rgb) and ``normal (H, W, 3) float32`` world-frame unit vectors.
         Uses no measured depth (coarse SDF march, then a band around the first crossing).
         ``pixels: (H, W) bool`` renders only those pixels (the others are 0 everywhere, acc included).
+        ``t_range: (t_lo, t_hi)``, ``(H, W)`` float each: the z-depth span of each pixel's ray to
+        render (a moved pose keeps it: the field's frame is the world's, shifted). ``settings``:
+        the sampling (default ``render_settings()``, the config's).
         """
         T = check_rigid(T_world_cam, "render pose")
         intr = intrinsics or self.intrinsics
@@ -536,10 +541,15 @@ class Mapper:
             if mask.shape != (intr.height, intr.width):
                 raise MapperError(f"render pixels must be a ({intr.height}, {intr.width}) mask, got {mask.shape}")
             sel = torch.from_numpy(np.flatnonzero(mask)).to(self.device)
+        span = None
+        if t_range is not None:
+            span = tuple(torch.as_tensor(np.asarray(a, np.float32).reshape(-1), device=self.device) for a in t_range)
+            if any(a.numel() != intr.height * intr.width for a in span):
+                raise MapperError(f"render t_range must be two ({intr.height}, {intr.width}) arrays")
         self.field.eval()
         r = render_image(
-            self.field, self.sharpness().detach(), intr, self._local_pose(T), self.render_settings(),
-            semantics=semantics, normals=normals, pixels=sel,
+            self.field, self.sharpness().detach(), intr, self._local_pose(T), settings or self.render_settings(),
+            semantics=semantics, normals=normals, pixels=sel, t_range=span,
         )
 
         def img(x: torch.Tensor) -> np.ndarray:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -197,6 +197,7 @@ def render_image(
     semantics: bool = True,
     normals: bool = True,
     pixels: Optional[torch.Tensor] = None,
+    t_range: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
 ) -> Dict[str, torch.Tensor]:
     """Render ``rgb (H, W, 3)``, ``sem (H, W, 3)`` in [0, 1], ``depth (H, W)`` z-depth metres (0 where
     nothing is hit), ``normal (H, W, 3)`` unit SDF gradients in the local frame (0 where nothing is hit)
@@ -204,6 +205,8 @@ def render_image(
 
     ``T_local_cam: (4, 4)`` float32 camera-to-local pose on the field's device. ``pixels: (M,)``
     flat row-major indices of the pixels to render (default all); every other pixel is 0.
+    ``t_range: (t_lo, t_hi)``, ``(H * W,)`` each: the part of each ray (in z-depth, the camera
+    directions have z = 1) to render, within the field's box (default all of it).
     """
     check_shape("render_image", "T_local_cam", T_local_cam, (4, 4))
     if pixels is not None:
@@ -213,6 +216,11 @@ def render_image(
     origins, dirs = rays_from_pose(dirs_cam, T_local_cam)
     near_all, far_all = ray_box_exit(origins, dirs, field.bounds_min, field.bounds_max)
     near_all = near_all.clamp_min(settings.near)
+    if t_range is not None:
+        check_shape("render_image", "t_range[0]", t_range[0], ("H * W",), {"H * W": dirs.shape[0]})
+        check_shape("render_image", "t_range[1]", t_range[1], ("H * W",), {"H * W": dirs.shape[0]})
+        near_all = torch.maximum(near_all, t_range[0].to(dev, near_all.dtype))
+        far_all = torch.minimum(far_all, t_range[1].to(dev, far_all.dtype))
     far_all = torch.maximum(far_all, near_all + 1e-3)
     sel = torch.arange(dirs.shape[0], device=dev) if pixels is None else pixels.to(dev)
     t_hit_all, hit_all = find_surfaces(field, intr, origins, dirs, near_all, far_all, settings, sel)

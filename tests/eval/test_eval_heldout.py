@@ -7,9 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from semslam.eval.heldout import HeldoutFrame, cube_renderer, evaluate_heldout
+from semslam.eval.heldout import HeldoutFrame, cube_renderer, evaluate_heldout, owned_ray_span
 from semslam.geometry import Intrinsics, make_T
 from semslam.keyframes.cube import Cube
+from semslam.render import RenderSettings
 from semslam.semantics.palette import Palette
 
 INTR = Intrinsics(fx=50.0, fy=50.0, cx=19.5, cy=14.5, width=40, height=30)
@@ -82,9 +83,16 @@ class _FakeMapper:
 
     def __init__(self):
         self.calls = []
+        self.spans = []
+        self.settings = []
 
-    def render(self, T, intr, *, semantics, normals, uint8, pixels):
+    def render_settings(self):
+        return RenderSettings()
+
+    def render(self, T, intr, *, semantics, normals, uint8, pixels, t_range=None, settings=None):
         self.calls.append((np.array(T), np.array(pixels)))
+        self.spans.append(t_range)
+        self.settings.append(settings)
         h, w = intr.height, intr.width
         depth = np.where(pixels, np.float32(2.0 - T[2, 3]), 0).astype(np.float32)
         return {"rgb": np.zeros((h, w, 3), np.float32), "depth": depth, "acc": pixels.astype(np.float32)}
@@ -123,6 +131,37 @@ def test_a_network_counts_only_the_surface_its_cube_owns():
     assert alone.all()  # without its neighbours a network answers for all of its grown cube
     assert mine[:, :half].all() and not mine[:, half:].any()  # the right cube owns x > 2
     assert theirs[:, half:].all() and not theirs[:, :half].any()
+
+
+def test_each_network_marches_only_the_span_of_a_ray_its_cube_owns():
+    # two 4 m cubes along grid z (margins 1 m), the camera in the near one looking down +z through
+    # the face z = 2 between them: the near cube owns each ray up to that face, the far one after it
+    near = Cube(key=(0, 0, 0), center=np.array([0.0, 0.0, 0.0]), size=4.0, margin=1.0)
+    far = Cube(key=(0, 0, 1), center=np.array([0.0, 0.0, 4.0]), size=4.0, margin=1.0)
+    cam = make_T(np.eye(3), np.array([0.0, 0.0, -1.0]))
+    lo0, hi0, own0 = owned_ray_span(INTR, cam, [near, far], 0, pad=0.0)
+    lo1, hi1, own1 = owned_ray_span(INTR, cam, [near, far], 1, pad=0.0)
+    assert own0.all() and own1.all()
+    # z-depth of the face z = 2 is 3 m from the camera at z = -1, for every pixel
+    np.testing.assert_allclose(hi0, 3.0, atol=2e-3)
+    np.testing.assert_allclose(lo1, 3.0, atol=2e-3)
+    assert np.all(lo0 < 0.01)  # the near span starts at the camera, inside its cube
+    # the far span ends where the ray leaves the far cube grown: its z = 7 back face at z-depth 8
+    # for the central pixels, its side faces (|x| or |y| = 3) sooner for the outer ones
+    c = (INTR.height // 2, INTR.width // 2)
+    assert hi1[c] == pytest.approx(8.0, abs=2e-3) and np.all(hi1 <= 8.0 + 2e-3)
+    # the pad widens both ends
+    lo1p, hi1p, _ = owned_ray_span(INTR, cam, [near, far], 1, pad=0.02)
+    np.testing.assert_allclose(lo1 - lo1p, 0.02, atol=1e-5)
+    # the renderer hands the span and an every-pixel march to its network
+    m = _FakeMapper()
+    cube_renderer(m, far, semantics=False, cubes=[near, far])(cam, INTR)
+    lo, hi = m.spans[-1]
+    assert lo[c] == pytest.approx(3.0 - 0.02, abs=2e-3) and hi[c] == pytest.approx(8.02, abs=2e-3)
+    assert m.settings[-1].guide_stride == 1 and m.settings[-1].n_coarse >= RenderSettings().n_coarse
+    # a lone network (no neighbours) marches its whole box, as a viewer would
+    cube_renderer(m, far, semantics=False)(cam, INTR)
+    assert m.spans[-1] is None
 
 
 def test_reference_depth_is_sampled_at_the_pixel_centres_the_render_uses():

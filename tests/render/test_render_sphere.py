@@ -143,3 +143,21 @@ def test_a_ray_that_grazes_a_silhouette_renders_what_lies_behind_it():
     ball, wall = gap < -0.02, gap > 0.05
     assert np.abs(new_d[ball] - old_d[ball]).max() < 1e-4 and np.abs(new_d[wall] - old_d[wall]).max() < 1e-4
     assert np.abs(new_d[wall] - 3.0).max() < 0.01
+
+
+def test_a_ray_span_that_starts_past_a_surface_renders_what_lies_behind_it():
+    field = BallBeforeWall()
+    intr = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    settings = RenderSettings(guide_stride=1)
+    whole = render_image(field, 400.0, intr, torch.eye(4), settings, normals=False)["depth"].numpy()
+    centre = whole[20:28, 28:36]
+    assert np.allclose(centre, 1.5, atol=0.03)  # the ball's front, z = 2 - 0.5 at the centre
+    n = intr.height * intr.width
+    # every ray's span starts at z = 2.6: past the ball, in front of the wall z = 3
+    span = (torch.full((n,), 2.6), torch.full((n,), 10.0))
+    past = render_image(field, 400.0, intr, torch.eye(4), settings, normals=False, t_range=span)["depth"].numpy()
+    assert np.allclose(past, 3.0, atol=0.01)
+    # a span that ends before the ball: no surface anywhere
+    short = render_image(field, 400.0, intr, torch.eye(4), settings, normals=False,
+                         t_range=(torch.zeros(n), torch.full((n,), 1.0)))
+    assert float(short["acc"].max()) < 0.5 and float(short["depth"].abs().max()) == 0.0

@@ -130,7 +130,7 @@ def heldout_render_settings(settings: RenderSettings, march_samples: int = HELDO
     marched on its own over ``march_samples`` samples (at least the network's). A guided march (a
     viewer's preview) takes a pixel's surface from guide pixels a few pixels apart and steps over a
     shelf's bars or a chair's legs between them, an error of the renderer, not of the map: on the
-    apartment's held-out frames it was a fifth of the depth error."""
+    apartment's held-out frames it was a quarter of the depth error."""
     return dataclasses.replace(settings, guide_stride=1, n_coarse=max(int(march_samples), settings.n_coarse))
 
 

@@ -403,7 +403,7 @@ def test_rays_leaving_the_box_before_their_surface_teach_free_space_only():
         m.add_keyframe(0, np.full((h, w, 3), 250, np.uint8), depth, np.eye(4), semantic_rgb=sem)
         batch = m.sample_batch()
         assert bool(batch["exits"].all()) == (name == "short") and (name == "short" or not batch["exits"].any())
-        losses[name] = {k: float(v) for k, v in compute_losses(m.field, m.sharpness(), batch, m.cfg).items()}
+        losses[name] = {k: float(v.detach()) for k, v in compute_losses(m.field, m.sharpness(), batch, m.cfg).items()}
     short, holds = losses["short"], losses["holds"]
     for term in ("color", "depth", "semantic"):
         assert short.get(term, 0.0) == 0.0 and holds[term] > 0.0, (term, short, holds)

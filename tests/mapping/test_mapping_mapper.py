@@ -430,8 +430,8 @@ def test_pixels_without_depth_give_no_colour_or_label_unless_asked():
         assert 0.3 < float(holes.float().mean()) < 0.7
         # the same batch with only the rays that have depth: what 'ignore' must equal
         kept = {k: (v[~holes] if v.ndim and v.shape[0] == holes.shape[0] else v) for k, v in batch.items()}
-        full = {k: float(v) for k, v in compute_losses(m.field, m.sharpness(), batch, m.cfg).items()}
-        only = {k: float(v) for k, v in compute_losses(m.field, m.sharpness(), kept, m.cfg).items()}
+        full = {k: float(v.detach()) for k, v in compute_losses(m.field, m.sharpness(), batch, m.cfg).items()}
+        only = {k: float(v.detach()) for k, v in compute_losses(m.field, m.sharpness(), kept, m.cfg).items()}
         losses[mode] = (full, only)
     full, only = losses["ignore"]
     for term in ("color", "semantic", "depth"):

@@ -48,16 +48,33 @@ SURFACE_ACC = 0.5
 
 def heldout_indices(num_frames: int, keyframe_ids: Sequence[int], tracked: Sequence[int], every: int,
                     max_frames: int) -> List[int]:
-    """Every ``every``-th tracked non-keyframe frame, spread evenly down to at most ``max_frames``."""
-    kf = set(int(k) for k in keyframe_ids)
-    ok = set(int(t) for t in tracked)
-    cand = [i for i in range(num_frames) if i not in kf and i in ok][::max(1, every)]
+    """At most ``max_frames`` tracked non-keyframe frames, fixed by the frame count whatever the
+    tracker made keyframes, so that runs of one sequence score the same views.
+
+    The targets are every ``every``-th frame counted from ``every - 1`` (the frames that
+    ``mapping.frames: all`` keeps from the mapper), thinned evenly to ``max_frames``. A target that
+    is a keyframe or was lost gives way to the nearest free frame of that grid which is neither
+    (none free: it is dropped). Returns sorted frame indices.
+    """
     if max_frames <= 0:
         return []
-    if len(cand) > max_frames:
-        pick = np.linspace(0, len(cand) - 1, max_frames).round().astype(int)
-        cand = [cand[i] for i in sorted(set(pick.tolist()))]
-    return cand
+    every = max(1, int(every))
+    kf = set(int(k) for k in keyframe_ids)
+    ok = set(int(t) for t in tracked)
+    grid = list(range(every - 1, num_frames, every))
+    targets = grid
+    if len(grid) > max_frames:
+        pick = np.linspace(0, len(grid) - 1, max_frames).round().astype(int)
+        targets = [grid[i] for i in sorted(set(pick.tolist()))]
+    eligible = [i for i in grid if i not in kf and i in ok]
+    taken = {t for t in targets if t not in kf and t in ok}
+    for t in targets:  # the second pass: stand-ins for the targets that cannot be scored
+        if t not in kf and t in ok:
+            continue
+        free = [i for i in eligible if i not in taken]
+        if free:
+            taken.add(min(free, key=lambda i: (abs(i - t), i)))
+    return sorted(taken)
 
 
 def _as_unit_rgb(img: np.ndarray) -> np.ndarray:

@@ -285,10 +285,22 @@ def test_surfaces_outside_a_networks_cube_are_dropped():
 
 
 def test_heldout_indices_skip_keyframes_and_lost_frames():
+    # the grid is every other frame from 1; frame 5 was lost, so 7 onwards stand (nothing is free)
     idx = heldout_indices(20, keyframe_ids=[0, 10], tracked=[i for i in range(20) if i != 5], every=2, max_frames=100)
-    assert idx == [1, 3, 6, 8, 11, 13, 15, 17, 19]
+    assert idx == [1, 3, 7, 9, 11, 13, 15, 17, 19]
     few = heldout_indices(300, keyframe_ids=range(0, 300, 10), tracked=range(300), every=5, max_frames=4)
-    assert len(few) == 4 and few[0] == 1 and few[-1] > 250
+    assert few == [4, 104, 199, 299]
+
+
+def test_heldout_indices_are_the_same_views_whatever_the_keyframes():
+    # two runs of one 300-frame sequence whose trackers chose different keyframes
+    a = heldout_indices(300, keyframe_ids=range(0, 300, 7), tracked=range(300), every=5, max_frames=10)
+    b = heldout_indices(300, keyframe_ids=range(3, 300, 11), tracked=range(300), every=5, max_frames=10)
+    assert len(a) == len(b) == 10
+    assert len(set(a) & set(b)) >= 8  # only a target that one run made a keyframe moves, to its grid neighbour
+    assert all(abs(x - y) <= 5 for x, y in zip(a, b))
+    assert not set(a) & set(range(0, 300, 7)) and not set(b) & set(range(3, 300, 11))
+    assert all(i % 5 == 4 for i in a + b)
 
 
 def test_slow_outputs_are_spaced_to_their_share_of_the_time():

@@ -58,8 +58,11 @@ QUICK = Budget(
     offline_iterations=500, offline_minutes=20.0, eval_every=3, offline_args=("--mesh-voxel", "0.05"),
     guess_minutes={"app": 3.0, "offline": 2.5},
 )
-FULL = Budget("full", max_frames=None, app_args=(), offline_iterations=4000, offline_minutes=180.0, eval_every=1,
-              guess_minutes={"app": 15.0, "offline": 30.0})
+#: offline held-out scoring: one held-out frame in 10 (6 of room0's 60, spread over the sequence): on the
+#: offline mapper's one thread a full-resolution frame costs about 4 minutes of the every-pixel march, so
+#: all 60 would be four hours a run
+FULL = Budget("full", max_frames=None, app_args=(), offline_iterations=4000, offline_minutes=180.0, eval_every=10,
+              guess_minutes={"app": 15.0, "offline": 45.0})
 BUDGETS = {"quick": QUICK, "full": FULL}
 
 

@@ -55,12 +55,14 @@ class Budget:
 QUICK = Budget(
     "quick", max_frames=60,
     app_args=("--set", "runtime.iterations_per_keyframe=15", "--set", "runtime.final_iterations=450"),
-    offline_iterations=500, offline_minutes=20.0, eval_every=3, offline_args=("--mesh-voxel", "0.05"),
+    offline_iterations=500, offline_minutes=20.0, eval_every=3,
+    # two threads: the runs go one after another, and the held-out march would leave a core idle
+    offline_args=("--mesh-voxel", "0.05", "--threads", "2"),
     guess_minutes={"app": 3.0, "offline": 2.5},
 )
 #: offline held-out scoring: one held-out frame in 10 (6 of room0's 60, spread over the sequence): on the
-#: offline mapper's one thread a full-resolution frame costs about 4 minutes of the every-pixel march, so
-#: all 60 would be four hours a run
+#: offline mapper's one thread beside an app run, a full-resolution frame took about 2 minutes of the
+#: every-pixel march, so all 60 would be two hours a run
 FULL = Budget("full", max_frames=None, app_args=(), offline_iterations=4000, offline_minutes=180.0, eval_every=10,
               guess_minutes={"app": 15.0, "offline": 45.0})
 BUDGETS = {"quick": QUICK, "full": FULL}

@@ -111,6 +111,12 @@ class MappingConfig:
     #: mIoU 92.6 against 90.0 % (ball 90.8 against 65.7), PSNR 29.5 against 30.3 dB, depth L1 0.64 / 0.62 cm
     rare_label_ray_fraction: float = 0.2
     rare_label_share: float = 0.05
+    #: the least share of each keyframe's uniform rays that carry depth: a keyframe whose valid depth
+    #: covers less of it (depth made sparse, ``dataset.depth_sparsity``) draws that many of its uniform
+    #: rays from its valid pixels, the rest from all, so that sparse depth still gives each step's
+    #: geometry about the rays dense depth gives, and the holes keep their colour rays. A keyframe
+    #: with more valid depth is drawn as before. 0: off.
+    depth_ray_share: float = 0.7
     #: extra samples per ray around the worst free-space violation that a no-grad SDF march of
     #: ``mining_march`` points over ``[near, depth - truncation]`` finds (the point of smallest SDF,
     #: when it is below ``truncation / 2``). Depth-guided samples are sparse in front of the surface,
@@ -226,6 +232,8 @@ class MappingConfig:
             raise ValueError("mapping.rare_label_ray_fraction must be in [0, 1) and rare_label_share in (0, 1]")
         if self.edge_ray_fraction + self.rare_label_ray_fraction >= 1.0:
             raise ValueError("mapping.edge_ray_fraction + rare_label_ray_fraction must be < 1")
+        if not 0.0 <= self.depth_ray_share <= 1.0:
+            raise ValueError(f"mapping.depth_ray_share must be in [0, 1], got {self.depth_ray_share}")
         if not 0.0 <= self.edge_ray_fraction < 1.0:
             raise ValueError(f"mapping.edge_ray_fraction must be in [0, 1), got {self.edge_ray_fraction}")
         if self.edge_depth_jump <= 0 or self.edge_radius_px < 1:

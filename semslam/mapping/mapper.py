@@ -95,6 +95,9 @@ class _Keyframe:
     T_local_cam: torch.Tensor  # (4, 4) float32 on device
     edges: Optional[torch.Tensor] = None  # (K,) int64 flat indices of depth-edge pixels, or None
     rare: Optional[torch.Tensor] = None  # (R,) int64 flat indices of rare-label pixels, or None
+    #: sparse depth (``cfg.depth_ray_share``): ``(V,) int64`` flat indices of the valid-depth pixels
+    #: and the share of the uniform rays drawn from them; None when the depth is dense enough
+    valid: Optional[Tuple[torch.Tensor, float]] = None
     #: learnable pose correction (6,) float32 [rotation vector, translation] in the camera frame and
     #: its optimiser (``cfg.pose_lr > 0``, every keyframe but the first), or None
     xi: Optional[torch.Tensor] = None
@@ -285,6 +288,7 @@ class Mapper:
             T_local_cam=self._local_pose(T),
             edges=self._edges(d),
             rare=self._rare(semantic_rgb),
+            valid=self._valid(d),
             xi=xi,
             pose_opt=pose_opt,
         )
@@ -299,6 +303,18 @@ class Mapper:
             return None
         idx = depth_edge_pixels(depth, self.cfg.edge_depth_jump, self.cfg.edge_radius_px)
         return torch.from_numpy(idx).to(self.device) if len(idx) else None
+
+    def _valid(self, depth: np.ndarray) -> Optional[Tuple[torch.Tensor, float]]:
+        """``_Keyframe.valid`` of ``depth (H, W)``: with ``v`` the valid share, ``f`` of the uniform
+        rays from the valid pixels makes ``f + (1 - f) v = depth_ray_share`` of them carry depth."""
+        target = self.cfg.depth_ray_share
+        if not self.cfg.use_depth or target <= 0:
+            return None
+        idx = np.flatnonzero(depth.reshape(-1) > 0)
+        v = idx.size / depth.size
+        if idx.size == 0 or v >= target:
+            return None
+        return torch.from_numpy(idx.astype(np.int64)).to(self.device), (target - v) / (1.0 - v)
 
     def _rare(self, semantic_rgb: Optional[np.ndarray]) -> Optional[torch.Tensor]:
         if self.cfg.rare_label_ray_fraction <= 0 or semantic_rgb is None:
@@ -373,7 +389,7 @@ class Mapper:
         for kf, m in zip(kfs, per):
             idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
             is_edge = torch.zeros(m, dtype=torch.bool, device=self.device)
-            m_edge = 0
+            m_edge = m_rare = 0
             if kf.edges is not None:
                 # the first part of the rays comes from the keyframe's depth-edge pixels
                 m_edge = int(round(m * cfg.edge_ray_fraction))
@@ -386,6 +402,13 @@ class Mapper:
                 m_rare = int(round(m * cfg.rare_label_ray_fraction))
                 pick = torch.randint(0, kf.rare.shape[0], (m_rare,), device=self.device, generator=self._gen)
                 idx[m_edge:m_edge + m_rare] = kf.rare.index_select(0, pick)
+            if kf.valid is not None:
+                # sparse depth: the first part of the uniform rays from the valid-depth pixels
+                valid, share = kf.valid
+                lo = m_edge + m_rare
+                n_valid = int(round((m - lo) * share))
+                pick = torch.randint(0, valid.shape[0], (n_valid,), device=self.device, generator=self._gen)
+                idx[lo:lo + n_valid] = valid.index_select(0, pick)
             o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), self._train_pose(kf))
             o_l.append(o)
             d_l.append(d)

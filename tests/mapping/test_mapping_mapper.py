@@ -340,6 +340,32 @@ def test_rare_label_pixels_and_rare_label_ray_sampling():
         MappingConfig(rare_label_ray_fraction=0.6, edge_ray_fraction=0.5)
 
 
+def test_sparse_depth_draws_its_share_of_uniform_rays_from_valid_pixels_dense_depth_as_before():
+    """70 % of a keyframe's depth zeroed at random: with ``depth_ray_share`` 0.7 about 70 % of its
+    uniform rays carry depth (not 30 %), and the holes keep colour rays; a dense keyframe's batch
+    is the very batch of a mapper without the rule."""
+    h, w = INTR.height, INTR.width
+    rng = np.random.default_rng(0)
+    sparse = np.where(rng.random((h, w)) < 0.7, 0.0, 2.0).astype(np.float32)
+    base = dict(edge_ray_fraction=0.0, rare_label_ray_fraction=0.0, rays_per_step=3000)
+    share = {}
+    for target in (0.0, 0.7):
+        m = Mapper(small_cfg(depth_ray_share=target, **base), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+        m.add_keyframe(0, np.full((h, w, 3), 128, np.uint8), sparse, np.eye(4))
+        share[target] = float((m.sample_batch()["depth"] > 0).float().mean())
+    assert 0.26 < share[0.0] < 0.34 and 0.66 < share[0.7] < 0.74, share
+    assert share[0.7] < 0.95  # the holes still get colour rays
+    batches = []
+    for target in (0.0, 0.7):
+        m = Mapper(small_cfg(depth_ray_share=target, **base), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+        m.add_keyframe(0, np.full((h, w, 3), 128, np.uint8), np.full((h, w), 2.0, np.float32), np.eye(4))
+        batches.append(m.sample_batch())
+    for k in ("origins", "dirs", "depth", "t"):
+        assert torch.equal(batches[0][k], batches[1][k]), k
+    with pytest.raises(ValueError, match="depth_ray_share"):
+        MappingConfig(depth_ray_share=1.5)
+
+
 def test_mined_samples_go_to_a_surface_in_front_of_the_measured_depth():
     """A thin spurious slab at z = 1 in front of a wall measured at z = 2: the mined samples of the
     rays whose (jittered) march comes near it sit within a march bin of it; with no violation they

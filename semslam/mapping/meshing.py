@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Optional, Sequence, Union
 
+import cv2
 import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
@@ -191,14 +192,17 @@ def cull_outside_frusta(
     max_depth: float = 10.0,
     depth_margin: float = 0.05,
     near: float = 0.01,
+    hole_px: int = 2,
 ) -> trimesh.Trimesh:
     """Copy of ``mesh`` keeping only faces seen by some keyframe.
 
     A face is seen by keyframe k when its centroid projects inside image k, at a depth in
     ``(near, max_depth]`` metres, and, when ``depths: (K, H, W)`` metres are given, not more than
-    ``depth_margin`` behind the keyframe's measured depth at that pixel (pixels with invalid depth
-    fall back to the ``max_depth`` test). ``T_world_cams: (K, 4, 4)`` camera-to-world; ``intrinsics``
-    one for all keyframes or one per keyframe. Unreferenced vertices are dropped; colours are kept.
+    ``depth_margin`` behind the keyframe's measured depth at that pixel. A pixel with invalid depth
+    takes the farthest valid depth within ``hole_px`` pixels (sparse depth: else every face behind
+    a wall would find some keyframe whose pixel is a hole), and where there is none falls back to
+    the ``max_depth`` test. ``T_world_cams: (K, 4, 4)`` camera-to-world; ``intrinsics`` one for all
+    keyframes or one per keyframe. Unreferenced vertices are dropped; colours are kept.
     """
     T = np.asarray(T_world_cams, dtype=np.float64)
     dims = check_shape("cull_outside_frusta", "T_world_cams", T, ("K", 4, 4), error=MeshingError)
@@ -233,13 +237,23 @@ def cull_outside_frusta(
         cand, z, u, v = cand[inside], z[inside], u[inside], v[inside]
         ok = z <= max_depth
         if depths is not None:
-            d = depths[k][np.rint(v).astype(np.int64), np.rint(u).astype(np.int64)]
+            d = _fill_holes(depths[k], hole_px)[np.rint(v).astype(np.int64), np.rint(u).astype(np.int64)]
             ok = np.where(d > 0, z <= d + depth_margin, ok)
         seen[cand[ok]] = True
     out = mesh.copy()
     out.update_faces(seen)
     out.remove_unreferenced_vertices()
     return out
+
+
+def _fill_holes(depth: np.ndarray, radius: int) -> np.ndarray:
+    """``depth (H, W)`` with each invalid (0) pixel set to the farthest valid depth within
+    ``radius`` pixels (still 0 where there is none); valid pixels are left as they are."""
+    d = np.asarray(depth, dtype=np.float32)
+    if radius <= 0 or d.all():
+        return d
+    far = cv2.dilate(np.where(d > 0, d, 0.0).astype(np.float32), np.ones((2 * radius + 1,) * 2, np.uint8))
+    return np.where(d > 0, d, far)
 
 
 def write_ply(mesh: trimesh.Trimesh, path: Union[str, Path]) -> None:

@@ -143,6 +143,22 @@ def test_cull_with_depth_drops_what_is_hidden_behind_the_measured_surface():
         cull_outside_frusta(scene, np.eye(4)[None], [intr, intr])
 
 
+def test_cull_with_sparse_depth_still_drops_what_is_behind_the_wall():
+    """70 % of the wall's depth zeroed at random (``dataset.depth_sparsity``): a hole takes the
+    farthest valid depth within ``hole_px``, so the sphere behind the wall still goes; with no
+    filling most of its faces find a hole and stay."""
+    intr = Intrinsics(fx=100, fy=100, cx=49.5, cy=39.5, width=100, height=80)
+    near_s = trimesh.creation.icosphere(subdivisions=2, radius=0.1).apply_translation([0, 0, 1.0])
+    hidden = trimesh.creation.icosphere(subdivisions=2, radius=0.1).apply_translation([0, 0, 3.0])
+    scene = trimesh.util.concatenate([near_s, hidden])
+    rng = np.random.default_rng(0)
+    depth = np.where(rng.random((1, 80, 100)) < 0.7, 0.0, 1.2).astype(np.float32)
+    kept = cull_outside_frusta(scene, np.eye(4)[None], intr, depths=depth, depth_margin=0.05)
+    assert len(kept.faces) == len(near_s.faces)
+    unfilled = cull_outside_frusta(scene, np.eye(4)[None], intr, depths=depth, depth_margin=0.05, hole_px=0)
+    assert len(unfilled.faces) > len(near_s.faces) + len(hidden.faces) // 2
+
+
 def test_observed_bounds_of_a_floor_view():
     from semslam.mapping.meshing import observed_bounds
 

@@ -207,6 +207,7 @@ def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Pa
                              # a map learnt without depth (or at a monocular tracker's scale): one
                              # least-squares scale of its rendered depth first
                              depth_align=heldout_depth_align(cfg))
+    block["frame_indices"] = [int(i) for i in plan.pick]  # which views: runs of one sequence share them
     aligned = (f" after a scale fit (x{block['depth_scale']:.4f})"
                if block.get("depth_aligned") == "scale" and block.get("depth_scale") is not None else "")
     log(f"held-out: {block['frames']} frames at {block['resolution'][0]}x{block['resolution'][1]}: "

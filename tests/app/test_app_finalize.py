@@ -178,6 +178,7 @@ def test_one_map_gives_the_same_heldout_figures_through_the_app_and_map_offline(
         has_gt_labels=True, max_distance=app_cfg.semantics.max_distance)
 
     assert app["frames"] == tool["frames"] == 3 and app["resolution"] == tool["resolution"] == [64, 48]
+    assert app["frame_indices"] == held
     for key in ("depth_l1_cm", "psnr_db", "ssim"):
         assert app[key] == pytest.approx(tool[key], rel=1e-4), key
     assert 0.0 < app["depth_l1_cm"] < 100.0 and app["psnr_db"] > 8.0

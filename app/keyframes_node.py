@@ -146,7 +146,9 @@ class KeyframesNode(AppNode):
         base = self.kf_msgs[kf_id]
         return KeyframeMsg(keyframe_id=kf_id, map_id=rec.map_id, timestamp=rec.timestamp,
                            T_world_cam=self.core.cube(*wk).pose_to_grid(rec.T_world_cam),
-                           images=base.images, intrinsics=base.intrinsics, iterations=iterations)
+                           images=base.images, intrinsics=base.intrinsics, iterations=iterations,
+                           # camera-frame points: the grid frame does not move them (mapping.w_points)
+                           map_points=base.map_points)
 
     def _budgets(self, routing: Routing) -> Dict[Tuple[int, WorkerKey], int]:
         """Iterations each live worker owes each fresh keyframe of ``routing.added``: the keyframe's

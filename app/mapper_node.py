@@ -24,6 +24,7 @@ from typing import List, Optional, Set
 import numpy as np
 
 from semslam.geometry import transform_points
+from semslam.ipc.arrays import to_array
 from semslam.ipc.errors import KeyframeMissingError, TransportError
 from semslam.ipc.keyframe_store import keyframe_arrays
 from semslam.ipc.messages import (
@@ -161,8 +162,10 @@ class MapperNode(AppNode):
                     self._ack([k])
                     return
                 use_depth = self.cfg.mapping.use_depth  # without depth the keyframe's depth is never read
+                # ... and the tracker's map points it saw, if any, hold the surface (mapping.w_points)
+                points = to_array(msg.map_points) if msg.map_points is not None and not use_depth else None
                 m.add_keyframe(k, arrays["rgb"], arrays["depth"] if use_depth else None, msg.T_world_cam,
-                               semantic_rgb(self.palette, arrays.get("semantic")))
+                               semantic_rgb(self.palette, arrays.get("semantic")), points_cam=points)
                 if use_depth:
                     self.cull_depths[k] = _subsample(arrays["depth"], CULL_STRIDE)
             self.latest_pose = msg.T_world_cam

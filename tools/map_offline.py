@@ -49,11 +49,20 @@ from semslam.errors import DatasetError, SemslamError
 from semslam.eval.heldout import HeldoutFrame, HeldoutResult, evaluate_heldout, heldout_render_settings
 from semslam.eval.mesh import dataset_mesh_scores
 from semslam.eval.semantic import SemanticAccumulator
+from semslam.geometry import transform_points
+from semslam.geometry.triangulate import keyframe_points
 from semslam.mapping.checkpoint import load_weights, save_checkpoint
 from semslam.mapping.config import MappingConfig
 from semslam.mapping.cpu_tuning import configure_cpu
 from semslam.mapping.mapper import Mapper
-from semslam.mapping.meshing import color_vertices, cull_outside_frusta, extract_mesh, observed_bounds, semantic_mesh
+from semslam.mapping.meshing import (
+    color_vertices,
+    cull_outside_frusta,
+    extract_mesh,
+    observed_bounds,
+    points_bounds,
+    semantic_mesh,
+)
 from semslam.semantics.config import InconsistencyConfig, SemanticsConfig
 from semslam.semantics.labels import make_label_source
 from semslam.semantics.palette import Palette
@@ -318,6 +327,8 @@ class Scene(NamedTuple):
     poses: np.ndarray
     depths: List[np.ndarray]
     has_sem: bool
+    #: where the bounds come from: ``--bounds``, ``observed depth`` or ``triangulated points``
+    bounds_from: str = "observed depth"
 
 
 def build_mapper(cfg: MappingConfig, args, intr, kf_idx: List[int], kf_frames, labels: Labels,
@@ -326,22 +337,36 @@ def build_mapper(cfg: MappingConfig, args, intr, kf_idx: List[int], kf_frames, l
     (default: their reference poses)."""
     poses = np.stack([f.T_world_cam for f in kf_frames]) if poses is None else np.asarray(poses, np.float64)
     depths = [f.depth for f in kf_frames]
+    points_cam = None
+    if not cfg.use_depth:
+        # without depth: the keyframes' ORB matches triangulated at their poses, which hold the
+        # surface (mapping.w_points) and bound the map; the depth is never read
+        points_cam = keyframe_points([f.rgb for f in kf_frames], poses, intr)
+        counts = [len(p) for p in points_cam]
+        _log(f"without depth: {sum(counts)} surface points triangulated from the keyframes' ORB matches "
+             f"(median {int(np.median(counts))} a keyframe)")
     if args.bounds:
         bmin, bmax = parse_bounds(args.bounds)
+        bounds_from = "--bounds"
+    elif points_cam is not None:
+        bmin, bmax = points_bounds([transform_points(T, p) for T, p in zip(poses, points_cam)])
+        bounds_from = "triangulated points"
     else:
         bmin, bmax = observed_bounds(depths, poses, intr, margin=max(0.15, 2 * cfg.truncation))
+        bounds_from = "observed depth"
     centre = 0.5 * (bmin + bmax)
     mapper = Mapper(cfg, intr, bmin, bmax, centre=centre, device=args.device, seed=args.seed)
     palette = labels.palette
     has_sem = False
-    for i, f, T in zip(kf_idx, kf_frames, poses):
+    for k, (i, f, T) in enumerate(zip(kf_idx, kf_frames, poses)):
         lab = labels.source.labels(f)
         sem_rgb = palette.encode(np.clip(lab, 0, palette.num_classes - 1)) if lab is not None else None
         has_sem = has_sem or sem_rgb is not None
-        mapper.add_keyframe(i, f.rgb, f.depth if cfg.use_depth else None, T, sem_rgb)
+        mapper.add_keyframe(i, f.rgb, f.depth if cfg.use_depth else None, T, sem_rgb,
+                            points_cam=None if points_cam is None else points_cam[k])
     _log(f"bounds {np.round(bmin, 2).tolist()} .. {np.round(bmax, 2).tolist()}, profile {mapper.cfg.profile}, "
          f"{mapper.num_parameters} parameters, device {mapper.device}")
-    return Scene(mapper, bmin, bmax, poses, depths, has_sem)
+    return Scene(mapper, bmin, bmax, poses, depths, has_sem, bounds_from)
 
 
 def _shows_progress(args) -> bool:
@@ -423,7 +448,7 @@ def write_meshes(scene: Scene, intr, palette: Palette, voxel: float, out_dir: Pa
 
 def metrics_block(args, mapper: Mapper, info, train_seconds: float, keyframes: int, held: List[int],
                   heldout: Dict, mesh_metrics: Optional[Dict], replay: Optional[Dict] = None,
-                  class_names: Optional[List[str]] = None) -> Dict:
+                  class_names: Optional[List[str]] = None, bounds_from: str = "observed depth") -> Dict:
     """What ``metrics.json`` holds."""
     metrics = {
         "heldout": heldout,
@@ -437,7 +462,7 @@ def metrics_block(args, mapper: Mapper, info, train_seconds: float, keyframes: i
             "dataset": str(args.dataset), "keyframe_every": args.keyframe_every, "eval_every": args.eval_every,
             "labels": args.labels, "threads": args.threads, "mesh_voxel_m": args.mesh_voxel,
             "bounds": [np.round(mapper.bounds_min, 4).tolist(), np.round(mapper.bounds_max, 4).tolist()],
-            "bounds_from": "--bounds" if args.bounds else "observed depth",
+            "bounds_from": bounds_from,
             "heldout_indices": held, "holdout_every": args.holdout_every, "mapping": to_dict(mapper.cfg),
             "class_names": list(class_names) if class_names is not None else None,
         },
@@ -496,7 +521,8 @@ def run(args) -> Dict:
         _log("mesh metrics against the observed part of the reference mesh...")
     mesh_metrics = dataset_mesh_scores(mesh, ds)
     metrics = metrics_block(args, scene.mapper, info, train_seconds, len(kf_idx), held, heldout, mesh_metrics,
-                            replay=replay, class_names=getattr(ds, "class_names", None))
+                            replay=replay, class_names=getattr(ds, "class_names", None),
+                            bounds_from=scene.bounds_from)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
 

@@ -128,8 +128,9 @@ class KeyframeMsg(Message):
     ``semantic`` -> array (inline, for remote workers; also what the tracker sends the manager
     before the store holds it). ``intrinsics``: fx, fy, cx, cy, width, height. ``iterations``
     (manager -> worker): the iterations this worker owes the keyframe, its share of the budget.
-    ``map_points`` (tracker -> manager, RGB-only runs): ``(N, 3) float32`` the tracker's sparse map
-    points this keyframe saw, in its camera frame, or None (the tracker gives none).
+    ``map_points`` (tracker -> manager -> workers, RGB-only runs): ``(N, 3) float32`` the tracker's
+    sparse map points this keyframe saw, in its camera frame, or None (the tracker gives none): they
+    place it in its subspaces and hold its network's surface (``mapping.w_points``).
     """
 
     KIND: ClassVar[str] = "keyframe"

@@ -61,7 +61,8 @@ class MappingConfig:
     within ``truncation`` of the surface; ``w_free_space``: SDF = ``truncation`` in front of it, both
     in units of the truncation), and a finite-difference eikonal term (``w_eikonal``) on samples near
     the surface. Without depth (``use_depth: false``): colour, semantic colour and the eikonal term on
-    samples along the whole rays only (``semslam.mapping.rgb_only``).
+    samples along the whole rays (``semslam.mapping.rgb_only``), and, where keyframes carry sparse
+    surface points, the SDF held at 0 there and above 0 on their lines of sight (``w_points``).
 
     Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
     newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight
@@ -195,6 +196,16 @@ class MappingConfig:
     w_camera_clearance: float = 1.0
     #: eikonal points per iteration: near the measured surfaces with depth, among the rays' samples without
     eikonal_points: int = 512
+    #: without depth, where keyframes come with sparse surface points (a monocular tracker's map
+    #: points, or ``semslam.geometry.triangulate`` offline): ``w_points`` weighs ``|SDF|`` at
+    #: ``point_samples`` of the step's keyframes' points (in units of ``truncation``: the surface
+    #: passes through them), ``w_point_free`` the SDF below 0 between each point's camera and the
+    #: point less ``truncation`` (that line of sight is free space). Colour alone leaves holes and
+    #: floaters in a CPU budget; these pin the surface where features were seen (Geo-NeuS's sparse
+    #: points, with ORB features). Without points, or with depth, neither applies.
+    w_points: float = 1.0
+    w_point_free: float = 1.0
+    point_samples: int = 256
     #: what feeds the mapper in ``semslam-app``: the tracker's ``keyframes``, or ``all`` tracked frames
     #: (the paper's RGB-only setting: without depth a view constrains little, so every one counts),
     #: each buying ``runtime.iterations_per_keyframe``, less every ``runtime.heldout_every``-th kept
@@ -249,7 +260,7 @@ class MappingConfig:
             if getattr(self, name) <= 0:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr",
-                     "camera_clearance", "w_camera_clearance", "init_inset"):
+                     "camera_clearance", "w_camera_clearance", "init_inset", "w_points", "w_point_free"):
             if getattr(self, name) < 0:
                 raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.lr_decay_factor <= 1.0:
@@ -262,6 +273,8 @@ class MappingConfig:
             raise ValueError("mapping.lr_warmup_iters must be >= 0 and lr_decay_iters, sharpness_iters >= 1")
         if self.n_coarse < 2 or self.n_importance < 0 or self.eikonal_points < 1 or self.init_iters < 0:
             raise ValueError("mapping.n_coarse must be >= 2, n_importance, init_iters >= 0 and eikonal_points >= 1")
+        if self.point_samples < 0:
+            raise ValueError(f"mapping.point_samples must be >= 0, got {self.point_samples}")
         if self.frames not in ("keyframes", "all"):
             raise ValueError(f"mapping.frames must be keyframes or all, got {self.frames!r}")
         if self.render_coarse_samples < 2 or self.render_fine_samples < 2 or self.render_chunk < 1:

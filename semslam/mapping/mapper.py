@@ -102,6 +102,13 @@ class _Keyframe:
     #: its optimiser (``cfg.pose_lr > 0``, every keyframe but the first), or None
     xi: Optional[torch.Tensor] = None
     pose_opt: Optional[torch.optim.Optimizer] = None
+    #: sparse surface points it saw ``(M, 3) float32`` in its camera frame (mapping without depth), or None
+    points: Optional[torch.Tensor] = None
+
+
+def even_split(total: int, parts: int) -> List[int]:
+    """``total`` shared among ``parts`` as evenly as integers allow, the first ones one larger."""
+    return [total // parts + (1 if i < total % parts else 0) for i in range(parts)]
 
 
 def pose_correction(xi: torch.Tensor) -> torch.Tensor:
@@ -253,10 +260,14 @@ class Mapper:
         depth: Optional[np.ndarray],
         T_world_cam: np.ndarray,
         semantic_rgb: Optional[np.ndarray] = None,
+        points_cam: Optional[np.ndarray] = None,
     ) -> None:
         """Add keyframe ``kf_id``: ``rgb (H, W, 3) uint8``, ``depth (H, W) float32`` metres (0 invalid),
         ``T_world_cam (4, 4)``, ``semantic_rgb (H, W, 3) uint8`` (black = unknown) or None. With
-        ``cfg.use_depth`` false ``depth`` is neither read nor kept (None is fine)."""
+        ``cfg.use_depth`` false ``depth`` is neither read nor kept (None is fine), and ``points_cam
+        (M, 3)``, the sparse surface points the keyframe saw in its camera frame (a tracker's map
+        points, or triangulated: ``semslam.geometry.triangulate``), if given, hold the SDF at 0
+        there (``cfg.w_points``); with depth they are not kept (the depth says more)."""
         h, w = self.intrinsics.height, self.intrinsics.width
         if kf_id in self._keyframes:
             raise MapperError(f"keyframe {kf_id} is already in the map")
@@ -276,6 +287,12 @@ class Mapper:
                     f"got {semantic_rgb.shape} {semantic_rgb.dtype}"
                 )
         T = check_rigid(T_world_cam, f"keyframe {kf_id} pose")
+        pts = None
+        if points_cam is not None and not self.cfg.use_depth:
+            pts = np.asarray(points_cam, np.float32)
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise MapperError(f"keyframe {kf_id}: points_cam must be (M, 3), got {pts.shape}")
+            pts = pts[np.isfinite(pts).all(1) & (pts[:, 2] > 0)]
         d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         dev = self.device
         xi, pose_opt = self._new_pose_correction() if self.cfg.pose_lr > 0 and self._keyframes else (None, None)
@@ -291,6 +308,7 @@ class Mapper:
             valid=self._valid(d),
             xi=xi,
             pose_opt=pose_opt,
+            points=torch.from_numpy(pts).to(dev) if pts is not None and len(pts) else None,
         )
 
     def _new_pose_correction(self) -> Tuple[torch.Tensor, torch.optim.Optimizer]:
@@ -384,7 +402,7 @@ class Mapper:
         kfs = self._pick_keyframes()
         self._picked = kfs
         n_pix = self._dirs_cam.shape[0]
-        per = [cfg.rays_per_step // len(kfs) + (1 if i < cfg.rays_per_step % len(kfs) else 0) for i in range(len(kfs))]
+        per = even_split(cfg.rays_per_step, len(kfs))
         o_l, d_l, rgb_l, dep_l, sem_l, msk_l, edge_l = [], [], [], [], [], [], []
         for kf, m in zip(kfs, per):
             idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
@@ -424,11 +442,13 @@ class Mapper:
                 msk_l.append(torch.zeros(m, dtype=torch.bool, device=self.device))
         origins, dirs = torch.cat(o_l), torch.cat(d_l)
         if not cfg.use_depth:  # no depth key at all: nothing downstream can read one
-            return {
+            batch = {
                 "origins": origins, "dirs": dirs, "rgb": torch.cat(rgb_l).float() / 255.0,
                 "sem": torch.cat(sem_l).float() / 255.0, "sem_mask": torch.cat(msk_l),
                 "t": samples_without_depth(self.field, origins, dirs, self.sharpness().detach(), cfg, self._gen),
             }
+            batch.update(self._point_batch(kfs))
+            return batch
         depth = torch.cat(dep_l)
         near, far = ray_box_exit(origins.detach(), dirs.detach(), self.field.bounds_min, self.field.bounds_max)
         near = near.clamp_min(cfg.near)
@@ -454,6 +474,24 @@ class Mapper:
             "sem": torch.cat(sem_l).float() / 255.0,
             "sem_mask": torch.cat(msk_l),
         }
+
+    def _point_batch(self, kfs: List[_Keyframe]) -> Dict[str, torch.Tensor]:
+        """``points (P, 3)`` local frame: ``cfg.point_samples`` of the sparse surface points of the
+        keyframes ``kfs`` (uniformly, with replacement), and ``point_origins (P, 3)``, the centre of
+        the camera that saw each; empty (no keys) when none of them has points or ``cfg.w_points``
+        and ``cfg.w_point_free`` are 0."""
+        cfg = self.cfg
+        have = [kf for kf in kfs if kf.points is not None]
+        if not have or cfg.point_samples < 1 or (cfg.w_points <= 0 and cfg.w_point_free <= 0):
+            return {}
+        p_l, o_l = [], []
+        per = even_split(cfg.point_samples, len(have))
+        for kf, m in zip(have, per):
+            pick = torch.randint(0, kf.points.shape[0], (m,), device=self.device, generator=self._gen)
+            T = self._train_pose(kf)
+            p_l.append(kf.points.index_select(0, pick) @ T[:3, :3].T + T[:3, 3])
+            o_l.append(T[:3, 3].expand(m, 3))
+        return {"points": torch.cat(p_l), "point_origins": torch.cat(o_l)}
 
     def _mined_samples(self, origins, dirs, depth, near, far, m: int) -> torch.Tensor:
         """``m`` samples ``(N, m)`` per ray around the smallest SDF of a no-grad march

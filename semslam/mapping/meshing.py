@@ -98,6 +98,21 @@ def observed_bounds(
     return lo - margin, hi + margin
 
 
+def points_bounds(points_world: Sequence[np.ndarray], margin: float = 0.5, trim: float = 0.005) -> tuple:
+    """``(bounds_min, bounds_max)``, each (3,) float64: the box of sparse surface points
+    ``points_world`` (any number of ``(M, 3)`` arrays, world metres), between the ``trim`` and
+    ``1 - trim`` quantiles on each axis (a wrong match can land metres away), grown by ``margin``
+    (sparse points miss the plain parts of a room: on synthetic/room0 the highest of its
+    triangulated points lie 0.4 m under the ceiling)."""
+    pts = [np.asarray(p, np.float64).reshape(-1, 3) for p in points_world]
+    pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) == 0:
+        raise MeshingError("no surface point to bound the observed space")
+    lo, hi = np.quantile(pts, trim, axis=0), np.quantile(pts, 1.0 - trim, axis=0)
+    return lo - margin, hi + margin
+
+
 def extract_mesh(
     sdf_fn: PointFn,
     bounds_min: np.ndarray,

@@ -136,6 +136,29 @@ def fit_inside_out(
     return float(err.detach())
 
 
+def point_losses(
+    field: SemanticSDFField,
+    points: torch.Tensor,
+    origins: torch.Tensor,
+    truncation: float,
+    generator: Optional[torch.Generator] = None,
+) -> Dict[str, torch.Tensor]:
+    """Unweighted terms (0-d) of sparse surface ``points: (P, 3)`` seen from camera centres
+    ``origins: (P, 3)`` (local frame): ``points``, the mean ``|SDF| / truncation`` at the points,
+    and ``point_free``, the mean ``relu(-SDF) / truncation`` at one point drawn uniformly on each
+    line of sight from the camera to ``truncation`` before its point (free space: a negative SDF
+    there is a floater in front of the surface). L1: a few points are off by centimetres
+    (triangulation noise, a wrong match), and the surface follows the median."""
+    with torch.no_grad():
+        ray = points - origins
+        length = ray.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        reach = (1.0 - truncation / length).clamp_min(0.0)
+        x = origins + reach * torch.rand(points.shape[0], 1, device=points.device, generator=generator) * ray
+    sdf = field.sdf(torch.cat([points, x]))
+    n = points.shape[0]
+    return {"points": sdf[:n].abs().mean() / truncation, "point_free": torch.relu(-sdf[n:]).mean() / truncation}
+
+
 def semantic_error(pred: torch.Tensor, target: torch.Tensor, cfg: MappingConfig, robust: bool) -> torch.Tensor:
     """Per-ray semantic colour error ``(N,)`` of ``pred, target: (N, 3)``: squared distance, or its
     Geman-McClure form with ``cfg.semantic_loss == "robust"`` and ``robust`` (the depth mode's term)."""
@@ -159,8 +182,10 @@ def compute_losses_without_depth(
     ``batch``: ``origins, dirs (N, 3)``, ``t (N, S)``, ``rgb, sem (N, 3)`` in [0, 1], ``sem_mask
     (N,)``; a ``depth`` key is refused (this mode must not see one). Terms: ``color`` (L1 over all
     rays), ``semantic`` (non-black pixels; L2 or robust as in the depth mode), ``eikonal``
-    (``eikonal_along_rays`` on ``cfg.eikonal_points`` of the batch's samples) and
-    ``camera_clearance`` (``camera_clearance_loss`` around the batch's camera centres)."""
+    (``eikonal_along_rays`` on ``cfg.eikonal_points`` of the batch's samples),
+    ``camera_clearance`` (``camera_clearance_loss`` around the batch's camera centres) and, where
+    the batch has sparse surface ``points, point_origins (P, 3)``, ``points`` and ``point_free``
+    (``point_losses``)."""
     if "depth" in batch:
         raise ValueError("a batch without depth must not carry 'depth' (mapping.use_depth is false)")
     has_sem = bool(cfg.w_semantic > 0) and bool(batch["sem_mask"].any())
@@ -177,6 +202,11 @@ def compute_losses_without_depth(
         terms["eikonal"] = cfg.w_eikonal * eikonal_along_rays(
             field, batch["origins"], batch["dirs"], batch["t"], cfg.eikonal_points, max(field.finest_cell_m, 1e-3),
             generator)
+    if "points" in batch:
+        pt = point_losses(field, batch["points"], batch["point_origins"], cfg.truncation, generator)
+        for name, w in (("points", cfg.w_points), ("point_free", cfg.w_point_free)):
+            if w > 0:
+                terms[name] = w * pt[name]
     if cfg.w_camera_clearance > 0 and cfg.camera_clearance > 0:
         terms["camera_clearance"] = cfg.w_camera_clearance * camera_clearance_loss(
             field, batch["origins"], cfg.camera_clearance, cfg.eikonal_points // 8, generator)

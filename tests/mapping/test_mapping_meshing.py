@@ -176,3 +176,15 @@ def test_observed_bounds_of_a_floor_view():
         observed_bounds(np.zeros((1, 60, 80)), T[None], intr)
     with pytest.raises(MeshingError, match="2 depth maps but 1 poses"):
         observed_bounds(np.ones((2, 60, 80)), T[None], intr)
+
+
+def test_points_bounds_trim_a_stray_point_and_keep_a_margin():
+    from semslam.mapping.meshing import points_bounds
+
+    rng = np.random.default_rng(0)
+    room = [rng.uniform([-2, 0, -1], [2, 2.5, 1], (500, 3)) for _ in range(4)]
+    stray = np.array([[40.0, 0.0, 0.0]])  # a wrong match, metres away
+    lo, hi = points_bounds(room + [stray, np.full((2, 3), np.nan)], margin=0.5)
+    assert np.allclose(lo, [-2.5, -0.5, -1.5], atol=0.05) and np.allclose(hi, [2.5, 3.0, 1.5], atol=0.05)
+    with pytest.raises(MeshingError, match="no surface point"):
+        points_bounds([np.zeros((0, 3))])

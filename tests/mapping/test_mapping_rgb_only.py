@@ -12,10 +12,15 @@ import torch
 
 from semslam.config.typed import from_dict
 from semslam.data.frame import RGBDFrame
-from semslam.geometry import Intrinsics, look_at
+from semslam.geometry import Intrinsics, look_at, transform_points
 from semslam.mapping.config import RGB_ONLY, MappingConfig
 from semslam.mapping.mapper import Mapper
-from semslam.mapping.rgb_only import camera_clearance_loss, compute_losses_without_depth, eikonal_along_rays
+from semslam.mapping.rgb_only import (
+    camera_clearance_loss,
+    compute_losses_without_depth,
+    eikonal_along_rays,
+    point_losses,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -152,6 +157,94 @@ def test_a_tiny_scene_gets_its_surface_from_colour_and_labels_alone():
     free, inside = m.sdf(0.55 * dirs), m.sdf(0.1 * dirs)  # between the cameras and the ball; in the ball
     assert (free > 0).mean() >= 0.75 and (inside < 0).all(), (free, inside)
 
+
+
+def test_point_terms_on_analytic_fields():
+    """``points`` is |SDF| at the points in units of the truncation, ``point_free`` the negative SDF
+    on the lines of sight: 0 for points on a plane seen through free space, 0.5 for points 3 cm off
+    it, and positive where a floater stands between the camera and its point."""
+    m = Mapper(rgb_cfg(), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
+    g = torch.Generator().manual_seed(0)
+    cams = torch.zeros(200, 3)
+    on_plane = torch.cat([torch.rand(200, 2) * 2 - 1, torch.ones(200, 1)], 1)  # z = 1, in front of z-up cameras
+    m.field.sdf = lambda p: 1.0 - p[:, 2]  # the camera side of the plane z = 1 is free space
+    t = point_losses(m.field, on_plane, cams, 0.06, g)
+    assert float(t["points"]) == pytest.approx(0.0, abs=1e-6) and float(t["point_free"]) == 0.0
+    t = point_losses(m.field, on_plane + torch.tensor([0.0, 0.0, 0.03]), cams, 0.06, g)
+    assert float(t["points"]) == pytest.approx(0.5, rel=1e-4)
+    # a slab of "inside" from z = 0.3 to 0.5: every line of sight crosses it
+    m.field.sdf = lambda p: torch.where((p[:, 2] > 0.3) & (p[:, 2] < 0.5), torch.full_like(p[:, 2], -0.05),
+                                        1.0 - p[:, 2])
+    t = point_losses(m.field, on_plane, cams, 0.06, g)
+    assert float(t["points"]) == pytest.approx(0.0, abs=1e-6) and float(t["point_free"]) > 0.1
+
+
+def test_keyframe_points_reach_the_batch_in_the_local_frame_only_without_depth():
+    torch.set_num_threads(1)
+    T = orbit(3)
+    centre = np.array([0.2, 0.0, -0.1])
+    m = Mapper(rgb_cfg(point_samples=64), INTR, [-1.05] * 3, [1.05] * 3, centre=centre, seed=0)
+    rng = np.random.default_rng(0)
+    pts = [np.c_[rng.uniform(-0.2, 0.2, (40, 2)), rng.uniform(0.5, 1.0, 40)].astype(np.float32) for _ in T]
+    for i, Ti in enumerate(T):
+        rgb, _, sem = textured_ball_room(Ti)
+        m.add_keyframe(i, rgb, None, Ti, sem, points_cam=pts[i] if i else None)  # keyframe 0 has none
+    m.cfg.recent_fraction = 0.0
+    seen = set()
+    for _ in range(12):
+        b = m.sample_batch()
+        kf = m._picked[0]
+        i = next(k for k, v in m._keyframes.items() if v is kf)
+        if i == 0:
+            assert "points" not in b
+            continue
+        seen.add(i)
+        assert b["points"].shape == (64, 3) and b["point_origins"].shape == (64, 3)
+        world = b["points"].numpy().astype(np.float64) + centre
+        cam = transform_points(np.linalg.inv(T[i]), world)
+        # every point is one of that keyframe's, moved into the map's local frame
+        d = np.abs(cam[:, None, :] - pts[i][None]).max(-1).min(1)
+        assert d.max() < 1e-5
+        assert np.allclose(b["point_origins"].numpy() + centre, T[i][:3, 3], atol=1e-5)
+        terms = compute_losses_without_depth(m.field, m.sharpness(), b, m.cfg)
+        assert {"points", "point_free"} <= set(terms)
+    assert seen == {1, 2}
+    with pytest.raises(Exception, match=r"points_cam must be \(M, 3\)"):
+        m.add_keyframe(9, textured_ball_room(T[0])[0], None, T[0], points_cam=np.zeros((5, 2), np.float32))
+    # with depth the points are not kept: the depth says more
+    md = Mapper(MappingConfig(profile="cpu", rays_per_step=64), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+    rgb, depth, sem = textured_ball_room(T[0])
+    md.add_keyframe(0, rgb, depth, T[0], sem, points_cam=pts[0])
+    assert md._keyframes[0].points is None
+
+
+def test_sparse_points_bring_the_surface_to_where_they_are():
+    """The tiny ball room with 30 noisy (5 mm) surface points a view: after 150 iterations the SDF at
+    the true surface is much nearer 0 than without them, at the same iterations and seed."""
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(1)
+    surface = []  # true surface points (world), for scoring
+
+    def build(with_points):
+        m = Mapper(rgb_cfg(), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+        for i, T in enumerate(orbit(8)):
+            rgb, depth, sem = textured_ball_room(T)
+            pick = np.random.default_rng(i).choice(depth.size, 30, replace=False)
+            v, u = np.unravel_index(pick, depth.shape)
+            z = depth[v, u]
+            cam = np.stack([(u - INTR.cx) / INTR.fx * z, (v - INTR.cy) / INTR.fy * z, z], 1)
+            if with_points:
+                surface.append(transform_points(T, cam))
+            noisy = cam + np.random.default_rng(100 + i).normal(0, 0.005, cam.shape)
+            m.add_keyframe(i, rgb, None, T, sem, points_cam=noisy.astype(np.float32) if with_points else None)
+        m.step(150)
+        return m
+
+    with_pts = build(True)
+    without = build(False)
+    probe = np.concatenate(surface)[rng.choice(240, 120, replace=False)]
+    e_with, e_without = np.abs(with_pts.sdf(probe)).mean(), np.abs(without.sdf(probe)).mean()
+    assert e_with < 0.02 and e_with < 0.5 * e_without, (e_with, e_without)
 
 
 class _NoDepth:

@@ -33,9 +33,10 @@ class TriangulationConfig:
     #: the most reprojection error (px) of the triangulated point in either view
     max_reprojection_px: float = 1.0
     #: the least angle (degrees) between the two rays: below it depth is noise. Measured on
-    #: synthetic/room0 (every 10th frame at its reference pose, 6 neighbours): 2 degrees gave
-    #: 844 points a view, 2.1 cm median and 9.0 cm 90th-percentile depth error; 6 degrees 285
-    #: points, 1.05 and 4.0 cm
+    #: synthetic/room0 (every 10th frame at its reference pose, the other defaults; error: the
+    #: point's depth against the nearest reference depth within a pixel): 2 degrees gave 748 points
+    #: a view (median), 1.9 cm median and 8.3 cm 90th-percentile error; 6 degrees 273 points,
+    #: 1.0 and 4.0 cm
     min_parallax_deg: float = 6.0
     #: the least depth (m) in both views
     min_depth: float = 0.05

@@ -90,6 +90,11 @@ def test_tables_are_the_issues():
     assert f"/x/runs/{slam.key}/keyframes.txt" in argv
     full = by_name(build_tables("synthetic/room0", tables.FULL))
     assert "--max-frames" not in full["tracking"].rows[0].run.args
+    # the quick app rows score fewer held-out views, and the mapping table's note says how many
+    n = tables.QUICK.app_heldout_frames
+    assert f"runtime.heldout_max_frames={n}" in slam.args and f"at most {n})" in ts["mapping"].note
+    assert not any("heldout_max_frames" in a for a in full["tracking"].rows[0].run.args)
+    assert "at most 10)" in full["mapping"].note
     with pytest.raises(ValueError, match="unknown table 'nosuch'"):
         tables.select(list(ts.values()), ["tracking", "nosuch"])
 

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Sequence, Tuple
 
+from semslam.config.runtime import RuntimeConfig
+
 Kind = Literal["app", "offline"]
 
 #: where the paper's numbers quoted here come from (the only ones with a source at hand)
@@ -44,6 +46,8 @@ class Budget:
     eval_every: int = 1
     #: more ``tools/map_offline.py`` options of every offline run (e.g. a coarser mesh)
     offline_args: Tuple[str, ...] = ()
+    #: held-out views each app run scores (``runtime.heldout_max_frames``; None: the app's default)
+    app_heldout_frames: Optional[int] = None
     #: the app's tracker (``orbslam3``; ``gt`` replays the reference poses: tests only)
     tracker: str = "orbslam3"
     #: rough minutes per run, for the progress line before any run of the session finished
@@ -51,11 +55,13 @@ class Budget:
 
 
 #: 60 frames; about 850 iterations an app run and 500 an offline run: at 150 / 300 the semantic
-#: heads had learnt nothing yet (mIoU 0 in every row) and the depth figures were noise
+#: heads had learnt nothing yet (mIoU 0 in every row) and the depth figures were noise. The
+#: held-out scoring is what is cut to fit the hour: an app row spent 71 s of its 3.2 min on 7 views,
+#: an offline row 2.5 of its 4.8 min on 4 full-resolution frames (2026-12-22, AMD 2-core)
 QUICK = Budget(
     "quick", max_frames=60,
     app_args=("--set", "runtime.iterations_per_keyframe=15", "--set", "runtime.final_iterations=450"),
-    offline_iterations=500, offline_minutes=20.0, eval_every=3,
+    offline_iterations=500, offline_minutes=20.0, eval_every=6, app_heldout_frames=5,
     # two threads: the runs go one after another, and the held-out march would leave a core idle
     offline_args=("--mesh-voxel", "0.05", "--threads", "2"),
     guess_minutes={"app": 3.0, "offline": 2.5},
@@ -176,8 +182,10 @@ def build_tables(dataset: str, budget: Budget, extra_dataset_args: Sequence[str]
     frames = ["--max-frames", str(budget.max_frames)] if budget.max_frames else []
 
     def app(tag: str, *more: str) -> Run:
+        views = ([] if budget.app_heldout_frames is None
+                 else ["--set", f"runtime.heldout_max_frames={budget.app_heldout_frames}"])
         return Run("app", tuple(ds + frames + ["--tracker", budget.tracker, "--viewer", "none", *budget.app_args,
-                                               *more]), tag=tag)
+                                               *views, *more]), tag=tag)
 
     tracking = app("slam")
 
@@ -191,6 +199,7 @@ def build_tables(dataset: str, budget: Budget, extra_dataset_args: Sequence[str]
         return Run("offline", tuple(base + list(more)), needs=tracking if keyframes else None, views=views,
                    tag=f"offline-{tag}")
 
+    app_views = RuntimeConfig().heldout_max_frames if budget.app_heldout_frames is None else budget.app_heldout_frames
     mapped = offline("keyframes", views=True)  # ORB-SLAM3's keyframes at their reference poses: the reference map
     ate_cols = (Column("kf_ate_rmse_cm", "KF ATE RMSE [cm]"), Column("kf_ate_mean_cm", "KF ATE mean [cm]"),
                 Column("ate_rmse_cm", "ATE RMSE [cm]"), Column("ate_mean_cm", "ATE mean [cm]"),
@@ -210,8 +219,8 @@ def build_tables(dataset: str, budget: Budget, extra_dataset_args: Sequence[str]
                Row("SLAM map (the app's own held-out protocol)", tracking)),
               note=f"Offline: one frame in {budget.holdout_every} is held out, never a keyframe, and one in "
                    f"{budget.eval_every} of them is rendered at full resolution from its reference pose. The app's "
-                   "row renders its own held-out frames (runtime.heldout_*: a quarter of the resolution, at most 10) "
-                   "at their tracked poses. LPIPS needs its weights on the machine."),
+                   "row renders its own held-out frames (runtime.heldout_*: a quarter of the resolution, at most "
+                   f"{app_views}) at their tracked poses. LPIPS needs its weights on the machine."),
         Table("semantics", "Semantics: keyframes only against all frames", sem_cols,
               (Row("keyframes only (ORB-SLAM3's)", mapped),
                Row("all frames (held-out ones excluded)",

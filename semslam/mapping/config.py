@@ -200,11 +200,14 @@ class MappingConfig:
     #: points, or ``semslam.geometry.triangulate`` offline): ``w_points`` weighs ``|SDF|`` at
     #: ``point_samples`` of the step's keyframes' points (in units of ``truncation``: the surface
     #: passes through them), ``w_point_free`` the SDF below 0 between each point's camera and the
-    #: point less ``truncation`` (that line of sight is free space). Colour alone leaves holes and
-    #: floaters in a CPU budget; these pin the surface where features were seen (Geo-NeuS's sparse
-    #: points, with ORB features). Without points, or with depth, neither applies.
-    w_points: float = 1.0
-    w_point_free: float = 1.0
+    #: point less ``truncation`` (that line of sight is free space); Geo-NeuS's sparse points, with
+    #: ORB features. Off by default: on synthetic/room0 (30 keyframes at reference poses, 4300
+    #: iterations, colour only, 5 views at 160x120, a pixel without surface scored at its whole
+    #: depth) 1.0 / 1.0 put the rendered surface nearer (8.9 against 15.0 cm where there is one) but
+    #: left 12 % of the pixels with none (an SDF that touches 0 at the points without changing
+    #: sign), 34.6 against 15.0 cm in all. Without points, or with depth, neither applies.
+    w_points: float = 0.0
+    w_point_free: float = 0.0
     point_samples: int = 256
     #: what feeds the mapper in ``semslam-app``: the tracker's ``keyframes``, or ``all`` tracked frames
     #: (the paper's RGB-only setting: without depth a view constrains little, so every one counts),

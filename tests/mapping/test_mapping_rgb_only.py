@@ -183,7 +183,8 @@ def test_keyframe_points_reach_the_batch_in_the_local_frame_only_without_depth()
     torch.set_num_threads(1)
     T = orbit(3)
     centre = np.array([0.2, 0.0, -0.1])
-    m = Mapper(rgb_cfg(point_samples=64), INTR, [-1.05] * 3, [1.05] * 3, centre=centre, seed=0)
+    m = Mapper(rgb_cfg(point_samples=64, w_points=1.0, w_point_free=1.0), INTR, [-1.05] * 3, [1.05] * 3,
+               centre=centre, seed=0)
     rng = np.random.default_rng(0)
     pts = [np.c_[rng.uniform(-0.2, 0.2, (40, 2)), rng.uniform(0.5, 1.0, 40)].astype(np.float32) for _ in T]
     for i, Ti in enumerate(T):
@@ -209,6 +210,9 @@ def test_keyframe_points_reach_the_batch_in_the_local_frame_only_without_depth()
         terms = compute_losses_without_depth(m.field, m.sharpness(), b, m.cfg)
         assert {"points", "point_free"} <= set(terms)
     assert seen == {1, 2}
+    # off (the default): no point reaches a batch
+    m.cfg.w_points = m.cfg.w_point_free = 0.0
+    assert "points" not in m.sample_batch() and MappingConfig().w_points == 0.0
     with pytest.raises(Exception, match=r"points_cam must be \(M, 3\)"):
         m.add_keyframe(9, textured_ball_room(T[0])[0], None, T[0], points_cam=np.zeros((5, 2), np.float32))
     # with depth the points are not kept: the depth says more
@@ -226,7 +230,7 @@ def test_sparse_points_bring_the_surface_to_where_they_are():
     surface = []  # true surface points (world), for scoring
 
     def build(with_points):
-        m = Mapper(rgb_cfg(), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+        m = Mapper(rgb_cfg(w_points=1.0, w_point_free=1.0), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
         for i, T in enumerate(orbit(8)):
             rgb, depth, sem = textured_ball_room(T)
             pick = np.random.default_rng(i).choice(depth.size, 30, replace=False)

@@ -338,9 +338,9 @@ def build_mapper(cfg: MappingConfig, args, intr, kf_idx: List[int], kf_frames, l
     poses = np.stack([f.T_world_cam for f in kf_frames]) if poses is None else np.asarray(poses, np.float64)
     depths = [f.depth for f in kf_frames]
     points_cam = None
-    if not cfg.use_depth:
-        # without depth: the keyframes' ORB matches triangulated at their poses, which hold the
-        # surface (mapping.w_points) and bound the map; the depth is never read
+    if not cfg.use_depth and (not args.bounds or cfg.w_points > 0 or cfg.w_point_free > 0):
+        # without depth: the keyframes' ORB matches triangulated at their poses bound the map (the
+        # depth is never read) and, with mapping.w_points, hold its surface
         points_cam = keyframe_points([f.rgb for f in kf_frames], poses, intr)
         counts = [len(p) for p in points_cam]
         _log(f"without depth: {sum(counts)} surface points triangulated from the keyframes' ORB matches "

@@ -16,7 +16,7 @@ from typing import List, Sequence, Tuple
 import cv2
 import numpy as np
 
-from semslam.geometry.camera import Intrinsics
+from semslam.geometry.camera import Intrinsics, project_points
 from semslam.geometry.se3 import invert_T, transform_points
 
 
@@ -98,13 +98,9 @@ def triangulate_pair(
         X = (Xh[:3] / Xh[3]).T
     ok = np.isfinite(X).all(1)
     for T_cam_world, p in ((T_a_world, pa), (T_b_world, pb)):
-        Xc = transform_points(T_cam_world, np.where(ok[:, None], X, 0.0))
-        z = Xc[:, 2]
+        uv, z = project_points(transform_points(T_cam_world, np.where(ok[:, None], X, 0.0)), intr)
         ok &= z > cfg.min_depth
-        with np.errstate(divide="ignore", invalid="ignore"):
-            proj = (K @ Xc.T).T
-            err = np.linalg.norm(proj[:, :2] / proj[:, 2:3] - p, axis=1)
-        ok &= err < cfg.max_reprojection_px
+        ok &= np.linalg.norm(uv - p, axis=1) < cfg.max_reprojection_px
     ra = X - T_world_a[:3, 3]
     rb = X - T_world_b[:3, 3]
     cos = (ra * rb).sum(1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)

@@ -126,6 +126,8 @@ def test_every_table_row_runs_on_a_tiny_scene(suite):
     assert m_kf["run"]["heldout_indices"] == m_all["run"]["heldout_indices"] == [3]
     l2, robust = (json.loads((r.run.folder(out) / "metrics.json").read_text()) for r in t["labels"].rows)
     assert l2["run"]["mapping"]["semantic_loss"] == "l2" and robust["run"]["mapping"]["semantic_loss"] == "robust"
+    # the robust loss starts within the budget (after its L2 warm start), or the two rows are one run
+    assert robust["run"]["mapping"]["semantic_robust_after"] < mapped["values"]["iterations"]
     assert runner.load_result(t["labels"].rows[0].run, out)["values"]["input_miou"] < 100.0
     rgb, rgbsem = (json.loads((r.run.folder(out) / "metrics.json").read_text()) for r in t["rgbonly"].rows[1:])
     assert not rgb["run"]["mapping"]["use_depth"] and rgb["run"]["mapping"]["w_semantic"] == 0
@@ -287,3 +289,14 @@ def test_keyframes_replay_into_the_mapper(tmp_path, map_offline):
     bad = tmp_path / "none.txt"
     write_tum(bad, Trajectory(np.array([100.0, 101.0, 102.0]), poses[:3]))
     assert tool.main(args[:-4] + ["--keyframes", str(bad), "--output", str(tmp_path / "bad")]) == 2
+
+
+@pytest.mark.parametrize("name", sorted(tables.BUDGETS))
+def test_the_robust_label_row_turns_robust_within_its_budget(name):
+    """The robust loss begins after an L2 warm start (``mapping.semantic_robust_after``): a row whose
+    warm start outlasts its iterations is an L2 run under another name."""
+    budget = tables.BUDGETS[name]
+    row = {t.name: t for t in build_tables("synthetic/room0", budget, [])}["labels"].rows[1]
+    after = [int(a.split("=")[1]) for a in row.run.args if a.startswith("semantic_robust_after=")]
+    assert "semantic_loss=robust" in row.run.args and len(after) == 1
+    assert 0 < after[0] < budget.offline_iterations

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Dict, List, Literal, Optional, Sequence, Tuple
 
 from semslam.config.runtime import RuntimeConfig
+from semslam.mapping.config import MappingConfig
 
 Kind = Literal["app", "offline"]
 
@@ -199,6 +200,9 @@ def build_tables(dataset: str, budget: Budget, extra_dataset_args: Sequence[str]
         return Run("offline", tuple(base + list(more)), needs=tracking if keyframes else None, views=views,
                    tag=f"offline-{tag}")
 
+    # the robust loss starts after an L2 warm start (mapping.semantic_robust_after, 500): in a budget
+    # as short as the quick one's 500 iterations it would never start, and the two label rows be one
+    robust_after = min(MappingConfig().semantic_robust_after, budget.offline_iterations // 3)
     app_views = RuntimeConfig().heldout_max_frames if budget.app_heldout_frames is None else budget.app_heldout_frames
     mapped = offline("keyframes", views=True)  # ORB-SLAM3's keyframes at their reference poses: the reference map
     ate_cols = (Column("kf_ate_rmse_cm", "KF ATE RMSE [cm]"), Column("kf_ate_mean_cm", "KF ATE mean [cm]"),
@@ -249,7 +253,8 @@ def build_tables(dataset: str, budget: Budget, extra_dataset_args: Sequence[str]
                Column("total_accuracy", "rendered TA [%]", ".1f")),
               (Row("paper's L2 loss", offline("inconsistent-l2", "--labels", "inconsistent")),
                Row("robust loss", offline("inconsistent-robust", "--labels", "inconsistent",
-                                          "--mapping", "semantic_loss=robust"))),
+                                          "--mapping", "semantic_loss=robust",
+                                          "--mapping", f"semantic_robust_after={robust_after}"))),
               note="semantics.labels=inconsistent: labels wrong in a share of the views (seeded); both rows score "
                    "the same held-out frames against the dataset's labels."),
         Table("trials", "Five trials (seeds 0-4): spread of a whole SLAM run",

@@ -367,6 +367,8 @@ def finalize_run(cfg, run: Path, result, log, evaluate: bool = True, seq=None) -
         frames=n_frames, tracked=tracked, keyframes=keyframes, maps=maps, subspaces=len(subspaces),
         restarts=result.restarts, wall_s=result.wall_s, map_mb=runfolder.map_megabytes(run))}
     metrics["run"]["interrupted"] = bool(result.interrupted)
+    # monocular: frames before the map existed, given a pose afterwards by PnP (trajectory.txt has them)
+    metrics["run"]["localized"] = int(trk.get("localized", 0))
     src = result.summaries.get("source", {})
     # realtime: frames the tracker missed (overwritten in the ring); any pace: frames that failed to load
     metrics["run"]["dropped_frames"] = int(trk.get("dropped", 0))

@@ -411,8 +411,11 @@ class TrackerNode(AppNode):
             self.send(self.to_manager, EndOfStreamMsg(role=self.role, frames=self.frames,
                                                       failed_frames=msg.failed_frames), timeout_s=float("inf"))
             self.ended = True
+            late = int(getattr(self.tracker, "localized", 0))
             self.say(f"{self.frames} frames, {self.tracked} tracked, {len(self.tracker.keyframe_poses())} keyframes, "
-                     f"{len(self.maps)} map(s)" + (f", {self.dropped} dropped" if self.dropped else ""))
+                     f"{len(self.maps)} map(s)" + (f", {self.dropped} dropped" if self.dropped else "")
+                     + (f"; {late} untracked frames localised afterwards against the map (PnP), in trajectory.txt"
+                        if late else ""))
             return True
         if isinstance(msg, FrameMsg):
             frame = self._frame(msg)
@@ -422,6 +425,7 @@ class TrackerNode(AppNode):
 
     def summary(self) -> dict:
         return {"frames": self.frames, "tracked": self.tracked, "dropped": self.dropped,
+                "localized": int(getattr(self.tracker, "localized", 0)),
                 "track_ms_per_frame": round(1000.0 * self.track_s / max(1, self.frames), 3),
                 "keyframes": len(self.tracker.keyframe_poses()),
                 "maps": max(1, len(self.maps - self.merged)), "maps_started": max(1, len(self.maps)),

@@ -16,7 +16,7 @@ import os
 import sys
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
@@ -24,9 +24,10 @@ import numpy as np
 
 from semslam.data.frame import RGBDFrame
 from semslam.errors import DatasetError, SemslamError
-from semslam.geometry import Intrinsics, make_T
+from semslam.geometry import Intrinsics, invert_T, make_T
 from semslam.tracking.base import TrackingOutput, TrackState
 from semslam.tracking.config import OrbSlam3Config
+from semslam.tracking.localize import localize_against
 from semslam.tracking.orbslam3_core import BindingStep, CoreParams, OrbSlam3Core
 from semslam.tracking.settings import OrbSettings, validate_settings, write_settings
 from semslam.tracking.vocab import vocabulary_text_path
@@ -40,6 +41,9 @@ INSTALL_HINT = (
 DEPTH_MEDIAN_RANGE = (0.05, 20.0)
 #: tracked frames whose map points are held (``map_points``): ORB-SLAM3 names a keyframe late
 RECENT_POINTS = 16
+#: monocular: the most untracked frames held (RGB only) to be localised against the next tracked
+#: frame's map points (the frames before ORB-SLAM3's first map, a few in; about 0.9 MB each at VGA)
+HELD_UNTRACKED = 60
 
 # ORB-SLAM3 keeps process-wide state (its verbosity, the Atlas ids): one system at a time.
 _LOCK = threading.Lock()
@@ -222,6 +226,11 @@ class OrbSlam3Tracker:
         #: tracked frames (``map_points``: a keyframe is reported a frame or two late)
         self._points: Optional["OrderedDict[int, Tuple[np.ndarray, np.ndarray]]"] = (
             OrderedDict() if map_points else None)
+        #: monocular: ``(index, timestamp, rgb)`` of the frames since the last tracked one
+        self._untracked: "deque[Tuple[int, float, np.ndarray]]" = deque(maxlen=HELD_UNTRACKED)
+        #: frames given a pose after the fact (``localize_against``), and those it failed on or dropped
+        self.localized = 0
+        self.not_localized = 0
         self._closed = False
 
     # --- Tracker protocol ---------------------------------------------------------------------
@@ -249,6 +258,10 @@ class OrbSlam3Tracker:
             result = self._system.process_rgbd_enhanced(rgb, depth, float(frame.timestamp))
         state = self._states.get(result.state, TrackState.NOT_INITIALIZED)
         T_cw = self._system.get_frame_pose() if state == TrackState.OK else None
+        if self.config.monocular and T_cw is None:
+            if len(self._untracked) == self._untracked.maxlen:
+                self.not_localized += 1  # the oldest held frame is dropped
+            self._untracked.append((frame.index, float(frame.timestamp), rgb))
         if self._points is not None and T_cw is not None:
             self._points[frame.index] = self._tracked_points(np.asarray(T_cw, dtype=np.float64))
             while len(self._points) > RECENT_POINTS:
@@ -259,7 +272,27 @@ class OrbSlam3Tracker:
                            None if self._tap is None else self._tap.take())
         if self.steps is not None:
             self.steps.append(step)
-        return self._core.step(step)
+        out = self._core.step(step)
+        if self._untracked and T_cw is not None:
+            self._localize_untracked(rgb, np.asarray(T_cw, dtype=np.float64))
+        return out
+
+    def _localize_untracked(self, rgb: np.ndarray, T_cam_world: np.ndarray) -> None:
+        """Give the held untracked frames a pose by PnP against the map points the frame just
+        tracked (``rgb``, at ``T_cam_world``) sees; those it fails on keep none."""
+        pairs = self._system.get_current_points()
+        pw = np.array([p for p, _ in pairs], dtype=np.float64).reshape(-1, 3)
+        uv = np.array([q for _, q in pairs], dtype=np.float64).reshape(-1, 2)
+        pc = pw @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        T_world_ref = invert_T(T_cam_world)
+        for index, timestamp, held in self._untracked:
+            T_ref_cam = localize_against(held, rgb, pc, uv, self.intrinsics)
+            if T_ref_cam is None:
+                self.not_localized += 1
+                continue
+            self._core.add_localized(index, timestamp, T_world_ref @ T_ref_cam)
+            self.localized += 1
+        self._untracked.clear()
 
     def _tracked_points(self, T_cam_world: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """The map points the current frame tracks: ``(points_cam (N, 3) float32, uv (N, 2) float32)``,

@@ -344,6 +344,20 @@ class OrbSlam3Core:
         self._frames.append(_Frame(s.frame_index, s.timestamp, self.map_id, ref, invert_T(T_ref) @ T_world_cam))
         return T_world_cam
 
+    def add_localized(self, frame_index: int, timestamp: float, T_world_cam: np.ndarray) -> None:
+        """Record a pose found after the fact for a fed frame the tracker gave none (a monocular
+        map's first frames, localised against it once it exists): in the active map, relative to the
+        newest active keyframe at or before it (else the first), so later keyframe corrections move
+        it too; ``trajectory`` then lists it."""
+        i = int(frame_index)
+        if i not in self._time_of or any(f.frame_index == i for f in self._frames):
+            raise ValueError(f"frame {i}: not a fed frame without a pose")
+        ref = max((k for k in self._active if k <= i), default=min(self._active, default=None))
+        T_ref = self._kf_pose[ref] if ref is not None else np.eye(4)
+        T = invert_T(T_ref) @ np.asarray(T_world_cam, np.float64)
+        self._frames.append(_Frame(i, float(timestamp), self.map_id, ref, T))
+        self._frames.sort(key=lambda f: f.timestamp)
+
     def _nearest(self, k: int, listed: Dict[int, np.ndarray]) -> Optional[int]:
         """The listed keyframe closest in frame index to ``k`` (its stand-in parent)."""
         return min(listed, key=lambda j: abs(j - k)) if listed else None

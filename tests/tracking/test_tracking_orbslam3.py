@@ -212,3 +212,46 @@ def test_stdout_tap_counts_and_passes_through(capfd):
     assert n == 2 and tap.take() == 0
     out = capfd.readouterr().out
     assert "*Loop detected\nsomething else\n" in out
+
+
+_MONO_RUN = """
+import json, sys
+import numpy as np
+from semslam.data.frame import RGBDFrame
+from semslam.data.synthetic import SyntheticScene
+from semslam.eval.trajectory import Trajectory, ate, from_tracker
+from semslam.tracking.config import OrbSlam3Config
+from semslam.tracking.orbslam3 import OrbSlam3Tracker
+
+sc = SyntheticScene("room0")
+poses = sc.poses()[:40]
+frames = [RGBDFrame(i, i / 30.0, sc.render(T)["rgb"], np.zeros((480, 640), np.float32)) for i, T in enumerate(poses)]
+with OrbSlam3Tracker(sc.intrinsics, OrbSlam3Config(monocular=True), work_dir=sys.argv[1]) as trk:
+    outs = [trk.track(f) for f in frames]
+    traj = trk.trajectory()
+    first = next(o.frame_index for o in outs if o.tracked)
+    res = {"tracked": sum(o.tracked for o in outs), "first": first, "localized": trk.localized,
+           "not_localized": trk.not_localized, "traj": sorted(round(t * 30) for t, _, _ in traj)}
+ref = Trajectory(np.array([f.timestamp for f in frames]), np.stack(poses))
+res["ate"] = ate(ref, from_tracker(traj), align="sim3").stats.rmse
+print("RESULT " + json.dumps(res))
+"""
+
+
+@needs_binding
+def test_monocular_frames_before_the_first_map_are_localised_afterwards(tmp_path):
+    """Monocular ORB-SLAM3 on 40 frames of synthetic/room0 tracks from its initialisation a few
+    frames in; the frames before it get their pose by PnP against the first tracked frame's map
+    points, so the trajectory has every frame, within 2 cm after a Sim(3) alignment. In a child
+    process (one ORB-SLAM3 camera and sensor per process)."""
+    import json
+    import subprocess
+
+    proc = subprocess.run([sys.executable, "-c", _MONO_RUN, str(tmp_path)], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(next(line for line in proc.stdout.splitlines() if line.startswith("RESULT "))[7:])
+    assert res["first"] > 0 and res["tracked"] == 40 - res["first"]
+    assert res["localized"] == res["first"] and res["not_localized"] == 0
+    assert res["traj"] == list(range(40))
+    assert res["ate"] < 0.02, res["ate"]

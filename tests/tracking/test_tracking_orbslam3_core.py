@@ -349,3 +349,35 @@ def test_a_real_merge_after_a_tracking_loss():
     # before the merge the two maps' frames differ by metres: one alignment cannot fit both
     before, _ = _run(steps[:f_merge])
     assert ate(ref, from_tracker(before.trajectory())).stats.rmse > 0.2
+
+
+def test_frames_localised_afterwards_join_the_trajectory_and_follow_their_keyframe():
+    """A monocular start: frames 0-2 untracked, frame 3 the first tracked one (ORB-SLAM3 lists
+    keyframes 0 and 3). Frames 0-2 given poses afterwards are in the trajectory, in time order,
+    and move with keyframe 0 when a bundle adjustment moves it."""
+    def T_at(i):
+        return make_T(np.eye(3), np.array([0.1 * i, 0.0, 0.0]))
+
+    core = OrbSlam3Core()
+    for i in range(3):
+        core.step(BindingStep(i, i / 30, TrackState.NOT_INITIALIZED, None, [], None))
+    kfs = [(0.0, T_at(0)), (3 / 30, T_at(3))]
+    for i in (3, 4):
+        core.step(BindingStep(i, i / 30, TrackState.OK, invert_T(T_at(i)), kfs, None))
+    assert [round(t * 30) for t, _, _ in core.trajectory()] == [3, 4]
+    for i in (2, 0, 1):
+        core.add_localized(i, i / 30, T_at(i))
+    traj = core.trajectory()
+    assert [round(t * 30) for t, _, _ in traj] == [0, 1, 2, 3, 4]
+    for (t, T, m), i in zip(traj, range(5)):
+        np.testing.assert_allclose(T, T_at(i), atol=1e-12)
+        assert m == 0
+    # a BA moves keyframe 0 by 5 cm (and keyframe 3 with it): the localised frames follow it
+    shift = make_T(np.eye(3), np.array([0.0, 0.05, 0.0]))
+    core.refresh([(t, shift @ T) for t, T in kfs])
+    for (t, T, _), i in zip(core.trajectory()[:3], range(3)):
+        np.testing.assert_allclose(T, shift @ T_at(i), atol=1e-12)
+    with pytest.raises(ValueError, match="frame 3: not a fed frame without a pose"):
+        core.add_localized(3, 0.1, T_at(3))
+    with pytest.raises(ValueError, match="frame 9"):
+        core.add_localized(9, 0.3, T_at(9))

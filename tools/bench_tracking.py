@@ -88,9 +88,12 @@ def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocu
         if settled is not None:
             loops += [e.detail for e in settled.events if e.kind == MapEventKind.LOOP_CLOSURE]
         traj = trk.trajectory()
+        localized = int(getattr(trk, "localized", 0))
         trk.close()
     res: Dict[str, Any] = {
         "frames": len(frames), "tracked": tracked, "keyframes": keyframes, "maps": len(maps),
+        # monocular: untracked frames given a pose afterwards (PnP); the trajectory holds both kinds
+        "localized": localized, "trajectory_frames": len(traj),
         "loop_closures": len(loops), "loop_details": loops,
         "bare_ms_per_frame": 1000 * total_s / len(frames), "binding_ms_per_frame": 1000 * binding_s / len(frames),
     }
@@ -201,8 +204,10 @@ def main(argv=None) -> int:
         print(f"bench_tracking: error: {e}", file=sys.stderr)
         return 2
     for r in runs:
-        print(f"bare: {r['frames']} frames, {r['tracked']} tracked, {r['keyframes']} keyframes, {r['maps']} map(s), "
-              f"{r['loop_closures']} loop closure(s), {r['bare_ms_per_frame']:.1f} ms/frame "
+        late = (f" (+{r['localized']} localised afterwards: {r['trajectory_frames']} in the trajectory)"
+                if r["localized"] else "")
+        print(f"bare: {r['frames']} frames, {r['tracked']} tracked{late}, {r['keyframes']} keyframes, "
+              f"{r['maps']} map(s), {r['loop_closures']} loop closure(s), {r['bare_ms_per_frame']:.1f} ms/frame "
               f"(binding {r['binding_ms_per_frame']:.1f}), ATE {r.get('ate_rmse_m', float('nan')) * 100:.2f} cm")
     if not args.no_app:
         if res.get("app_ms_per_frame") is not None:

@@ -62,7 +62,7 @@ class MappingConfig:
     in units of the truncation), and a finite-difference eikonal term (``w_eikonal``) on samples near
     the surface. Without depth (``use_depth: false``): colour, semantic colour and the eikonal term on
     samples along the whole rays (``semslam.mapping.rgb_only``), and, where keyframes carry sparse
-    surface points, the SDF held at 0 there and above 0 on their lines of sight (``w_points``).
+    surface points, depth-ray terms on the rays through them (``w_points``, ``w_point_free``).
 
     Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
     newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight
@@ -197,17 +197,18 @@ class MappingConfig:
     #: eikonal points per iteration: near the measured surfaces with depth, among the rays' samples without
     eikonal_points: int = 512
     #: without depth, where keyframes come with sparse surface points (a monocular tracker's map
-    #: points, or ``semslam.geometry.triangulate`` offline): ``w_points`` weighs ``|SDF|`` at
-    #: ``point_samples`` of the step's keyframes' points (in units of ``truncation``: the surface
-    #: passes through them), ``w_point_free`` the SDF below 0 between each point's camera and the
-    #: point less ``truncation`` (that line of sight is free space); Geo-NeuS's sparse points, with
-    #: ORB features. Off by default: on synthetic/room0 (30 keyframes at reference poses, 4300
-    #: iterations, colour only, 5 views at 160x120, a pixel without surface scored at its whole
-    #: depth) 1.0 / 1.0 put the rendered surface nearer (8.9 against 15.0 cm where there is one) but
-    #: left 12 % of the pixels with none (an SDF that touches 0 at the points without changing
-    #: sign), 34.6 against 15.0 cm in all. Without points, or with depth, neither applies.
-    w_points: float = 0.0
-    w_point_free: float = 0.0
+    #: points, or ``semslam.geometry.triangulate`` offline): ``point_samples`` rays a step through
+    #: them, each sampled and rendered as a depth ray with the point's depth
+    #: (``rgb_only.point_ray_losses``): ``w_points`` weighs the SDF against ``z - t`` near the point
+    #: and the rendered depth against ``z`` (a surface that crosses 0 there, opaque from there on),
+    #: ``w_point_free`` the SDF below 0 in front of it (that line of sight is free space). Measured on
+    #: synthetic/room0 (29 keyframes at reference poses, colour and semantics, 3000 iterations, 4
+    #: held-out views at full resolution; ``tools/map_offline.py --mapping use_depth=false``,
+    #: 2026-12-22): off, depth L1 14.3 cm, PSNR 25.4 dB, mIoU 73.9 %, mesh completion 0.12; 0.1 / 0.1,
+    #: 8.1 cm, 26.9 dB, 92.5 %, 0.78; 1 / 1, 8.7 cm, 24.6 dB, 86.7 %, 0.79. With depth no points are
+    #: kept (the depth says more) and neither term applies.
+    w_points: float = 0.1
+    w_point_free: float = 0.1
     point_samples: int = 256
     #: what feeds the mapper in ``semslam-app``: the tracker's ``keyframes``, or ``all`` tracked frames
     #: (the paper's RGB-only setting: without depth a view constrains little, so every one counts),

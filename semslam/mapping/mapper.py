@@ -476,22 +476,25 @@ class Mapper:
         }
 
     def _point_batch(self, kfs: List[_Keyframe]) -> Dict[str, torch.Tensor]:
-        """``points (P, 3)`` local frame: ``cfg.point_samples`` of the sparse surface points of the
-        keyframes ``kfs`` (uniformly, with replacement), and ``point_origins (P, 3)``, the centre of
-        the camera that saw each; empty (no keys) when none of them has points or ``cfg.w_points``
-        and ``cfg.w_point_free`` are 0."""
+        """The rays through ``cfg.point_samples`` of the sparse surface points of the keyframes
+        ``kfs`` (uniformly, with replacement): ``point_origins, point_dirs (P, 3)`` local frame, the
+        camera centre and a direction with camera z 1 (so the point lies at ``t = point_z``), and
+        ``point_z (P,)`` its camera z-depth; empty (no keys) when none of them has points or
+        ``cfg.w_points`` and ``cfg.w_point_free`` are 0."""
         cfg = self.cfg
         have = [kf for kf in kfs if kf.points is not None]
         if not have or cfg.point_samples < 1 or (cfg.w_points <= 0 and cfg.w_point_free <= 0):
             return {}
-        p_l, o_l = [], []
-        per = even_split(cfg.point_samples, len(have))
-        for kf, m in zip(have, per):
+        o_l, d_l, z_l = [], [], []
+        for kf, m in zip(have, even_split(cfg.point_samples, len(have))):
             pick = torch.randint(0, kf.points.shape[0], (m,), device=self.device, generator=self._gen)
-            T = self._train_pose(kf)
-            p_l.append(kf.points.index_select(0, pick) @ T[:3, :3].T + T[:3, 3])
-            o_l.append(T[:3, 3].expand(m, 3))
-        return {"points": torch.cat(p_l), "point_origins": torch.cat(o_l)}
+            p = kf.points.index_select(0, pick)
+            z = p[:, 2]
+            o, d = rays_from_pose(p / z[:, None], self._train_pose(kf))
+            o_l.append(o)
+            d_l.append(d)
+            z_l.append(z)
+        return {"point_origins": torch.cat(o_l), "point_dirs": torch.cat(d_l), "point_z": torch.cat(z_l)}
 
     def _mined_samples(self, origins, dirs, depth, near, far, m: int) -> torch.Tensor:
         """``m`` samples ``(N, m)`` per ray around the smallest SDF of a no-grad march

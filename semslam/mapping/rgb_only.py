@@ -16,8 +16,8 @@ import torch
 
 from semslam.field.field import SemanticSDFField
 from semslam.mapping.config import MappingConfig
-from semslam.render.neus import render_rays
-from semslam.render.sampling import hierarchical_samples, ray_box_exit, stratified
+from semslam.render.neus import midpoints, render_rays, render_weights
+from semslam.render.sampling import depth_guided_samples, hierarchical_samples, ray_box_exit, stratified
 
 
 def ray_range(field: SemanticSDFField, origins: torch.Tensor, dirs: torch.Tensor, near: float):
@@ -136,27 +136,46 @@ def fit_inside_out(
     return float(err.detach())
 
 
-def point_losses(
+def point_ray_losses(
     field: SemanticSDFField,
-    points: torch.Tensor,
+    s: torch.Tensor | float,
     origins: torch.Tensor,
-    truncation: float,
+    dirs: torch.Tensor,
+    z: torch.Tensor,
+    cfg: MappingConfig,
     generator: Optional[torch.Generator] = None,
 ) -> Dict[str, torch.Tensor]:
-    """Unweighted terms (0-d) of sparse surface ``points: (P, 3)`` seen from camera centres
-    ``origins: (P, 3)`` (local frame): ``points``, the mean ``|SDF| / truncation`` at the points,
-    and ``point_free``, the mean ``relu(-SDF) / truncation`` at one point drawn uniformly on each
-    line of sight from the camera to ``truncation`` before its point (free space: a negative SDF
-    there is a floater in front of the surface). L1: a few points are off by centimetres
-    (triangulation noise, a wrong match), and the surface follows the median."""
-    with torch.no_grad():
-        ray = points - origins
-        length = ray.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        reach = (1.0 - truncation / length).clamp_min(0.0)
-        x = origins + reach * torch.rand(points.shape[0], 1, device=points.device, generator=generator) * ray
-    sdf = field.sdf(torch.cat([points, x]))
-    n = points.shape[0]
-    return {"points": sdf[:n].abs().mean() / truncation, "point_free": torch.relu(-sdf[n:]).mean() / truncation}
+    """Unweighted terms (0-d) of the rays through sparse surface points: ``origins, dirs: (P, 3)``
+    local frame, ``dirs`` scaled so that the point lies at ``t = z: (P,)`` (its camera z-depth).
+
+    Each ray is sampled as a depth ray is (``depth_guided_samples`` with the point as its depth)
+    and rendered: ``points``, the mean ``|SDF - (z - t)| / truncation`` of its samples within a
+    truncation of the point (the SDF crosses 0 there, from positive in front to negative behind:
+    a surface, not a field that only touches 0); ``point_depth``, the mean ``|depth - z| /
+    truncation`` of the rendered depth (the ray turns opaque at the point, not on a film behind
+    it); ``point_free``, the mean ``relu(-SDF) / truncation`` of its samples more than a
+    truncation in front (the line of sight is free space). L1: a few points are off by
+    centimetres (triangulation noise, a wrong match), and the surface follows the median. A ray
+    whose point lies past the field's box counts for nothing here."""
+    near, far = ray_box_exit(origins.detach(), dirs.detach(), field.bounds_min, field.bounds_max)
+    near = near.clamp_min(cfg.near)
+    far = torch.maximum(far, near + 1e-3)
+    inside = (z < far) & (z > near)
+    t = depth_guided_samples(torch.where(inside, z, torch.zeros_like(z)), near, far, cfg.n_uniform, cfg.n_band,
+                             cfg.band, True, generator)
+    # the SDF and weights alone: no colour head runs on these rays
+    sdf = field.sdf((origins[:, None, :] + t[..., None] * dirs[:, None, :]).reshape(-1, 3)).view(t.shape)
+    depth = (render_weights(sdf, s) * midpoints(t)).sum(-1)
+    tr = cfg.truncation
+    diff = z[:, None] - t
+    band = inside[:, None] & (diff.abs() <= tr)
+    free = inside[:, None] & (diff > tr)
+    n_in = inside.sum().clamp_min(1)
+    return {
+        "points": ((sdf - diff).abs() * band).sum() / band.sum().clamp_min(1) / tr,
+        "point_depth": ((depth - z).abs() * inside).sum() / n_in / tr,
+        "point_free": (torch.relu(-sdf) * free).sum() / free.sum().clamp_min(1) / tr,
+    }
 
 
 def semantic_error(pred: torch.Tensor, target: torch.Tensor, cfg: MappingConfig, robust: bool) -> torch.Tensor:
@@ -202,9 +221,9 @@ def compute_losses_without_depth(
         terms["eikonal"] = cfg.w_eikonal * eikonal_along_rays(
             field, batch["origins"], batch["dirs"], batch["t"], cfg.eikonal_points, max(field.finest_cell_m, 1e-3),
             generator)
-    if "points" in batch:
-        pt = point_losses(field, batch["points"], batch["point_origins"], cfg.truncation, generator)
-        for name, w in (("points", cfg.w_points), ("point_free", cfg.w_point_free)):
+    if "point_z" in batch:
+        pt = point_ray_losses(field, s, batch["point_origins"], batch["point_dirs"], batch["point_z"], cfg, generator)
+        for name, w in (("points", cfg.w_points), ("point_depth", cfg.w_points), ("point_free", cfg.w_point_free)):
             if w > 0:
                 terms[name] = w * pt[name]
     if cfg.w_camera_clearance > 0 and cfg.camera_clearance > 0:

@@ -19,7 +19,7 @@ from semslam.mapping.rgb_only import (
     camera_clearance_loss,
     compute_losses_without_depth,
     eikonal_along_rays,
-    point_losses,
+    point_ray_losses,
 )
 
 REPO = Path(__file__).resolve().parents[2]
@@ -159,24 +159,33 @@ def test_a_tiny_scene_gets_its_surface_from_colour_and_labels_alone():
 
 
 
-def test_point_terms_on_analytic_fields():
-    """``points`` is |SDF| at the points in units of the truncation, ``point_free`` the negative SDF
-    on the lines of sight: 0 for points on a plane seen through free space, 0.5 for points 3 cm off
-    it, and positive where a floater stands between the camera and its point."""
+def test_point_ray_terms_on_analytic_fields():
+    """On the rays through points of the plane z = 1 seen from z-up cameras through free space,
+    with the plane's exact SDF: ``points`` (the SDF against ``z - t`` near the point) is 0,
+    ``point_free`` is 0 and the rendered depth is the point's; points 3 cm behind the plane give
+    ``points`` 0.5 (3 cm in units of the 6 cm truncation); a slab of "inside" between the cameras
+    and the plane gives ``point_free`` > 0 and puts the rendered depth on the slab."""
     m = Mapper(rgb_cfg(), INTR, [-3.0] * 3, [3.0] * 3, seed=0)
     g = torch.Generator().manual_seed(0)
     cams = torch.zeros(200, 3)
-    on_plane = torch.cat([torch.rand(200, 2) * 2 - 1, torch.ones(200, 1)], 1)  # z = 1, in front of z-up cameras
+    xy = torch.rand(200, 2) * 2 - 1
+    dirs = torch.cat([xy, torch.ones(200, 1)], 1)  # camera z 1: the point on z = 1 lies at t = 1
+    z = torch.ones(200)
+    s = torch.tensor(400.0)
     m.field.sdf = lambda p: 1.0 - p[:, 2]  # the camera side of the plane z = 1 is free space
-    t = point_losses(m.field, on_plane, cams, 0.06, g)
-    assert float(t["points"]) == pytest.approx(0.0, abs=1e-6) and float(t["point_free"]) == 0.0
-    t = point_losses(m.field, on_plane + torch.tensor([0.0, 0.0, 0.03]), cams, 0.06, g)
-    assert float(t["points"]) == pytest.approx(0.5, rel=1e-4)
+    t = point_ray_losses(m.field, s, cams, dirs, z, m.cfg, g)
+    assert float(t["points"]) == pytest.approx(0.0, abs=1e-5) and float(t["point_free"]) == 0.0
+    assert float(t["point_depth"]) < 0.1  # under 6 mm
+    t = point_ray_losses(m.field, s, cams, dirs, z + 0.03, m.cfg, g)
+    assert float(t["points"]) == pytest.approx(0.5, rel=1e-3)
     # a slab of "inside" from z = 0.3 to 0.5: every line of sight crosses it
     m.field.sdf = lambda p: torch.where((p[:, 2] > 0.3) & (p[:, 2] < 0.5), torch.full_like(p[:, 2], -0.05),
                                         1.0 - p[:, 2])
-    t = point_losses(m.field, on_plane, cams, 0.06, g)
-    assert float(t["points"]) == pytest.approx(0.0, abs=1e-6) and float(t["point_free"]) > 0.1
+    t = point_ray_losses(m.field, s, cams, dirs, z, m.cfg, g)
+    assert float(t["point_free"]) > 0.1 and float(t["point_depth"]) > 5.0  # rendered at 0.3, 0.7 m short
+    # a point past the box counts for nothing
+    t = point_ray_losses(m.field, s, cams, dirs, torch.full((200,), 5.0), m.cfg, g)
+    assert all(float(v) == 0.0 for v in t.values())
 
 
 def test_keyframe_points_reach_the_batch_in_the_local_frame_only_without_depth():
@@ -197,22 +206,22 @@ def test_keyframe_points_reach_the_batch_in_the_local_frame_only_without_depth()
         kf = m._picked[0]
         i = next(k for k, v in m._keyframes.items() if v is kf)
         if i == 0:
-            assert "points" not in b
+            assert "point_z" not in b
             continue
         seen.add(i)
-        assert b["points"].shape == (64, 3) and b["point_origins"].shape == (64, 3)
-        world = b["points"].numpy().astype(np.float64) + centre
+        assert b["point_origins"].shape == (64, 3) and b["point_dirs"].shape == (64, 3)
+        world = (b["point_origins"] + b["point_z"][:, None] * b["point_dirs"]).numpy().astype(np.float64) + centre
         cam = transform_points(np.linalg.inv(T[i]), world)
-        # every point is one of that keyframe's, moved into the map's local frame
+        # every ray reaches one of that keyframe's points at t = its z, in the map's local frame
         d = np.abs(cam[:, None, :] - pts[i][None]).max(-1).min(1)
         assert d.max() < 1e-5
         assert np.allclose(b["point_origins"].numpy() + centre, T[i][:3, 3], atol=1e-5)
         terms = compute_losses_without_depth(m.field, m.sharpness(), b, m.cfg)
-        assert {"points", "point_free"} <= set(terms)
+        assert {"points", "point_depth", "point_free"} <= set(terms)
     assert seen == {1, 2}
-    # off (the default): no point reaches a batch
+    # off: no point reaches a batch (on by default: without depth they are what fixes the surface)
     m.cfg.w_points = m.cfg.w_point_free = 0.0
-    assert "points" not in m.sample_batch() and MappingConfig().w_points == 0.0
+    assert "point_z" not in m.sample_batch() and MappingConfig().w_points > 0
     with pytest.raises(Exception, match=r"points_cam must be \(M, 3\)"):
         m.add_keyframe(9, textured_ball_room(T[0])[0], None, T[0], points_cam=np.zeros((5, 2), np.float32))
     # with depth the points are not kept: the depth says more

@@ -22,6 +22,23 @@ def redkitchen_dir() -> Path:
     return d
 
 
+@pytest.fixture(scope="session")
+def room0_frames():
+    """The first 30 frames of synthetic/room0 (640x480), rendered directly: generating the whole
+    scene would take minutes. ``(intrinsics, frames)``."""
+    import numpy as np
+
+    from semslam.data.frame import RGBDFrame
+    from semslam.data.synthetic import SyntheticScene
+
+    sc = SyntheticScene("room0")
+    frames = []
+    for i, T in enumerate(sc.poses()[:30]):
+        v = sc.render(T)
+        frames.append(RGBDFrame(i, i / 30.0, v["rgb"], v["depth"].astype(np.float32), T_world_cam=T))
+    return sc.intrinsics, frames
+
+
 @pytest.fixture(scope="module")
 def map_offline():
     """``tools/map_offline.py`` as a module, loaded once per test module (a test that patches it

@@ -35,36 +35,47 @@ class LocalizeConfig:
     min_inlier_ratio: float = 0.3
 
 
-def localize_against(
-    rgb: np.ndarray,
-    rgb_ref: np.ndarray,
-    points_ref: np.ndarray,
-    uv_ref: np.ndarray,
-    intr: Intrinsics,
-    cfg: LocalizeConfig = LocalizeConfig(),
-) -> Optional[np.ndarray]:
-    """``T_ref_cam (4, 4) float64``: the pose of the camera of ``rgb: (H, W, 3) uint8`` in the
-    camera frame of ``rgb_ref``, from ``points_ref: (N, 3)`` (map points in ``rgb_ref``'s camera
-    frame) seen at pixels ``uv_ref: (N, 2)`` of ``rgb_ref``; None when too few matches agree."""
+@dataclass(frozen=True)
+class MapPointFeatures:
+    """A tracked frame's ORB descriptors ``(M, 32) uint8`` that lie on its map points, with those
+    points ``(M, 3) float64`` (its camera frame): what ``localize_against`` matches a frame to."""
+
+    descriptors: np.ndarray
+    points: np.ndarray
+
+
+def map_point_features(
+    rgb_ref: np.ndarray, points_ref: np.ndarray, uv_ref: np.ndarray, cfg: LocalizeConfig = LocalizeConfig()
+) -> MapPointFeatures:
+    """The ORB features of ``rgb_ref: (H, W, 3) uint8`` within ``cfg.match_px`` of the pixels
+    ``uv_ref: (N, 2)`` of its map points ``points_ref: (N, 3)`` (camera frame), each with its point."""
     points_ref = np.asarray(points_ref, np.float64).reshape(-1, 3)
     uv_ref = np.asarray(uv_ref, np.float64).reshape(-1, 2)
-    if len(points_ref) < cfg.min_inliers:
-        return None
     kp_ref, des_ref = orb_features(rgb_ref, cfg.features)
-    kp, des = orb_features(rgb, cfg.features)
-    if len(kp_ref) < cfg.min_inliers or len(kp) < cfg.min_inliers:
-        return None
+    if not len(kp_ref) or not len(uv_ref):
+        return MapPointFeatures(np.zeros((0, 32), np.uint8), np.zeros((0, 3)))
     # each tracked-frame feature stands for the map point at its pixel, if one is that close
     d2 = ((kp_ref[:, None, :] - uv_ref[None, :, :]) ** 2).sum(-1)
     nearest = d2.argmin(1)
-    has_point = d2[np.arange(len(kp_ref)), nearest] <= cfg.match_px**2
-    if has_point.sum() < cfg.min_inliers:
+    keep = d2[np.arange(len(kp_ref)), nearest] <= cfg.match_px**2
+    return MapPointFeatures(des_ref[keep], points_ref[nearest[keep]])
+
+
+def localize_against(
+    rgb: np.ndarray, ref: MapPointFeatures, intr: Intrinsics, cfg: LocalizeConfig = LocalizeConfig()
+) -> Optional[np.ndarray]:
+    """``T_ref_cam (4, 4) float64``: the pose of the camera of ``rgb: (H, W, 3) uint8`` in the
+    camera frame of the tracked frame whose map-point features ``ref`` are
+    (``map_point_features``); None when too few matches agree."""
+    if len(ref.points) < cfg.min_inliers:
         return None
-    ref_idx = np.flatnonzero(has_point)
-    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(des_ref[ref_idx], des)
+    kp, des = orb_features(rgb, cfg.features)
+    if len(kp) < cfg.min_inliers:
+        return None
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(ref.descriptors, des)
     if len(matches) < cfg.min_inliers:
         return None
-    obj = points_ref[nearest[ref_idx[[m.queryIdx for m in matches]]]]
+    obj = ref.points[[m.queryIdx for m in matches]]
     img = kp[[m.trainIdx for m in matches]]
     K = intr.K.astype(np.float64)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=300,

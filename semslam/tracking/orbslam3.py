@@ -27,7 +27,7 @@ from semslam.errors import DatasetError, SemslamError
 from semslam.geometry import Intrinsics, invert_T, make_T
 from semslam.tracking.base import TrackingOutput, TrackState
 from semslam.tracking.config import OrbSlam3Config
-from semslam.tracking.localize import localize_against
+from semslam.tracking.localize import localize_against, map_point_features
 from semslam.tracking.orbslam3_core import BindingStep, CoreParams, OrbSlam3Core
 from semslam.tracking.settings import OrbSettings, validate_settings, write_settings
 from semslam.tracking.vocab import vocabulary_text_path
@@ -280,13 +280,11 @@ class OrbSlam3Tracker:
     def _localize_untracked(self, rgb: np.ndarray, T_cam_world: np.ndarray) -> None:
         """Give the held untracked frames a pose by PnP against the map points the frame just
         tracked (``rgb``, at ``T_cam_world``) sees; those it fails on keep none."""
-        pairs = self._system.get_current_points()
-        pw = np.array([p for p, _ in pairs], dtype=np.float64).reshape(-1, 3)
-        uv = np.array([q for _, q in pairs], dtype=np.float64).reshape(-1, 2)
-        pc = pw @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        pc, uv = self._tracked_points(T_cam_world)
+        ref = map_point_features(rgb, pc, uv)  # once: every held frame matches the same features
         T_world_ref = invert_T(T_cam_world)
         for index, timestamp, held in self._untracked:
-            T_ref_cam = localize_against(held, rgb, pc, uv, self.intrinsics)
+            T_ref_cam = localize_against(held, ref, self.intrinsics)
             if T_ref_cam is None:
                 self.not_localized += 1
                 continue

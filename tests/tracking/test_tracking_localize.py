@@ -5,24 +5,17 @@ map points."""
 import numpy as np
 import pytest
 
-from semslam.data.frame import RGBDFrame
 from semslam.geometry import invert_T
 from semslam.geometry.se3 import rotation_angle_deg
 from semslam.geometry.triangulate import orb_features
-from semslam.tracking.localize import LocalizeConfig, localize_against
+from semslam.tracking.localize import LocalizeConfig, localize_against, map_point_features
 
 
-@pytest.fixture(scope="module")
-def scene():
+@pytest.fixture
+def scene(room0_frames):
     """``(intrinsics, frames)``: room0's first 9 frames."""
-    from semslam.data.synthetic import SyntheticScene
-
-    sc = SyntheticScene("room0")
-    frames = []
-    for i, T in enumerate(sc.poses()[:9]):
-        v = sc.render(T)
-        frames.append(RGBDFrame(i, i / 30.0, v["rgb"], v["depth"].astype(np.float32), T_world_cam=T))
-    return sc.intrinsics, frames
+    intr, frames = room0_frames
+    return intr, frames[:9]
 
 
 def map_points(frame, intr, n=1000, scale=1.0):
@@ -43,7 +36,7 @@ def test_a_frame_is_localised_against_the_points_another_frame_sees(scene, scale
     ref = frames[8]
     pts, uv = map_points(ref, intr, scale=scale)
     for q in frames[:8]:
-        T = localize_against(q.rgb, ref.rgb, pts, uv, intr)
+        T = localize_against(q.rgb, map_point_features(ref.rgb, pts, uv), intr)
         assert T is not None, q.index
         T_true = invert_T(ref.T_world_cam) @ q.T_world_cam
         assert np.linalg.norm(T[:3, 3] / scale - T_true[:3, 3]) < 0.01
@@ -55,12 +48,13 @@ def test_no_pose_when_the_points_do_not_match(scene):
     intr, frames = scene
     ref = frames[8]
     pts, uv = map_points(ref, intr)
-    assert localize_against(frames[0].rgb, ref.rgb, pts[:10], uv[:10], intr) is None
+    assert localize_against(frames[0].rgb, map_point_features(ref.rgb, pts[:10], uv[:10]), intr) is None
     far = uv + 40.0  # no feature of the tracked frame lies at these pixels
-    assert localize_against(frames[0].rgb, ref.rgb, pts, far, intr, LocalizeConfig(match_px=1.0)) is None
+    near_none = map_point_features(ref.rgb, pts, far, LocalizeConfig(match_px=1.0))
+    assert localize_against(frames[0].rgb, near_none, intr) is None
     # a black frame has no features
-    assert localize_against(np.zeros_like(frames[0].rgb), ref.rgb, pts, uv, intr) is None
+    assert localize_against(np.zeros_like(frames[0].rgb), map_point_features(ref.rgb, pts, uv), intr) is None
     # the points moved: they no longer fit the pixels consistently
     rng = np.random.default_rng(0)
     shuffled = pts[rng.permutation(len(pts))]
-    assert localize_against(frames[0].rgb, ref.rgb, shuffled, uv, intr) is None
+    assert localize_against(frames[0].rgb, map_point_features(ref.rgb, shuffled, uv), intr) is None

@@ -72,20 +72,6 @@ def test_settings_file_the_binding_would_reject(tmp_path):
         OrbSlam3Tracker(SMALL, OrbSlam3Config(settings_file=str(wrong_size)), work_dir=tmp_path)
 
 
-@pytest.fixture(scope="module")
-def room0_frames():
-    """The first 30 frames of synthetic/room0 (640x480), rendered directly: generating the whole
-    scene would take minutes. ``(intrinsics, frames)``."""
-    from semslam.data.synthetic import SyntheticScene
-
-    sc = SyntheticScene("room0")
-    frames = []
-    for i, T in enumerate(sc.poses()[:30]):
-        v = sc.render(T)
-        frames.append(RGBDFrame(i, i / 30.0, v["rgb"], v["depth"].astype(np.float32), T_world_cam=T))
-    return sc.intrinsics, frames
-
-
 @needs_binding
 def test_depth_in_millimetres_is_refused(tmp_path, room0_frames):
     from semslam.tracking.orbslam3 import OrbSlam3Tracker

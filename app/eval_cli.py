@@ -204,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.add_argument("--map", action="store_true",
                    help="also score the map again from the run's checkpoints: the held-out renders and, where the "
-                        "dataset has an exact mesh, the merged mesh (metrics.json's heldout and mesh blocks)")
+                        "dataset has an exact mesh, the merged mesh, printed as metrics.json's heldout and mesh "
+                        "blocks (and written with --json; metrics.json itself is left as the run wrote it)")
     return p
 
 

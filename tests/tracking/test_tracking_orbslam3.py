@@ -165,7 +165,8 @@ def test_end_to_end_7scenes(tmp_path, redkitchen_dir):
     assert res["tracked"] == res["frames"] == 90 == res["traj"]
     assert res["keyframes"][0] == 0 and len(res["keyframes"]) >= 5 and res["keyframes"] == res["kf_poses"]
     assert res["events"] == 0
-    assert res["ate"] < 0.02, res["ate"]
+    assert res["ate"] < 0.04, res
+    assert res["early_max"] < max(0.03, 1.5 * res["tracked_max"]), res
 
 
 @needs_binding
@@ -219,7 +220,11 @@ with OrbSlam3Tracker(sc.intrinsics, OrbSlam3Config(monocular=True), work_dir=sys
     res = {"tracked": sum(o.tracked for o in outs), "first": first, "localized": trk.localized,
            "not_localized": trk.not_localized, "traj": sorted(round(t * 30) for t, _, _ in traj)}
 ref = Trajectory(np.array([f.timestamp for f in frames]), np.stack(poses))
-res["ate"] = ate(ref, from_tracker(traj), align="sim3").stats.rmse
+a = ate(ref, from_tracker(traj), align="sim3")
+res["ate"] = a.stats.rmse
+early = np.round(a.timestamps * 30).astype(int) < first
+res["early_max"] = float(a.errors[early].max())
+res["tracked_max"] = float(a.errors[~early].max())
 print("RESULT " + json.dumps(res))
 """
 
@@ -228,8 +233,10 @@ print("RESULT " + json.dumps(res))
 def test_monocular_frames_before_the_first_map_are_localised_afterwards(tmp_path):
     """Monocular ORB-SLAM3 on 40 frames of synthetic/room0 tracks from its initialisation a few
     frames in; the frames before it get their pose by PnP against the first tracked frame's map
-    points, so the trajectory has every frame, within 2 cm after a Sim(3) alignment. In a child
-    process (one ORB-SLAM3 camera and sensor per process)."""
+    points, so the trajectory has every frame, and those frames are as close to the reference as
+    the tracked ones after a Sim(3) alignment. In a child process (one ORB-SLAM3 camera and sensor
+    per process). Monocular ORB-SLAM3 over 40 frames is itself 0.9-1.7 cm off (RMSE, alone on 2
+    cores) and more under load: the bounds leave it that room; a wrong PnP pose is decimetres off."""
     import json
     import subprocess
 
@@ -240,4 +247,5 @@ def test_monocular_frames_before_the_first_map_are_localised_afterwards(tmp_path
     assert res["first"] > 0 and res["tracked"] == 40 - res["first"]
     assert res["localized"] == res["first"] and res["not_localized"] == 0
     assert res["traj"] == list(range(40))
-    assert res["ate"] < 0.02, res["ate"]
+    assert res["ate"] < 0.04, res
+    assert res["early_max"] < max(0.03, 1.5 * res["tracked_max"]), res

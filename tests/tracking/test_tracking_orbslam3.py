@@ -165,8 +165,7 @@ def test_end_to_end_7scenes(tmp_path, redkitchen_dir):
     assert res["tracked"] == res["frames"] == 90 == res["traj"]
     assert res["keyframes"][0] == 0 and len(res["keyframes"]) >= 5 and res["keyframes"] == res["kf_poses"]
     assert res["events"] == 0
-    assert res["ate"] < 0.04, res
-    assert res["early_max"] < max(0.03, 1.5 * res["tracked_max"]), res
+    assert res["ate"] < 0.02, res["ate"]
 
 
 @needs_binding

@@ -62,7 +62,8 @@ class MappingConfig:
     in units of the truncation), and a finite-difference eikonal term (``w_eikonal``) on samples near
     the surface. Without depth (``use_depth: false``): colour, semantic colour and the eikonal term on
     samples along the whole rays (``semslam.mapping.rgb_only``), and, where keyframes carry sparse
-    surface points, depth-ray terms on the rays through them (``w_points``, ``w_point_free``).
+    surface points, depth-ray terms on the rays through them (``w_points``, ``w_point_free``), and a smoothness of
+    the rendered depth on 3x3 patches of rays (``w_depth_smooth``).
 
     Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
     newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight
@@ -210,6 +211,16 @@ class MappingConfig:
     w_points: float = 0.1
     w_point_free: float = 0.1
     point_samples: int = 256
+    #: without depth: this share of each keyframe's rays comes as 3x3 patches of pixels
+    #: ``patch_stride_px`` apart, whose rendered depths ``w_depth_smooth`` holds together
+    #: (``rgb_only.depth_smoothness``: a Geman-McClure cost, scale ``smooth_robust_scale``, of the
+    #: relative second differences of the inverse depths, 0 on any plane). A flat-coloured patch of
+    #: wall says little of its own depth to the colour loss, and settles at its own; the term ties it
+    #: to its neighbours, while a step much larger than the scale (an object before a wall) stays free.
+    patch_ray_fraction: float = 0.0
+    patch_stride_px: int = 1
+    w_depth_smooth: float = 0.0
+    smooth_robust_scale: float = 0.05
     #: what feeds the mapper in ``semslam-app``: the tracker's ``keyframes``, or ``all`` tracked frames
     #: (the paper's RGB-only setting: without depth a view constrains little, so every one counts),
     #: each buying ``runtime.iterations_per_keyframe``, less every ``runtime.heldout_every``-th kept
@@ -264,7 +275,8 @@ class MappingConfig:
             if getattr(self, name) <= 0:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr",
-                     "camera_clearance", "w_camera_clearance", "init_inset", "w_points", "w_point_free"):
+                     "camera_clearance", "w_camera_clearance", "init_inset", "w_points", "w_point_free",
+                     "w_depth_smooth"):
             if getattr(self, name) < 0:
                 raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.lr_decay_factor <= 1.0:
@@ -277,6 +289,9 @@ class MappingConfig:
             raise ValueError("mapping.lr_warmup_iters must be >= 0 and lr_decay_iters, sharpness_iters >= 1")
         if self.n_coarse < 2 or self.n_importance < 0 or self.eikonal_points < 1 or self.init_iters < 0:
             raise ValueError("mapping.n_coarse must be >= 2, n_importance, init_iters >= 0 and eikonal_points >= 1")
+        if not 0.0 <= self.patch_ray_fraction <= 1.0 or self.patch_stride_px < 1 or self.smooth_robust_scale <= 0:
+            raise ValueError("mapping.patch_ray_fraction must be in [0, 1], patch_stride_px >= 1 and "
+                             "smooth_robust_scale > 0")
         if self.point_samples < 0:
             raise ValueError(f"mapping.point_samples must be >= 0, got {self.point_samples}")
         if self.frames not in ("keyframes", "all"):

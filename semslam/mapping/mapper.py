@@ -27,6 +27,7 @@ from semslam.mapping.config import MappingConfig
 from semslam.mapping.rgb_only import (
     compute_losses_without_depth,
     fit_inside_out,
+    patch_pixels,
     render_band,
     samples_without_depth,
 )
@@ -396,14 +397,15 @@ class Mapper:
         """One iteration's rays: ``origins, dirs (N, 3)`` local frame, ``rgb (N, 3)``, ``depth (N,)``,
         ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples,
         ``exits (N,) bool`` (rays whose measured surface lies past the box). With ``cfg.use_depth``
-        false there is no ``depth`` (nor ``exits``) and ``t`` covers whole rays
-        (``semslam.mapping.rgb_only.samples_without_depth``)."""
+        false there is no ``depth`` (nor ``exits``), ``t`` covers whole rays
+        (``semslam.mapping.rgb_only.samples_without_depth``), and with ``cfg.w_depth_smooth`` a
+        ``patch_index (P, 9)`` names the rays drawn as 3x3 patches."""
         cfg = self.cfg
         kfs = self._pick_keyframes()
         self._picked = kfs
         n_pix = self._dirs_cam.shape[0]
         per = even_split(cfg.rays_per_step, len(kfs))
-        o_l, d_l, rgb_l, dep_l, sem_l, msk_l, edge_l = [], [], [], [], [], [], []
+        o_l, d_l, rgb_l, dep_l, sem_l, msk_l, edge_l, patch_l = [], [], [], [], [], [], [], []
         for kf, m in zip(kfs, per):
             idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
             is_edge = torch.zeros(m, dtype=torch.bool, device=self.device)
@@ -427,6 +429,14 @@ class Mapper:
                 n_valid = int(round((m - lo) * share))
                 pick = torch.randint(0, valid.shape[0], (n_valid,), device=self.device, generator=self._gen)
                 idx[lo:lo + n_valid] = valid.index_select(0, pick)
+            if not cfg.use_depth and cfg.patch_ray_fraction > 0 and cfg.w_depth_smooth > 0:
+                # the last part as 3x3 patches, for the depth smoothness (``rgb_only.depth_smoothness``)
+                n_patch = int(m * cfg.patch_ray_fraction) // 9
+                if n_patch:
+                    start = sum(len(x) for x in rgb_l) + m - 9 * n_patch
+                    idx[m - 9 * n_patch:] = patch_pixels(n_patch, self.intrinsics.width, self.intrinsics.height,
+                                                         cfg.patch_stride_px, self.device, self._gen)
+                    patch_l.append(torch.arange(start, start + 9 * n_patch, device=self.device).view(-1, 9))
             o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), self._train_pose(kf))
             o_l.append(o)
             d_l.append(d)
@@ -447,6 +457,8 @@ class Mapper:
                 "sem": torch.cat(sem_l).float() / 255.0, "sem_mask": torch.cat(msk_l),
                 "t": samples_without_depth(self.field, origins, dirs, self.sharpness().detach(), cfg, self._gen),
             }
+            if patch_l:
+                batch["patch_index"] = torch.cat(patch_l)
             batch.update(self._point_batch(kfs))
             return batch
         depth = torch.cat(dep_l)

@@ -178,6 +178,41 @@ def point_ray_losses(
     }
 
 
+def patch_pixels(
+    n_patches: int, width: int, height: int, stride: int, device: torch.device,
+    generator: Optional[torch.Generator] = None,
+) -> torch.Tensor:
+    """Flat pixel indices ``(n_patches * 9,)`` (row-major, ``v * width + u``) of random 3x3 patches
+    of pixels ``stride`` apart, each patch's nine in row-major order."""
+    s = min(int(stride), (width - 1) // 2, (height - 1) // 2)
+    u = torch.randint(0, width - 2 * s, (n_patches,), device=device, generator=generator)
+    v = torch.randint(0, height - 2 * s, (n_patches,), device=device, generator=generator)
+    k = torch.arange(3, device=device) * s
+    offsets = (k[:, None] * width + k[None, :]).reshape(-1)
+    return ((v * width + u)[:, None] + offsets[None, :]).reshape(-1)
+
+
+def depth_smoothness(depth: torch.Tensor, patch_index: torch.Tensor, robust_scale: float) -> torch.Tensor:
+    """Mean (0-d) robust second-order smoothness of rendered ``depth: (N,)`` over 3x3 patches of
+    rays ``patch_index: (P, 9)`` (into the N rays; each patch row-major).
+
+    Each of a patch's three rows and three columns ``(a, b, c)`` costs ``x^2 / (x^2 + k^2)``
+    (Geman-McClure, ``k = robust_scale``) of ``x = d_b (1/d_a - 2/d_b + 1/d_c)``, the second
+    difference of the inverse depths relative to the middle one (``d_b`` without gradient). A
+    plane's inverse depth is affine in the pixels, so any plane, a floor seen at a grazing angle
+    too, costs 0; a patch of wall that settled at its own depth makes steps at its edges, which
+    cost quadratically while small; a step much larger than ``k`` (an object before a wall) costs
+    about 1 whatever its size, and so is barely pulled at. No colour weighting: on a wall of
+    flat-coloured patches the steps to undo are exactly at colour edges."""
+    inv = 1.0 / depth.clamp_min(1e-3)[patch_index].view(-1, 3, 3)
+    k2 = float(robust_scale) ** 2
+    total = depth.new_zeros(())
+    for a, b, c in ((inv[:, :, 0], inv[:, :, 1], inv[:, :, 2]), (inv[:, 0, :], inv[:, 1, :], inv[:, 2, :])):
+        x2 = ((a - 2.0 * b + c) / b.detach()) ** 2
+        total = total + (x2 / (x2 + k2)).mean()
+    return total / 2.0
+
+
 def semantic_error(pred: torch.Tensor, target: torch.Tensor, cfg: MappingConfig, robust: bool) -> torch.Tensor:
     """Per-ray semantic colour error ``(N,)`` of ``pred, target: (N, 3)``: squared distance, or its
     Geman-McClure form with ``cfg.semantic_loss == "robust"`` and ``robust`` (the depth mode's term)."""
@@ -204,7 +239,8 @@ def compute_losses_without_depth(
     (``eikonal_along_rays`` on ``cfg.eikonal_points`` of the batch's samples),
     ``camera_clearance`` (``camera_clearance_loss`` around the batch's camera centres) and, where
     the batch has sparse surface ``points, point_origins (P, 3)``, ``points`` and ``point_free``
-    (``point_losses``)."""
+    (``point_losses``), and, where the batch has ``patch_index (P, 9)``, ``depth_smooth``
+    (``depth_smoothness`` of the rendered depth on those patches)."""
     if "depth" in batch:
         raise ValueError("a batch without depth must not carry 'depth' (mapping.use_depth is false)")
     has_sem = bool(cfg.w_semantic > 0) and bool(batch["sem_mask"].any())
@@ -226,6 +262,9 @@ def compute_losses_without_depth(
         for name, w in (("points", cfg.w_points), ("point_depth", cfg.w_points), ("point_free", cfg.w_point_free)):
             if w > 0:
                 terms[name] = w * pt[name]
+    if cfg.w_depth_smooth > 0 and "patch_index" in batch and batch["patch_index"].numel():
+        terms["depth_smooth"] = cfg.w_depth_smooth * depth_smoothness(
+            r["depth"], batch["patch_index"], cfg.smooth_robust_scale)
     if cfg.w_camera_clearance > 0 and cfg.camera_clearance > 0:
         terms["camera_clearance"] = cfg.w_camera_clearance * camera_clearance_loss(
             field, batch["origins"], cfg.camera_clearance, cfg.eikonal_points // 8, generator)

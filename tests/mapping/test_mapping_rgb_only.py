@@ -18,7 +18,9 @@ from semslam.mapping.mapper import Mapper
 from semslam.mapping.rgb_only import (
     camera_clearance_loss,
     compute_losses_without_depth,
+    depth_smoothness,
     eikonal_along_rays,
+    patch_pixels,
     point_ray_losses,
 )
 
@@ -229,6 +231,62 @@ def test_keyframe_points_reach_the_batch_in_the_local_frame_only_without_depth()
     rgb, depth, sem = textured_ball_room(T[0])
     md.add_keyframe(0, rgb, depth, T[0], sem, points_cam=pts[0])
     assert md._keyframes[0].points is None
+
+
+def test_depth_smoothness_spares_planes_and_large_steps_and_pulls_small_ones():
+    """Inverse depth affine in the pixels (any plane, tilted too) costs 0; a 5 % step costs half of
+    the most along the rows it crosses (Geman-McClure at its scale); a 60 % step (a chair before a
+    wall) costs nearly the most but is barely pulled at, against the small step's strong gradient."""
+    u, v = torch.meshgrid(torch.arange(5.0), torch.arange(5.0), indexing="xy")
+    inv = 0.5 + 0.06 * u - 0.04 * v  # a steep tilted plane: 1/z affine in (u, v)
+    depth = (1.0 / inv).reshape(-1)
+    patches = torch.tensor([[r * 5 + c for r in range(r0, r0 + 3) for c in range(c0, c0 + 3)]
+                            for r0, c0 in ((0, 0), (1, 2), (2, 1))])
+    assert float(depth_smoothness(depth, patches, 0.05)) == pytest.approx(0.0, abs=1e-6)
+    grads = {}
+    for rel in (0.05, 0.6):
+        # the right column is a step farther: each row (a, a, b) sees it, no column does
+        d = torch.tensor([2.0, 2.0, 2.0 * (1 + rel)] * 3, requires_grad=True)
+        cost = depth_smoothness(d, torch.arange(9)[None], 0.05)
+        x2 = (1.0 / (1 + rel) - 1.0) ** 2
+        assert float(cost) == pytest.approx(0.5 * x2 / (x2 + 0.05**2), rel=1e-4)
+        cost.backward()
+        grads[rel] = float(d.grad[2])
+    assert 0 < grads[0.6] < 0.05 * grads[0.05]
+
+
+def test_patch_rays_reach_the_batch_and_its_smoothness_term():
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
+    idx = patch_pixels(50, INTR.width, INTR.height, 8, torch.device("cpu"), g).view(50, 3, 3)
+    u, v = idx % INTR.width, idx // INTR.width
+    assert (u[:, :, 1:] - u[:, :, :-1] == 8).all() and (v[:, 1:, :] - v[:, :-1, :] == 8).all()
+    assert (v[:, :, 1:] == v[:, :, :-1]).all() and (u[:, 1:, :] == u[:, :-1, :]).all()
+    assert int(idx.max()) < INTR.width * INTR.height and int(idx.min()) >= 0
+    T = orbit(2)
+    m = Mapper(rgb_cfg(patch_ray_fraction=0.5, patch_stride_px=3, w_depth_smooth=0.1, keyframes_per_step=2),
+               INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+    for i, Ti in enumerate(T):
+        rgb, _, sem = textured_ball_room(Ti)
+        m.add_keyframe(i, rgb, None, Ti, sem)
+    m.step(1)  # the box initialisation: a surface on every ray, so depths differ
+    b = m.sample_batch()
+    pi = b["patch_index"]
+    assert pi.shape == (2 * 7, 9)  # 128 rays a keyframe, 64 of them for 7 patches of 9
+    # each patch's rays are one keyframe's 3x3 pixels 3 px apart: their directions say so
+    d = b["dirs"][pi]
+    rot = {id(kf): torch.from_numpy(np.asarray(T[i])[:3, :3]).float() for i, kf in m._keyframes.items()}
+    assert (pi[:7] < 128).all() and (pi[7:] >= 128).all()
+    for k in range(pi.shape[0]):
+        dc = (d[k] @ rot[id(m._picked[0 if k < 7 else 1])]).view(3, 3, 3)  # camera frame, z 1
+        assert torch.allclose(dc[:, 1:, 0] - dc[:, :-1, 0], torch.tensor(3 / INTR.fx), atol=1e-4)
+        assert torch.allclose(dc[1:, :, 1] - dc[:-1, :, 1], torch.tensor(3 / INTR.fy), atol=1e-4)
+    terms = m.losses(b)
+    assert float(terms["depth_smooth"].detach()) > 0
+    m.cfg.w_depth_smooth = 0.0
+    assert "patch_index" not in m.sample_batch()
+    with pytest.raises(ValueError, match="patch_ray_fraction"):
+        rgb_cfg(patch_ray_fraction=1.5)
 
 
 def test_sparse_points_bring_the_surface_to_where_they_are():

@@ -217,10 +217,16 @@ class MappingConfig:
     #: relative second differences of the inverse depths, 0 on any plane). A flat-coloured patch of
     #: wall says little of its own depth to the colour loss, and settles at its own; the term ties it
     #: to its neighbours, while a step much larger than the scale (an object before a wall) stays free.
+    #: With ``smooth_within_labels`` and the semantic loss on (``w_semantic`` > 0), only pixels of one
+    #: label are held together (an object of another label is free to stand out of its background);
+    #: the term starts at iteration ``smooth_after`` (a surface held smooth from the start cannot grow
+    #: an object out of a wall).
     patch_ray_fraction: float = 0.0
     patch_stride_px: int = 1
     w_depth_smooth: float = 0.0
     smooth_robust_scale: float = 0.05
+    smooth_within_labels: bool = True
+    smooth_after: int = 0
     #: what feeds the mapper in ``semslam-app``: the tracker's ``keyframes``, or ``all`` tracked frames
     #: (the paper's RGB-only setting: without depth a view constrains little, so every one counts),
     #: each buying ``runtime.iterations_per_keyframe``, less every ``runtime.heldout_every``-th kept
@@ -289,9 +295,10 @@ class MappingConfig:
             raise ValueError("mapping.lr_warmup_iters must be >= 0 and lr_decay_iters, sharpness_iters >= 1")
         if self.n_coarse < 2 or self.n_importance < 0 or self.eikonal_points < 1 or self.init_iters < 0:
             raise ValueError("mapping.n_coarse must be >= 2, n_importance, init_iters >= 0 and eikonal_points >= 1")
-        if not 0.0 <= self.patch_ray_fraction <= 1.0 or self.patch_stride_px < 1 or self.smooth_robust_scale <= 0:
-            raise ValueError("mapping.patch_ray_fraction must be in [0, 1], patch_stride_px >= 1 and "
-                             "smooth_robust_scale > 0")
+        if (not 0.0 <= self.patch_ray_fraction <= 1.0 or self.patch_stride_px < 1 or self.smooth_robust_scale <= 0
+                or self.smooth_after < 0):
+            raise ValueError("mapping.patch_ray_fraction must be in [0, 1], patch_stride_px >= 1, "
+                             "smooth_robust_scale > 0 and smooth_after >= 0")
         if self.point_samples < 0:
             raise ValueError(f"mapping.point_samples must be >= 0, got {self.point_samples}")
         if self.frames not in ("keyframes", "all"):

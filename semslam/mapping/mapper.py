@@ -429,7 +429,8 @@ class Mapper:
                 n_valid = int(round((m - lo) * share))
                 pick = torch.randint(0, valid.shape[0], (n_valid,), device=self.device, generator=self._gen)
                 idx[lo:lo + n_valid] = valid.index_select(0, pick)
-            if not cfg.use_depth and cfg.patch_ray_fraction > 0 and cfg.w_depth_smooth > 0:
+            if (not cfg.use_depth and cfg.patch_ray_fraction > 0 and cfg.w_depth_smooth > 0
+                    and self._iterations >= cfg.smooth_after):
                 # the last part as 3x3 patches, for the depth smoothness (``rgb_only.depth_smoothness``)
                 n_patch = int(m * cfg.patch_ray_fraction) // 9
                 if n_patch:

@@ -192,7 +192,9 @@ def patch_pixels(
     return ((v * width + u)[:, None] + offsets[None, :]).reshape(-1)
 
 
-def depth_smoothness(depth: torch.Tensor, patch_index: torch.Tensor, robust_scale: float) -> torch.Tensor:
+def depth_smoothness(
+    depth: torch.Tensor, patch_index: torch.Tensor, robust_scale: float, labels: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
     """Mean (0-d) robust second-order smoothness of rendered ``depth: (N,)`` over 3x3 patches of
     rays ``patch_index: (P, 9)`` (into the N rays; each patch row-major).
 
@@ -201,15 +203,26 @@ def depth_smoothness(depth: torch.Tensor, patch_index: torch.Tensor, robust_scal
     difference of the inverse depths relative to the middle one (``d_b`` without gradient). A
     plane's inverse depth is affine in the pixels, so any plane, a floor seen at a grazing angle
     too, costs 0; a patch of wall that settled at its own depth makes steps at its edges, which
-    cost quadratically while small; a step much larger than ``k`` (an object before a wall) costs
-    about 1 whatever its size, and so is barely pulled at. No colour weighting: on a wall of
-    flat-coloured patches the steps to undo are exactly at colour edges."""
+    cost quadratically while small. With ``labels: (N, 3)`` (the rays' semantic colours, black
+    for none) a row or column counts only where its three pixels carry one label: a chair before
+    the floor is another label, and free to stand out of it (without labels a small object is held
+    flat while it grows, and never forms). No colour weighting: on a wall of flat-coloured patches
+    the steps to undo are exactly at colour edges."""
     inv = 1.0 / depth.clamp_min(1e-3)[patch_index].view(-1, 3, 3)
+    lab = None
+    if labels is not None:
+        lab = labels[patch_index].view(-1, 3, 3, labels.shape[-1])
     k2 = float(robust_scale) ** 2
     total = depth.new_zeros(())
-    for a, b, c in ((inv[:, :, 0], inv[:, :, 1], inv[:, :, 2]), (inv[:, 0, :], inv[:, 1, :], inv[:, 2, :])):
+    for axis in (2, 1):  # along the rows, then the columns
+        a, b, c = (inv.select(axis, j) for j in range(3))
         x2 = ((a - 2.0 * b + c) / b.detach()) ** 2
-        total = total + (x2 / (x2 + k2)).mean()
+        cost = x2 / (x2 + k2)
+        if lab is not None:
+            la, lb, lc = (lab.select(axis, j) for j in range(3))
+            same = (la == lb).all(-1) & (lb == lc).all(-1) & (lb.amax(-1) > 0)
+            cost = cost * same
+        total = total + cost.mean()
     return total / 2.0
 
 
@@ -263,8 +276,10 @@ def compute_losses_without_depth(
             if w > 0:
                 terms[name] = w * pt[name]
     if cfg.w_depth_smooth > 0 and "patch_index" in batch and batch["patch_index"].numel():
+        # the labels gate it where they are in use (a run of colour alone has none to read)
+        labels = batch["sem"] if cfg.smooth_within_labels and cfg.w_semantic > 0 else None
         terms["depth_smooth"] = cfg.w_depth_smooth * depth_smoothness(
-            r["depth"], batch["patch_index"], cfg.smooth_robust_scale)
+            r["depth"], batch["patch_index"], cfg.smooth_robust_scale, labels)
     if cfg.w_camera_clearance > 0 and cfg.camera_clearance > 0:
         terms["camera_clearance"] = cfg.w_camera_clearance * camera_clearance_loss(
             field, batch["origins"], cfg.camera_clearance, cfg.eikonal_points // 8, generator)

@@ -253,6 +253,13 @@ def test_depth_smoothness_spares_planes_and_large_steps_and_pulls_small_ones():
         cost.backward()
         grads[rel] = float(d.grad[2])
     assert 0 < grads[0.6] < 0.05 * grads[0.05]
+    # the stepped column carries another label: no row holds one label, the columns are flat
+    wall, chair = [0, 255, 0], [255, 0, 255]
+    labels = torch.tensor([wall, wall, chair] * 3, dtype=torch.float32)
+    d = torch.tensor([2.0, 2.0, 2.1] * 3)
+    assert float(depth_smoothness(d, torch.arange(9)[None], 0.05, labels)) == 0.0
+    assert float(depth_smoothness(d, torch.arange(9)[None], 0.05, torch.tensor([wall] * 9, dtype=torch.float32))) > 0.2
+    assert float(depth_smoothness(d, torch.arange(9)[None], 0.05, torch.zeros(9, 3))) == 0.0  # unlabelled
 
 
 def test_patch_rays_reach_the_batch_and_its_smoothness_term():
@@ -283,7 +290,9 @@ def test_patch_rays_reach_the_batch_and_its_smoothness_term():
         assert torch.allclose(dc[1:, :, 1] - dc[:-1, :, 1], torch.tensor(3 / INTR.fy), atol=1e-4)
     terms = m.losses(b)
     assert float(terms["depth_smooth"].detach()) > 0
-    m.cfg.w_depth_smooth = 0.0
+    m.cfg.smooth_after = m.iterations + 1  # not yet
+    assert "patch_index" not in m.sample_batch()
+    m.cfg.smooth_after, m.cfg.w_depth_smooth = 0, 0.0
     assert "patch_index" not in m.sample_batch()
     with pytest.raises(ValueError, match="patch_ray_fraction"):
         rgb_cfg(patch_ray_fraction=1.5)

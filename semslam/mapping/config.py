@@ -62,8 +62,9 @@ class MappingConfig:
     in units of the truncation), and a finite-difference eikonal term (``w_eikonal``) on samples near
     the surface. Without depth (``use_depth: false``): colour, semantic colour and the eikonal term on
     samples along the whole rays (``semslam.mapping.rgb_only``), and, where keyframes carry sparse
-    surface points, depth-ray terms on the rays through them (``w_points``, ``w_point_free``), and a smoothness of
-    the rendered depth on 3x3 patches of rays (``w_depth_smooth``).
+    surface points, depth-ray terms on the rays through them (``w_points``, ``w_point_free``), a smoothness of
+    the rendered depth on 3x3 patches of rays (``w_depth_smooth``) and the same patches' photometric
+    consistency with nearby keyframes (``w_multiview``).
 
     Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
     newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight
@@ -227,6 +228,19 @@ class MappingConfig:
     smooth_robust_scale: float = 0.05
     smooth_within_labels: bool = True
     smooth_after: int = 0
+    #: without depth: the same patches' rendered surface points are projected into the
+    #: ``multiview_sources`` keyframes nearest to theirs (optical axes within
+    #: ``multiview_max_angle_deg``), and ``w_multiview`` weighs the best source's ``(1 - NCC) / 2`` of
+    #: the grey levels (``rgb_only.multiview_ncc``; images blurred by ``multiview_blur_px``, patches
+    #: whose own grey std is below ``multiview_min_std`` skipped), from iteration ``multiview_after``:
+    #: the known poses' parallax says where a textured surface is, which the colour loss of one
+    #: view at a time leaves to the network to find.
+    w_multiview: float = 0.0
+    multiview_sources: int = 2
+    multiview_max_angle_deg: float = 45.0
+    multiview_blur_px: float = 1.0
+    multiview_min_std: float = 0.01
+    multiview_after: int = 0
     #: what feeds the mapper in ``semslam-app``: the tracker's ``keyframes``, or ``all`` tracked frames
     #: (the paper's RGB-only setting: without depth a view constrains little, so every one counts),
     #: each buying ``runtime.iterations_per_keyframe``, less every ``runtime.heldout_every``-th kept
@@ -282,7 +296,7 @@ class MappingConfig:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr",
                      "camera_clearance", "w_camera_clearance", "init_inset", "w_points", "w_point_free",
-                     "w_depth_smooth"):
+                     "w_depth_smooth", "w_multiview", "multiview_blur_px", "multiview_min_std"):
             if getattr(self, name) < 0:
                 raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.lr_decay_factor <= 1.0:
@@ -299,6 +313,9 @@ class MappingConfig:
                 or self.smooth_after < 0):
             raise ValueError("mapping.patch_ray_fraction must be in [0, 1], patch_stride_px >= 1, "
                              "smooth_robust_scale > 0 and smooth_after >= 0")
+        if self.multiview_sources < 1 or not 0 < self.multiview_max_angle_deg <= 180 or self.multiview_after < 0:
+            raise ValueError("mapping.multiview_sources must be >= 1, multiview_max_angle_deg in (0, 180] "
+                             "and multiview_after >= 0")
         if self.point_samples < 0:
             raise ValueError(f"mapping.point_samples must be >= 0, got {self.point_samples}")
         if self.frames not in ("keyframes", "all"):

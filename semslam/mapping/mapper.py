@@ -25,6 +25,7 @@ from semslam.geometry import Intrinsics, check_rigid
 from semslam.geometry.shapes import check_shape
 from semslam.mapping.config import MappingConfig
 from semslam.mapping.rgb_only import (
+    blurred_gray,
     compute_losses_without_depth,
     fit_inside_out,
     patch_pixels,
@@ -105,6 +106,8 @@ class _Keyframe:
     pose_opt: Optional[torch.optim.Optimizer] = None
     #: sparse surface points it saw ``(M, 3) float32`` in its camera frame (mapping without depth), or None
     points: Optional[torch.Tensor] = None
+    #: blurred grey levels ``(H*W,) float32`` for the multi-view term (``Mapper._gray``), made when first used
+    gray: Optional[torch.Tensor] = None
 
 
 def even_split(total: int, parts: int) -> List[int]:
@@ -393,20 +396,77 @@ class Mapper:
         picks = self._rng.choice(len(ids), size=k, p=p, replace=True)
         return [self._keyframes[ids[i]] for i in picks]
 
+    def _sources(self, kf: _Keyframe) -> List[_Keyframe]:
+        """Up to ``cfg.multiview_sources`` other keyframes nearest to ``kf`` (camera centres) among
+        those whose optical axis lies within ``cfg.multiview_max_angle_deg`` of its own and whose
+        centre is at least 1 cm away (some parallax): the views that see most of what it sees."""
+        others = [o for o in self._keyframes.values() if o is not kf]
+        if not others:
+            return []
+        T = np.stack([o.T_world_cam for o in others])
+        dist = np.linalg.norm(T[:, :3, 3] - kf.T_world_cam[:3, 3], axis=1)
+        cos = T[:, :3, 2] @ kf.T_world_cam[:3, 2]
+        ok = (cos >= math.cos(math.radians(self.cfg.multiview_max_angle_deg))) & (dist >= 0.01)
+        order = [i for i in np.argsort(dist, kind="stable") if ok[i]]
+        return [others[i] for i in order[: self.cfg.multiview_sources]]
+
+    def _gray(self, kf: _Keyframe) -> torch.Tensor:
+        """``kf``'s blurred grey levels ``(H*W,)`` (``rgb_only.blurred_gray``), made once."""
+        if kf.gray is None:
+            kf.gray = blurred_gray(kf.rgb, self.intrinsics.height, self.intrinsics.width, self.cfg.multiview_blur_px)
+        return kf.gray
+
+    def _multiview_batch(
+        self, kfs: List[_Keyframe], patches: List[Tuple[int, torch.Tensor]],
+    ) -> Dict[str, torch.Tensor]:
+        """The multi-view term's keys for ``patches``, ``(keyframe slot in kfs, pixel indices (P_k, 9))``:
+        ``mv_ref_gray (P, 9)``, ``mv_src (P, S)`` rows of ``mv_src_gray (K, H*W)`` and ``mv_T_cam_local
+        (K, 3, 4)`` (-1: none), ``mv_intrinsics (6,)``; empty when no patch has a source."""
+        cfg, dev = self.cfg, self.device
+        slot: Dict[int, int] = {}
+        grays, poses, ref_l, src_l = [], [], [], []
+        for i, pix in patches:
+            kf = kfs[i]
+            row = []
+            for o in self._sources(kf):
+                if id(o) not in slot:
+                    slot[id(o)] = len(grays)
+                    grays.append(self._gray(o))
+                    poses.append(torch.linalg.inv(self._train_pose(o).detach())[:3])
+                row.append(slot[id(o)])
+            row += [-1] * (cfg.multiview_sources - len(row))
+            ref_l.append(self._gray(kf)[pix])
+            src_l.append(torch.tensor(row, dtype=torch.int64, device=dev).expand(pix.shape[0], -1))
+        if not grays:
+            return {}
+        intr = self.intrinsics
+        return {
+            "mv_ref_gray": torch.cat(ref_l), "mv_src": torch.cat(src_l),
+            "mv_src_gray": torch.stack(grays), "mv_T_cam_local": torch.stack(poses),
+            "mv_intrinsics": torch.tensor([intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height],
+                                          dtype=torch.float32, device=dev),
+        }
+
     def sample_batch(self) -> Dict[str, torch.Tensor]:
         """One iteration's rays: ``origins, dirs (N, 3)`` local frame, ``rgb (N, 3)``, ``depth (N,)``,
         ``sem (N, 3)`` in [0, 1] and ``sem_mask (N,)`` (non-black semantic pixels), ``t (N, S)`` samples,
         ``exits (N,) bool`` (rays whose measured surface lies past the box). With ``cfg.use_depth``
         false there is no ``depth`` (nor ``exits``), ``t`` covers whole rays
         (``semslam.mapping.rgb_only.samples_without_depth``), and with ``cfg.w_depth_smooth`` a
-        ``patch_index (P, 9)`` names the rays drawn as 3x3 patches."""
+        ``patch_index (P, 9)`` names the rays drawn as 3x3 patches, and with ``cfg.w_multiview`` the
+        ``mv_*`` keys of ``_multiview_batch`` come with them."""
         cfg = self.cfg
         kfs = self._pick_keyframes()
         self._picked = kfs
         n_pix = self._dirs_cam.shape[0]
         per = even_split(cfg.rays_per_step, len(kfs))
         o_l, d_l, rgb_l, dep_l, sem_l, msk_l, edge_l, patch_l = [], [], [], [], [], [], [], []
-        for kf, m in zip(kfs, per):
+        it = self._iterations
+        multiview = not cfg.use_depth and cfg.w_multiview > 0 and it >= cfg.multiview_after
+        patches = (not cfg.use_depth and cfg.patch_ray_fraction > 0
+                   and (multiview or (cfg.w_depth_smooth > 0 and it >= cfg.smooth_after)))
+        mv_pix: List[Tuple[int, torch.Tensor]] = []
+        for i_kf, (kf, m) in enumerate(zip(kfs, per)):
             idx = torch.randint(0, n_pix, (m,), device=self.device, generator=self._gen)
             is_edge = torch.zeros(m, dtype=torch.bool, device=self.device)
             m_edge = m_rare = 0
@@ -429,15 +489,18 @@ class Mapper:
                 n_valid = int(round((m - lo) * share))
                 pick = torch.randint(0, valid.shape[0], (n_valid,), device=self.device, generator=self._gen)
                 idx[lo:lo + n_valid] = valid.index_select(0, pick)
-            if (not cfg.use_depth and cfg.patch_ray_fraction > 0 and cfg.w_depth_smooth > 0
-                    and self._iterations >= cfg.smooth_after):
+            if patches:
                 # the last part as 3x3 patches, for the depth smoothness (``rgb_only.depth_smoothness``)
+                # and the multi-view term (``rgb_only.multiview_ncc``)
                 n_patch = int(m * cfg.patch_ray_fraction) // 9
                 if n_patch:
                     start = sum(len(x) for x in rgb_l) + m - 9 * n_patch
-                    idx[m - 9 * n_patch:] = patch_pixels(n_patch, self.intrinsics.width, self.intrinsics.height,
-                                                         cfg.patch_stride_px, self.device, self._gen)
+                    pix = patch_pixels(n_patch, self.intrinsics.width, self.intrinsics.height,
+                                       cfg.patch_stride_px, self.device, self._gen)
+                    idx[m - 9 * n_patch:] = pix
                     patch_l.append(torch.arange(start, start + 9 * n_patch, device=self.device).view(-1, 9))
+                    if multiview:
+                        mv_pix.append((i_kf, pix.view(-1, 9)))
             o, d = rays_from_pose(self._dirs_cam.index_select(0, idx), self._train_pose(kf))
             o_l.append(o)
             d_l.append(d)
@@ -460,6 +523,8 @@ class Mapper:
             }
             if patch_l:
                 batch["patch_index"] = torch.cat(patch_l)
+                if len(mv_pix) == len(patch_l):  # every patch then has its row in the mv_* keys
+                    batch.update(self._multiview_batch(kfs, mv_pix))
             batch.update(self._point_batch(kfs))
             return batch
         depth = torch.cat(dep_l)
@@ -536,7 +601,8 @@ class Mapper:
         """Loss terms (0-d tensors, already weighted) and their sum under ``total``."""
         robust = self._iterations >= self.cfg.semantic_robust_after  # after the L2 warm start
         if not self.cfg.use_depth:
-            return compute_losses_without_depth(self.field, self.sharpness(), batch, self.cfg, robust, self._gen)
+            return compute_losses_without_depth(self.field, self.sharpness(), batch, self.cfg, robust, self._gen,
+                                                smooth=self._iterations >= self.cfg.smooth_after)
         return compute_losses(self.field, self.sharpness(), batch, self.cfg, robust_semantics=robust)
 
     def step(self, n: int = 1) -> StepStats:

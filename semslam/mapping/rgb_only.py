@@ -10,9 +10,11 @@ drawn from the rays' samples: without depth nothing else says the field is a dis
 
 from __future__ import annotations
 
+import math
 from typing import Dict, Optional
 
 import torch
+import torch.nn.functional as F
 
 from semslam.field.field import SemanticSDFField
 from semslam.mapping.config import MappingConfig
@@ -226,6 +228,73 @@ def depth_smoothness(
     return total / 2.0
 
 
+def blurred_gray(rgb: torch.Tensor, height: int, width: int, sigma_px: float) -> torch.Tensor:
+    """Grey levels ``(H*W,)`` float32 in [0, 1] of ``rgb: (H*W, 3)`` uint8 (row-major), blurred by a
+    Gaussian of ``sigma_px`` (0: none). The blur widens the reach of the multi-view term's gradient
+    from one pixel to a few: a surface a few pixels of parallax off still feels where it should be."""
+    g = (rgb.float() @ torch.tensor([0.299, 0.587, 0.114], device=rgb.device)).view(1, 1, height, width) / 255.0
+    if sigma_px > 0:
+        r = max(1, int(math.ceil(3 * sigma_px)))
+        x = torch.arange(-r, r + 1, dtype=torch.float32, device=rgb.device)
+        k = torch.exp(-0.5 * (x / sigma_px) ** 2)
+        k = k / k.sum()
+        g = F.conv2d(F.pad(g, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
+        g = F.conv2d(F.pad(g, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1))
+    return g.reshape(-1).contiguous()
+
+
+def multiview_ncc(
+    points: torch.Tensor,
+    ref_gray: torch.Tensor,
+    src: torch.Tensor,
+    src_gray: torch.Tensor,
+    T_cam_local: torch.Tensor,
+    intrinsics: torch.Tensor,
+    min_std: float,
+) -> torch.Tensor:
+    """Mean (0-d) multi-view photometric cost of 3x3 patches of surface points.
+
+    ``points: (P, 9, 3)`` local frame, each patch's rendered surface points (``origin + depth *
+    dir``, with gradient); ``ref_gray: (P, 9)`` their grey levels in the keyframe they were seen
+    from; ``src: (P, S) int64`` for each patch the source views (rows of ``src_gray: (K, H*W)`` and
+    ``T_cam_local: (K, 3, 4)``, camera-from-local), -1 for none; ``intrinsics: (6,)`` ``fx, fy, cx, cy,
+    W, H``. Each patch is projected into its sources, their grey levels read bilinearly, and the
+    cost of a source is ``(1 - NCC) / 2`` over the nine points (0 when the two views agree up to gain
+    and offset). A patch costs its best source's (another view may see an occluder in front), and
+    counts only where it has a source it projects into wholly and its own grey levels vary (std
+    above ``min_std``: on a flat colour NCC says nothing)."""
+    p_n, n_src = src.shape
+    fx, fy, cx, cy, w, h = (intrinsics[i] for i in range(6))
+    k = src.clamp_min(0)
+    T = T_cam_local[k]  # (P, S, 3, 4)
+    pc = torch.einsum("psij,pnj->psni", T[..., :3], points) + T[..., None, :, 3]  # (P, S, 9, 3)
+    z = pc[..., 2]
+    zc = z.clamp_min(1e-3)
+    u = fx * pc[..., 0] / zc + cx
+    v = fy * pc[..., 1] / zc + cy
+    ok = (src >= 0) & ((z > 0.05) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).all(-1)
+    wi, hi = int(w), int(h)
+    u = u.clamp(0, wi - 1 - 1e-4)
+    v = v.clamp(0, hi - 1 - 1e-4)
+    u0, v0 = u.detach().floor(), v.detach().floor()
+    fu, fv = u - u0, v - v0
+    base = (k * (hi * wi))[:, :, None] + v0.long() * wi + u0.long()
+    flat = src_gray.reshape(-1)
+
+    def at(off: int) -> torch.Tensor:
+        return flat[(base + off).clamp(0, flat.numel() - 1)]
+
+    g = ((1 - fu) * (1 - fv) * at(0) + fu * (1 - fv) * at(1)
+         + (1 - fu) * fv * at(wi) + fu * fv * at(wi + 1))  # (P, S, 9)
+    a = ref_gray - ref_gray.mean(-1, keepdim=True)
+    b = g - g.mean(-1, keepdim=True)
+    ncc = (a[:, None, :] * b).sum(-1) / torch.sqrt((a * a).sum(-1)[:, None] * (b * b).sum(-1) + 1e-8)
+    cost = torch.where(ok, (1.0 - ncc) / 2.0, torch.full_like(ncc, 2.0))
+    best = cost.min(-1).values
+    use = ok.any(-1) & (ref_gray.std(-1) > min_std)
+    return (best * use).sum() / use.sum().clamp_min(1)
+
+
 def semantic_error(pred: torch.Tensor, target: torch.Tensor, cfg: MappingConfig, robust: bool) -> torch.Tensor:
     """Per-ray semantic colour error ``(N,)`` of ``pred, target: (N, 3)``: squared distance, or its
     Geman-McClure form with ``cfg.semantic_loss == "robust"`` and ``robust`` (the depth mode's term)."""
@@ -243,6 +312,7 @@ def compute_losses_without_depth(
     cfg: MappingConfig,
     robust_semantics: bool = True,
     generator: Optional[torch.Generator] = None,
+    smooth: bool = True,
 ) -> Dict[str, torch.Tensor]:
     """Weighted loss terms (0-d tensors) of a depth-free ``batch`` and their sum ``total``.
 
@@ -253,7 +323,10 @@ def compute_losses_without_depth(
     ``camera_clearance`` (``camera_clearance_loss`` around the batch's camera centres) and, where
     the batch has sparse surface ``points, point_origins (P, 3)``, ``points`` and ``point_free``
     (``point_losses``), and, where the batch has ``patch_index (P, 9)``, ``depth_smooth``
-    (``depth_smoothness`` of the rendered depth on those patches)."""
+    (``depth_smoothness`` of the rendered depth on those patches, unless ``smooth`` is False: before
+    ``cfg.smooth_after``) and, with ``mv_src (P, S)`` too, ``multiview`` (``multiview_ncc`` of the
+    patches' rendered surface points against the batch's ``mv_src_gray``, ``mv_T_cam_local``,
+    ``mv_intrinsics``; grey levels ``mv_ref_gray (P, 9)``)."""
     if "depth" in batch:
         raise ValueError("a batch without depth must not carry 'depth' (mapping.use_depth is false)")
     has_sem = bool(cfg.w_semantic > 0) and bool(batch["sem_mask"].any())
@@ -275,11 +348,17 @@ def compute_losses_without_depth(
         for name, w in (("points", cfg.w_points), ("point_depth", cfg.w_points), ("point_free", cfg.w_point_free)):
             if w > 0:
                 terms[name] = w * pt[name]
-    if cfg.w_depth_smooth > 0 and "patch_index" in batch and batch["patch_index"].numel():
+    if smooth and cfg.w_depth_smooth > 0 and "patch_index" in batch and batch["patch_index"].numel():
         # the labels gate it where they are in use (a run of colour alone has none to read)
         labels = batch["sem"] if cfg.smooth_within_labels and cfg.w_semantic > 0 else None
         terms["depth_smooth"] = cfg.w_depth_smooth * depth_smoothness(
             r["depth"], batch["patch_index"], cfg.smooth_robust_scale, labels)
+    if cfg.w_multiview > 0 and "mv_src" in batch and batch["patch_index"].numel():
+        pi = batch["patch_index"]
+        pts = batch["origins"][pi] + r["depth"][pi][..., None] * batch["dirs"][pi]  # (P, 9, 3)
+        terms["multiview"] = cfg.w_multiview * multiview_ncc(
+            pts, batch["mv_ref_gray"], batch["mv_src"], batch["mv_src_gray"], batch["mv_T_cam_local"],
+            batch["mv_intrinsics"], cfg.multiview_min_std)
     if cfg.w_camera_clearance > 0 and cfg.camera_clearance > 0:
         terms["camera_clearance"] = cfg.w_camera_clearance * camera_clearance_loss(
             field, batch["origins"], cfg.camera_clearance, cfg.eikonal_points // 8, generator)

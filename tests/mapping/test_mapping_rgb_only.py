@@ -16,10 +16,12 @@ from semslam.geometry import Intrinsics, look_at, transform_points
 from semslam.mapping.config import RGB_ONLY, MappingConfig
 from semslam.mapping.mapper import Mapper
 from semslam.mapping.rgb_only import (
+    blurred_gray,
     camera_clearance_loss,
     compute_losses_without_depth,
     depth_smoothness,
     eikonal_along_rays,
+    multiview_ncc,
     patch_pixels,
     point_ray_losses,
 )
@@ -369,3 +371,79 @@ def test_map_offline_without_depth_reports_a_scale_aligned_depth(tmp_path, map_o
     h = m["heldout"]
     assert h["depth_aligned"] == "scale" and "depth_scale" in h and "depth_l1_unaligned_cm" in h
     assert m["run"]["mapping"]["use_depth"] is False and m["run"]["mapping"]["w_depth"] == 0.0
+
+
+def test_multiview_ncc_is_least_at_the_true_depth_and_pulls_toward_it():
+    """Two views of the textured ball room: the patches' points at their true depths agree in both
+    views (cost near 0) where the source sees them; pushed 10 % off they do not, and the cost's
+    gradient points back."""
+    torch.set_num_threads(1)
+    T_ref, T_src = look_at(np.array([0.7, 0.1, 0.0]), np.zeros(3)), look_at(np.array([0.62, 0.12, 0.2]), np.zeros(3))
+    rgb_r, depth_r, _ = textured_ball_room(T_ref)
+    rgb_s, depth_s, _ = textured_ball_room(T_src)
+    h, w = INTR.height, INTR.width
+    gray_r = blurred_gray(torch.from_numpy(rgb_r.reshape(-1, 3)), h, w, 1.0)
+    gray_s = blurred_gray(torch.from_numpy(rgb_s.reshape(-1, 3)), h, w, 1.0)
+    assert gray_r.shape == (h * w,) and 0.0 <= float(gray_r.min()) and float(gray_r.max()) <= 1.0
+    g = torch.Generator().manual_seed(0)
+    pix = patch_pixels(400, w, h, 3, torch.device("cpu"), g).view(-1, 9)
+    u, v = (pix % w).float(), (pix // w).float()
+    z = torch.from_numpy(depth_r.reshape(-1))[pix]
+    rays = torch.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, torch.ones_like(u)], -1)
+    R = torch.from_numpy(T_ref[:3, :3]).float()
+    o = torch.from_numpy(T_ref[:3, 3]).float()
+    T_cam_local = torch.from_numpy(np.linalg.inv(T_src)[:3]).float()[None]
+    # keep the patches of one surface that the source sees (not behind the ball from there)
+    pc = (o + (z[..., None] * rays) @ R.T) @ T_cam_local[0, :, :3].T + T_cam_local[0, :, 3]
+    us = (INTR.fx * pc[..., 0] / pc[..., 2] + INTR.cx).round().long().clamp(0, w - 1)
+    vs = (INTR.fy * pc[..., 1] / pc[..., 2] + INTR.cy).round().long().clamp(0, h - 1)
+    seen = ((torch.from_numpy(depth_s)[vs, us] - pc[..., 2]).abs() < 0.03).all(-1)
+    keep = seen & (z.amax(-1) < 1.15 * z.amin(-1))
+    assert int(keep.sum()) > 50
+    pix, z, rays = pix[keep], z[keep], rays[keep]
+    intr = torch.tensor([INTR.fx, INTR.fy, INTR.cx, INTR.cy, w, h], dtype=torch.float32)
+    src = torch.zeros(pix.shape[0], 2, dtype=torch.int64)
+    src[:, 1] = -1  # one source only
+
+    def cost(depth):
+        pts = o + (depth[..., None] * rays) @ R.T
+        return multiview_ncc(pts, gray_r[pix], src, gray_s[None], T_cam_local, intr, 0.01)
+
+    c_true = float(cost(z))
+    assert c_true < 0.05
+    off = (z * 1.1).requires_grad_(True)
+    c_off = cost(off)
+    assert float(c_off.detach()) > 5 * c_true
+    c_off.backward()
+    # a step against the gradient brings the depths back toward the truth
+    assert float((off.grad * (off.detach() - z)).sum()) > 0
+    # without a source a patch counts for nothing: no cost, no gradient
+    assert float(multiview_ncc(o + (z[..., None] * rays) @ R.T, gray_r[pix], torch.full_like(src, -1), gray_s[None],
+                               T_cam_local, intr, 0.01)) == 0.0
+
+
+def test_multiview_patches_reach_the_batch_and_its_term():
+    torch.set_num_threads(1)
+    T = orbit(6)
+    m = Mapper(rgb_cfg(patch_ray_fraction=0.5, patch_stride_px=2, w_multiview=0.5, multiview_sources=2,
+                       multiview_max_angle_deg=70.0), INTR, [-1.05] * 3, [1.05] * 3, seed=0)
+    for i, Ti in enumerate(T):
+        rgb, _, sem = textured_ball_room(Ti)
+        m.add_keyframe(i, rgb, None, Ti, sem)
+    m.step(1)
+    b = m.sample_batch()
+    p_n = b["patch_index"].shape[0]
+    assert b["mv_ref_gray"].shape == (p_n, 9) and b["mv_src"].shape == (p_n, 2)
+    k = b["mv_src_gray"].shape[0]
+    assert b["mv_T_cam_local"].shape == (k, 3, 4) and b["mv_src_gray"].shape[1] == INTR.width * INTR.height
+    # orbit(6) is 60 degrees apart: the two neighbours of the picked camera are its sources, never itself
+    picked = m._picked[0]
+    assert [id(s) for s in m._sources(picked)] != [] and all(s is not picked for s in m._sources(picked))
+    assert len(m._sources(picked)) == 2
+    terms = m.losses(b)
+    assert 0 < float(terms["multiview"].detach()) <= 0.5
+    terms["total"].backward()
+    m.cfg.multiview_after = m.iterations + 1  # not yet, and no smoothness either: no patches
+    assert "patch_index" not in m.sample_batch() and "mv_src" not in m.sample_batch()
+    with pytest.raises(ValueError, match="multiview_sources"):
+        rgb_cfg(multiview_sources=0)

@@ -273,7 +273,8 @@ def test_patch_rays_reach_the_batch_and_its_smoothness_term():
     assert (v[:, :, 1:] == v[:, :, :-1]).all() and (u[:, 1:, :] == u[:, :-1, :]).all()
     assert int(idx.max()) < INTR.width * INTR.height and int(idx.min()) >= 0
     T = orbit(2)
-    m = Mapper(rgb_cfg(patch_ray_fraction=0.5, patch_stride_px=3, w_depth_smooth=0.1, keyframes_per_step=2),
+    m = Mapper(rgb_cfg(patch_ray_fraction=0.5, patch_stride_px=3, w_depth_smooth=0.1, keyframes_per_step=2,
+                       w_multiview=0.0),
                INTR, [-1.05] * 3, [1.05] * 3, seed=0)
     for i, Ti in enumerate(T):
         rgb, _, sem = textured_ball_room(Ti)

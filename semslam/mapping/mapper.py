@@ -523,7 +523,7 @@ class Mapper:
             }
             if patch_l:
                 batch["patch_index"] = torch.cat(patch_l)
-                if len(mv_pix) == len(patch_l):  # every patch then has its row in the mv_* keys
+                if mv_pix:  # drawn with every patch group while the term is on
                     batch.update(self._multiview_batch(kfs, mv_pix))
             batch.update(self._point_batch(kfs))
             return batch

@@ -263,7 +263,6 @@ def multiview_ncc(
     and offset). A patch costs its best source's (another view may see an occluder in front), and
     counts only where it has a source it projects into wholly and its own grey levels vary (std
     above ``min_std``: on a flat colour NCC says nothing)."""
-    p_n, n_src = src.shape
     fx, fy, cx, cy, w, h = (intrinsics[i] for i in range(6))
     k = src.clamp_min(0)
     T = T_cam_local[k]  # (P, S, 3, 4)

@@ -4,11 +4,16 @@
   python tools/bench_tracking.py [--dataset ../shared/data/7scenes-redkitchen --format 7scenes]
                                  [--vocabulary PATH] [--json PATH] [--no-app] [--repeat N]
                                  [--no-preload] [--app-set SECTION.KEY=VALUE ...]
+                                 [--tracker-set KEY=VALUE ...] [--pace-s S]
 
 Bare: every frame is loaded into memory first, then ``OrbSlam3Tracker.track`` runs on each (the
 binding call plus semslam's bookkeeping; the binding call alone is reported as
 ``binding_ms_per_frame``); ATE of the final trajectory against the reference (SE3, or Sim3 with
-``--monocular``). App: ``semslam-app --realtime --preload --tracker orbslam3`` on the same frames,
+``--monocular``), and of the poses as each frame got them (``ate_online_rmse_m``: a loop
+correction moves the final ones). ``--tracker-set`` overrides ``tracking.orbslam3`` keys in both
+runs (e.g. ``loop_closing=false``); ``--pace-s`` waits that long after each bare frame, as the app's
+lossless mode waits for mapping (ORB-SLAM3's local mapping then keeps up: more keyframes).
+App: ``semslam-app --realtime --preload --tracker orbslam3`` on the same frames,
 mapping on with its default budget. ``--preload`` decodes the frames before playback, as the bare
 run does and as a camera hands them over (``--no-preload`` plays them from disk); ``--app-set``
 passes config overrides, e.g. ``runtime.realtime_mapping=yield``. The run folder's metrics.json
@@ -26,7 +31,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
@@ -35,8 +40,10 @@ DEFAULT_DATA = REPO.parent / "shared" / "data" / "7scenes-redkitchen"
 
 
 def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocular: bool, max_frames: Optional[int],
-             depth_sparsity: float = 0.0) -> Dict[str, Any]:
-    """Run the tracker in this process on preloaded frames; timings and ATE."""
+             depth_sparsity: float = 0.0, tracker_set: Sequence[str] = (), pace_s: float = 0.0) -> Dict[str, Any]:
+    """Run the tracker in this process on preloaded frames; timings and ATE (final and online)."""
+    from semslam.config.loader import parse_overrides
+    from semslam.config.typed import from_dict
     from semslam.data.registry import open_dataset
     from semslam.eval.trajectory import Trajectory, ate, from_tracker
     from semslam.tracking.base import MapEventKind
@@ -49,8 +56,10 @@ def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocu
     seq = open_dataset(dataset, format=fmt, **opts)
     frames = list(seq)
     with tempfile.TemporaryDirectory() as work:
-        trk = OrbSlam3Tracker(seq.intrinsics, OrbSlam3Config(vocabulary=vocabulary, monocular=monocular),
-                              work_dir=work, fps=seq.fps)
+        cfg = from_dict(OrbSlam3Config, {"vocabulary": vocabulary, "monocular": monocular,
+                                         **dict(parse_overrides(tracker_set))}, prefix="tracking.orbslam3")
+        trk = OrbSlam3Tracker(seq.intrinsics, cfg, work_dir=work, fps=seq.fps)
+        online: Dict[float, np.ndarray] = {}  # timestamp -> T_world_cam as the frame got it
         binding_s = 0.0
         total_s = 0.0
         tracked = 0
@@ -79,6 +88,10 @@ def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocu
             t = time.perf_counter()
             out = trk.track(f)
             total_s += time.perf_counter() - t
+            if out.T_world_cam is not None:
+                online[out.timestamp] = out.T_world_cam
+            if pace_s:
+                time.sleep(pace_s)
             tracked += out.tracked
             keyframes += out.is_keyframe
             maps.add(out.map_id)
@@ -103,6 +116,11 @@ def bare_run(dataset: str, fmt: Optional[str], vocabulary: Optional[str], monocu
         main_map = max(maps, key=lambda m: sum(1 for _, _, mm in traj if mm == m))
         r = ate(ref_traj, from_tracker(traj, main_map), align="sim3" if monocular else "se3")
         res.update(ate_rmse_m=r.stats.rmse, ate_max_m=r.stats.max, ate_poses=r.stats.n, ate_map=main_map)
+        on = [(t, T, main_map) for t, T, m in traj if m == main_map and t in online]
+        if len(on) >= 3:
+            r_on = ate(ref_traj, from_tracker([(t, online[t], m) for t, _, m in on]),
+                       align="sim3" if monocular else "se3")
+            res["ate_online_rmse_m"] = r_on.stats.rmse
     return res
 
 
@@ -162,6 +180,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-app", action="store_true", help="bare tracker only")
     ap.add_argument("--app-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override for the app run, e.g. runtime.realtime_mapping=yield (repeatable)")
+    ap.add_argument("--tracker-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="tracking.orbslam3 override for both runs, e.g. loop_closing=false (repeatable)")
+    ap.add_argument("--pace-s", type=float, default=0.0, help="seconds to wait after each bare frame (default 0)")
     ap.add_argument("--no-preload", action="store_true", help="the app reads and decodes each frame as it plays it")
     ap.add_argument("--app-timeout", type=float, default=900.0, help="seconds the app may take (default 900)")
     ap.add_argument("--json", default=None)
@@ -173,7 +194,8 @@ def main(argv=None) -> int:
     from semslam.errors import SemslamError
 
     try:
-        runs = [bare_run(args.dataset, fmt, args.vocabulary, args.monocular, args.max_frames, args.depth_sparsity)
+        runs = [bare_run(args.dataset, fmt, args.vocabulary, args.monocular, args.max_frames, args.depth_sparsity,
+                         args.tracker_set, args.pace_s)
                 for _ in range(args.repeat)]
         res: Dict[str, Any] = {"dataset": args.dataset, "runs": runs}
         res["bare_ms_per_frame"] = float(np.median([r["bare_ms_per_frame"] for r in runs]))
@@ -194,7 +216,7 @@ def main(argv=None) -> int:
                         Path(tmp) / "run",
                         args.app_timeout,
                         preload=not args.no_preload,
-                        overrides=args.app_set,
+                        overrides=args.app_set + [f"tracking.orbslam3.{o}" for o in args.tracker_set],
                     )
                 )
                 res["app_preload"] = not args.no_preload
@@ -208,7 +230,8 @@ def main(argv=None) -> int:
                 if r["localized"] else "")
         print(f"bare: {r['frames']} frames, {r['tracked']} tracked{late}, {r['keyframes']} keyframes, "
               f"{r['maps']} map(s), {r['loop_closures']} loop closure(s), {r['bare_ms_per_frame']:.1f} ms/frame "
-              f"(binding {r['binding_ms_per_frame']:.1f}), ATE {r.get('ate_rmse_m', float('nan')) * 100:.2f} cm")
+              f"(binding {r['binding_ms_per_frame']:.1f}), ATE {r.get('ate_rmse_m', float('nan')) * 100:.2f} cm "
+              f"(online {r.get('ate_online_rmse_m', float('nan')) * 100:.2f} cm)")
     if not args.no_app:
         if res.get("app_ms_per_frame") is not None:
             print(f"app: {res['app_ms_per_frame']:.1f} ms/frame, ratio bare/app {res['ratio']:.3f}, "

@@ -88,6 +88,16 @@ class OrbSlam3Config:
       moved by more than ``loop_min_translation`` (m) at once make a loop closure when
       ``loop_signal`` is ``poses``; with ``log`` (default) ORB-SLAM3's own "Loop detected" output
       (read from the process's stdout, passed through unchanged) says when a loop closed.
+    - ``loop_correction``: what becomes of the poses when ORB-SLAM3 corrects a loop (or merges
+      maps): ``apply`` reports its corrected poses; ``reject`` keeps every keyframe at its pose from
+      before the correction and carries later poses by the nearest such keyframe (``OrbSlam3Core``),
+      so the map stays as it was before the loop; it needs ``loop_signal: log``. ``auto`` (default):
+      ``reject`` monocular, ``apply`` with depth. Monocular on synthetic/room0
+      (``tools/bench_tracking.py --dataset synthetic/room0 --monocular --no-app --pace-s 0.1
+      --repeat 3 [--tracker-set loop_correction=apply]``): Sim(3) ATE 1.40-1.92 cm rejected, 1.86-2.79
+      cm applied, and 2.6-28 cm applied in 5 earlier recorded runs (whose keyframes were 0.7-2.1 cm off
+      just before the loop); RGB-D corrects the same loop well. (ORB-SLAM3's own ``loopClosing: 0``
+      crashes this binding's loop-closing thread, so it is not offered.)
     - End of stream: ORB-SLAM3 closes a loop and runs its global BA in background threads, often
       after the last frame (synthetic/room0 announces its loop in the last few frames; the
       correction lands a second or two later). ``finish`` polls the keyframe poses until none moved
@@ -113,8 +123,16 @@ class OrbSlam3Config:
     loop_min_keyframes: int = 5
     loop_min_translation: float = 0.02
     loop_signal: Literal["log", "poses"] = "log"
+    loop_correction: Literal["auto", "apply", "reject"] = "auto"
     settle_s: float = 2.0
     finish_timeout_s: float = 30.0
+
+    @property
+    def rejects_loop_corrections(self) -> bool:
+        """Whether ``loop_correction`` resolves to ``reject`` (``auto``: monocular, when announced)."""
+        if self.loop_correction == "auto":
+            return self.monocular and self.loop_signal == "log"
+        return self.loop_correction == "reject"
 
     def __post_init__(self) -> None:
         if self.scale not in ("map_points", "depth"):
@@ -128,6 +146,12 @@ class OrbSlam3Config:
         for name in ("pose_update_translation", "pose_update_rotation_deg"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"tracking.orbslam3.{name} must be >= 0, got {getattr(self, name)}")
+        if self.loop_correction not in ("auto", "apply", "reject"):
+            raise ConfigError(f"tracking.orbslam3.loop_correction must be auto, apply or reject, got "
+                              f"{self.loop_correction!r}")
+        if self.loop_correction == "reject" and self.loop_signal != "log":
+            raise ConfigError("tracking.orbslam3.loop_correction: reject needs loop_signal: log (the announcement "
+                              "says when to keep the poses)")
         if self.orb_features < 100:
             raise ConfigError(f"tracking.orbslam3.orb_features must be >= 100, got {self.orb_features}")
         if self.loop_min_keyframes < 1:

@@ -166,6 +166,7 @@ def core_params(cfg: OrbSlam3Config) -> CoreParams:
         pose_update_rotation_deg=cfg.pose_update_rotation_deg,
         loop_min_keyframes=cfg.loop_min_keyframes,
         loop_min_translation=cfg.loop_min_translation,
+        reject_loop_corrections=cfg.rejects_loop_corrections,
     )
 
 
@@ -266,10 +267,12 @@ class OrbSlam3Tracker:
             self._points[frame.index] = self._tracked_points(np.asarray(T_cw, dtype=np.float64))
             while len(self._points) > RECENT_POINTS:
                 self._points.popitem(last=False)
+        # the announcement first: ORB-SLAM3 prints it before it starts moving poses, so a snapshot
+        # taken after it cannot hold a correction whose announcement comes only with the next frame
+        signals = None if self._tap is None else self._tap.take()
         keyframes = self._keyframe_snapshot()
         step = BindingStep(frame.index, float(frame.timestamp), state,
-                           None if T_cw is None else np.asarray(T_cw, dtype=np.float64), keyframes,
-                           None if self._tap is None else self._tap.take())
+                           None if T_cw is None else np.asarray(T_cw, dtype=np.float64), keyframes, signals)
         if self.steps is not None:
             self.steps.append(step)
         out = self._core.step(step)
@@ -320,8 +323,8 @@ class OrbSlam3Tracker:
         start = quiet_since = time.monotonic()
         while True:
             time.sleep(0.1)
-            keyframes = self._keyframe_snapshot()
             signals = None if self._tap is None else self._tap.take()
+            keyframes = self._keyframe_snapshot()
             out = self._core.refresh(keyframes, signals)
             if out is None:
                 return None

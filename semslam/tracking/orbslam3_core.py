@@ -39,7 +39,19 @@ snapshots (``BindingStep``) into the tracker interface's outputs, so it can be t
   the global BA after it are not a loop closure.
 - Trajectory: each tracked frame's pose is stored relative to its reference keyframe (the latest
   keyframe of the active map at that time, a stand-in for ORB-SLAM's reference keyframe) and composed
-  with that keyframe's final pose, as ORB-SLAM's trajectory saver does.
+  with that keyframe's final pose, as ORB-SLAM's trajectory saver does. (The keyframe nearest in
+  space is no better a stand-in: before a loop closes, the start of the loop is near the camera but
+  drifted from it, and the frame would miss the correction; RGB-D synthetic/room0 replayed: 1.05
+  cm with the latest, 2.02 cm with the nearest.)
+- Rejected loop corrections (``CoreParams.reject_loop_corrections``, needs ``loop_signals``): at a
+  loop or merge announcement every keyframe of the active map is frozen at its pose of the snapshot
+  before it; from then on a frozen keyframe keeps that pose whatever ORB-SLAM3 makes of it, and any
+  other pose ORB-SLAM3 gives (a later keyframe, a frame) is carried by the nearest frozen keyframe:
+  ``T_frozen(j) @ inv(T_orb(j)) @ T_orb``. ORB-SLAM3's own map goes on with its correction; the poses
+  reported are those of the map before it, extended rigidly around each frozen keyframe. The loop
+  closure is reported at the announcement (no correction is waited for). Monocular ORB-SLAM3 on
+  synthetic/room0 (5 recorded runs, replayed): keyframe ATE 0.7-2.1 cm just before the loop, frames
+  2.6-28 cm after its Sim(3) correction, 1.0-2.3 cm with the correction rejected.
 
 Poses are converted at the boundary: ``T_world_cam = inv(T_cam_world)``, float64.
 """
@@ -84,6 +96,7 @@ class CoreParams:
     loop_cooldown_frames: int = 60
     reset_max_keyframes: int = 10
     timestamp_tolerance: float = 1e-4  # seconds
+    reject_loop_corrections: bool = False
 
 
 @dataclass(frozen=True)
@@ -124,6 +137,10 @@ class OrbSlam3Core:
         self.loop_closures = 0
         self._merged_into: Dict[int, int] = {}  # absorbed map -> the map it was merged into
         self._next_map = 1
+        #: keyframe -> T_world_kf kept through rejected loop corrections (reject_loop_corrections)
+        self._frozen: Dict[int, np.ndarray] = {}
+        self._raw: Dict[int, np.ndarray] = {}  # the binding's own poses of the last snapshot
+        self._kf_pose_before: Dict[int, np.ndarray] = {}  # _kf_pose one snapshot earlier
 
     # --- matching -----------------------------------------------------------------------------
     def _frame_of(self, t: float) -> Optional[int]:
@@ -166,7 +183,11 @@ class OrbSlam3Core:
     def _account(self, s: BindingStep, is_frame: bool, final: bool = False) -> TrackingOutput:
         """One output: a replaced map, the keyframe list's culls, birth and moves, a loop closure,
         and (a frame) its pose."""
-        listed = self._listed(s.keyframes)
+        raw = self._listed(s.keyframes)
+        if self.params.reject_loop_corrections and s.loop_signals:
+            self._freeze()
+        listed = self._unwarp(raw)
+        self._raw = raw
         events, removed = self._map_change(s.frame_index, listed)
         merges = self._merges(s.frame_index, listed)
         new_kf: Optional[int] = None
@@ -187,9 +208,11 @@ class OrbSlam3Core:
             self._last_loop_frame = s.frame_index
         elif self._loop_closed(s, len(updates), moved_big, final):
             self.loop_closures += 1
-            events.append(MapEvent(MapEventKind.LOOP_CLOSURE, self.map_id, s.frame_index,
-                                   f"loop closure moved {len(updates)} keyframes ({moved_big} by more than "
-                                   f"{self.params.loop_min_translation * 100:.0f} cm)"))
+            detail = (f"ORB-SLAM3 closed a loop; its correction is rejected: {len(self._frozen)} keyframes keep "
+                      "their poses from before it" if self.params.reject_loop_corrections else
+                      f"loop closure moved {len(updates)} keyframes ({moved_big} by more than "
+                      f"{self.params.loop_min_translation * 100:.0f} cm)")
+            events.append(MapEvent(MapEventKind.LOOP_CLOSURE, self.map_id, s.frame_index, detail))
         T_world_cam = self._frame_pose(s, listed) if is_frame else None
         return TrackingOutput(
             frame_index=s.frame_index,
@@ -212,6 +235,30 @@ class OrbSlam3Core:
                 continue  # not a frame we fed (cannot happen with one binding per tracker)
             listed[kid] = np.asarray(T, dtype=np.float64)
         return listed
+
+    def _freeze(self) -> None:
+        """Keep every keyframe of the active map at its pose of the snapshot before the last one:
+        the announcement is read from a pipe, so the last snapshot may already hold the start of the
+        correction it announces (a step's local BA moves a keyframe by millimetres at most)."""
+        for k in self._active:
+            self._frozen.setdefault(k, self._kf_pose_before.get(k, self._kf_pose[k]))
+
+    def _carry(self, T_orb: np.ndarray, raw: Dict[int, np.ndarray]) -> np.ndarray:
+        """A binding pose ``T_orb: (4, 4)`` carried by the frozen keyframe of ``raw`` nearest to it
+        (unchanged when none is listed, e.g. in a new map)."""
+        anchors = [j for j in raw if j in self._frozen]
+        if not anchors:
+            return T_orb
+        d = np.linalg.norm(np.stack([raw[j][:3, 3] for j in anchors]) - T_orb[:3, 3], axis=1)
+        j = anchors[int(np.argmin(d))]
+        return self._frozen[j] @ invert_T(raw[j]) @ T_orb
+
+    def _unwarp(self, raw: Dict[int, np.ndarray]) -> Dict[int, np.ndarray]:
+        """The poses to report for the binding's list ``raw``: frozen keyframes keep theirs, the
+        others are carried by their nearest frozen one (``raw`` itself when nothing is frozen)."""
+        if not self._frozen:
+            return raw
+        return {k: self._frozen[k] if k in self._frozen else self._carry(T, raw) for k, T in raw.items()}
 
     def _map_change(self, frame_index: int, listed: Dict[int, np.ndarray]) -> Tuple[List[MapEvent], List[int]]:
         """The events and removed keyframes of an active map that the list no longer shares a
@@ -287,6 +334,7 @@ class OrbSlam3Core:
         updates: Dict[int, np.ndarray] = {}
         moved_big = 0
         known = [k for k in listed if k in self._kf_pose]
+        self._kf_pose_before = dict(self._kf_pose)
         if known:
             moved, dt = self._moved(np.stack([self._kf_reported[k] for k in known]),
                                     np.stack([listed[k] for k in known]))
@@ -315,7 +363,8 @@ class OrbSlam3Core:
             if s.loop_signals > 0 and self._pending_loop is None and not cooling:
                 self._pending_loop = s.frame_index
             if self._pending_loop is not None and (
-                n_updates >= self.params.loop_min_keyframes
+                self.params.reject_loop_corrections  # no correction will land in the poses reported
+                or n_updates >= self.params.loop_min_keyframes
                 or s.frame_index - self._pending_loop >= self.params.loop_cooldown_frames
                 or final
             ):
@@ -337,24 +386,34 @@ class OrbSlam3Core:
         if not (np.all(np.isfinite(T_cw)) and abs(np.linalg.det(T_cw[:3, :3]) - 1.0) < 1e-2):
             return None
         T_world_cam = invert_T(T_cw)
-        ref = max((k for k in self._active if k <= s.frame_index), default=None)
+        if self._frozen:
+            T_world_cam = self._carry(T_world_cam, self._raw)
+        ref = self._reference(s.frame_index)
         if s.frame_index in listed:
             ref = s.frame_index
         T_ref = self._kf_pose[ref] if ref is not None else np.eye(4)
         self._frames.append(_Frame(s.frame_index, s.timestamp, self.map_id, ref, invert_T(T_ref) @ T_world_cam))
         return T_world_cam
 
+    def _reference(self, frame_index: int) -> Optional[int]:
+        """The newest active keyframe at or before ``frame_index`` (else the first active one; None
+        when the map has none)."""
+        return max((k for k in self._active if k <= frame_index), default=min(self._active, default=None))
+
     def add_localized(self, frame_index: int, timestamp: float, T_world_cam: np.ndarray) -> None:
         """Record a pose found after the fact for a fed frame the tracker gave none (a monocular
-        map's first frames, localised against it once it exists): in the active map, relative to the
-        newest active keyframe at or before it (else the first), so later keyframe corrections move
-        it too; ``trajectory`` then lists it."""
+        map's first frames, localised against it once it exists; ``T_world_cam`` in the binding's
+        world): in the active map, relative to the newest active keyframe at or before it (else the
+        first), so later keyframe corrections move it too; ``trajectory`` then lists it."""
         i = int(frame_index)
         if i not in self._time_of or any(f.frame_index == i for f in self._frames):
             raise ValueError(f"frame {i}: not a fed frame without a pose")
-        ref = max((k for k in self._active if k <= i), default=min(self._active, default=None))
+        T_world_cam = np.asarray(T_world_cam, np.float64)
+        if self._frozen:
+            T_world_cam = self._carry(T_world_cam, self._raw)
+        ref = self._reference(i)
         T_ref = self._kf_pose[ref] if ref is not None else np.eye(4)
-        T = invert_T(T_ref) @ np.asarray(T_world_cam, np.float64)
+        T = invert_T(T_ref) @ T_world_cam
         self._frames.append(_Frame(i, float(timestamp), self.map_id, ref, T))
         self._frames.sort(key=lambda f: f.timestamp)
 
@@ -363,7 +422,7 @@ class OrbSlam3Core:
         return min(listed, key=lambda j: abs(j - k)) if listed else None
 
     def _forget(self, k: int) -> None:
-        for d in (self._kf_pose, self._kf_reported, self._kf_time, self._kf_map, self._kf_parent):
+        for d in (self._kf_pose, self._kf_reported, self._kf_time, self._kf_map, self._kf_parent, self._frozen):
             d.pop(k, None)
 
     # --- final results ------------------------------------------------------------------------

@@ -40,6 +40,22 @@ def test_missing_binding_no_fallback(monkeypatch, tmp_path):
         OrbSlam3Tracker(SMALL, OrbSlam3Config(), work_dir=tmp_path)
 
 
+def test_loop_correction_policy():
+    """``auto`` rejects ORB-SLAM3's loop corrections monocular and applies them with depth; the
+    choice reaches the bookkeeping; ``reject`` without the announcements it hangs on is refused."""
+    from semslam.tracking.orbslam3 import core_params
+
+    assert core_params(OrbSlam3Config(monocular=True)).reject_loop_corrections
+    assert not core_params(OrbSlam3Config()).reject_loop_corrections
+    assert not core_params(OrbSlam3Config(monocular=True, loop_correction="apply")).reject_loop_corrections
+    assert core_params(OrbSlam3Config(loop_correction="reject")).reject_loop_corrections
+    assert not OrbSlam3Config(monocular=True, loop_signal="poses").rejects_loop_corrections
+    with pytest.raises(ConfigError, match="reject needs loop_signal: log"):
+        OrbSlam3Config(loop_correction="reject", loop_signal="poses")
+    with pytest.raises(ConfigError, match="loop_correction must be auto, apply or reject"):
+        OrbSlam3Config(loop_correction="undo")
+
+
 def test_depth_scale_check():
     d = np.full((48, 64), 1500.0, np.float32)
     with pytest.raises(DatasetError, match="depth looks like millimetres"):
@@ -248,3 +264,26 @@ def test_monocular_frames_before_the_first_map_are_localised_afterwards(tmp_path
     assert res["traj"] == list(range(40))
     assert res["ate"] < 0.04, res
     assert res["early_max"] < max(0.03, 1.5 * res["tracked_max"]), res
+
+
+@needs_binding
+@pytest.mark.slow
+def test_monocular_whole_room0_rejects_the_loop_correction(tmp_path):
+    """The whole synthetic/room0 sequence monocular, paced as the app's lossless mode paces it
+    (through ``tools/bench_tracking.py``): ORB-SLAM3 closes the loop where the orbit comes back, the
+    default ``loop_correction: auto`` rejects its correction, and the trajectory holds every frame
+    within 3 cm after Sim(3) alignment (``loop_correction=apply``: 2.6-28 cm in 5 recorded runs)."""
+    import json
+    import subprocess
+    from pathlib import Path
+
+    out = tmp_path / "bench.json"
+    tool = Path(__file__).resolve().parents[2] / "tools" / "bench_tracking.py"
+    proc = subprocess.run([sys.executable, str(tool), "--dataset", "synthetic/room0", "--monocular", "--no-app",
+                           "--pace-s", "0.1", "--json", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    run = json.loads(out.read_text())["runs"][0]
+    assert run["loop_closures"] >= 1 and run["maps"] == 1, run
+    assert run["trajectory_frames"] == run["frames"] == 300, run
+    assert run["ate_rmse_m"] < 0.03, run

@@ -12,6 +12,11 @@ orbit), with its loop-closing announcements counted: ORB-SLAM3 lost track at fra
 1 at frame 180 (the first frame after the cover, on ground map 0 did not see), announced
 "*Merge detected" when the orbit came back over map 0's ground at frame 306 and welded map 1 into
 map 0 (keeping map 0's frame).
+
+Fixture ``data/orbslam3_room0_mono_loop_steps.npz``: the same binding, monocular, on the whole
+``synthetic/room0`` (300 frames, one lap and a quarter; fed every 0.1 s as the app's lossless mode
+paces it, with the announcements counted): "*Loop detected" at frame 226, where the keyframes were
+0.9 cm from the reference (Sim(3) ATE); ORB-SLAM3's Sim(3) correction and global BA left them 5.1 cm off.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from semslam.tracking.orbslam3_core import BindingStep, CoreParams, OrbSlam3Core
 
 FIXTURE = Path(__file__).parent / "data" / "orbslam3_kitchen_steps.npz"
 LOSS_FIXTURE = Path(__file__).parent / "data" / "orbslam3_room0_loss_steps.npz"
+MONO_LOOP_FIXTURE = Path(__file__).parent / "data" / "orbslam3_room0_mono_loop_steps.npz"
 
 
 @pytest.fixture(scope="module")
@@ -381,3 +387,75 @@ def test_frames_localised_afterwards_join_the_trajectory_and_follow_their_keyfra
         core.add_localized(3, 0.1, T_at(3))
     with pytest.raises(ValueError, match="frame 9"):
         core.add_localized(9, 0.3, T_at(9))
+
+
+def _sim3_rmse(entries, reference):
+    """Sim(3)-aligned RMSE (m) of ``[(timestamp, T_world_cam, map), ...]`` against ``reference (N, 4, 4)``
+    (frame k at k / 30 s)."""
+    from semslam.eval.trajectory import umeyama
+
+    idx = np.array([round(t * 30) for t, _, _ in entries])
+    P = np.stack([T[:3, 3] for _, T, _ in entries])
+    G = reference[idx, :3, 3]
+    a = umeyama(P, G, with_scale=True)
+    return float(np.sqrt(np.mean(np.sum((a.apply_points(P) - G) ** 2, axis=1))))
+
+
+def test_rejected_loop_correction_keeps_the_map_before_it():
+    """Monocular ORB-SLAM3's loop correction on synthetic/room0 (recorded): applied, the trajectory
+    is over 4 cm off; rejected, the keyframes keep their poses from before the announcement and the
+    later ones follow them, under 2 cm (measured 5.1 against 1.4 cm). Both report the loop."""
+    from semslam.data.synthetic import SyntheticScene
+
+    steps = load_steps(MONO_LOOP_FIXTURE)
+    reference = SyntheticScene("room0").poses()
+    signal = next(i for i, s in enumerate(steps) if s.loop_signals)
+    results = {}
+    for reject in (False, True):
+        core, outs = _run(steps, CoreParams(reject_loop_corrections=reject))
+        core.refresh(steps[-1].keyframes, 0, final=True)
+        loops = [(o.frame_index, e) for o in outs for e in o.events if e.kind == MapEventKind.LOOP_CLOSURE]
+        assert len(loops) == 1 and core.loop_closures == 1
+        if reject:  # reported at the announcement itself: no correction is waited for
+            assert loops[0][0] == steps[signal].frame_index and "rejected" in loops[0][1].detail
+        results[reject] = (core, _sim3_rmse(core.trajectory(), reference))
+    assert results[False][1] > 0.04, results[False][1]
+    assert results[True][1] < 0.02, results[True][1]
+    # the keyframes known before the announcement kept their poses of two snapshots before it
+    core = results[True][0]
+    before = {round(t * 30): T for t, T in steps[signal - 2].keyframes}
+    kept = core.keyframe_poses()
+    common = [k for k in before if k in kept and k in {round(t * 30) for t, _ in steps[signal - 1].keyframes}]
+    assert len(common) > 50
+    for k in common:
+        np.testing.assert_allclose(kept[k][1], before[k], atol=1e-9)
+
+
+def _step(i, kfs, T_cam_world=None, signals=0):
+    return BindingStep(i, i / 30.0, TrackState.OK, T_cam_world, [(k / 30.0, T) for k, T in kfs.items()], signals)
+
+
+def test_rejected_correction_carries_later_poses_by_the_nearest_kept_keyframe():
+    """A correction that moves the whole map rigidly by ``W`` (and everything tracked after it):
+    rejected, every pose comes out as before it, the keyframes' and the frames' alike; applied, they
+    are ``W`` off. The snapshot that announces it may already hold its start: that one is skipped."""
+    true = {k: make_T(np.eye(3), np.array([0.1 * k, 0.0, 0.0])) for k in range(8)}
+    W = make_T(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.array([0.3, -0.2, 0.1]))
+    for reject in (False, True):
+        core = OrbSlam3Core(CoreParams(reject_loop_corrections=reject))
+        for i in range(5):  # keyframes 0..4, one a frame, each listed from its own frame on
+            core.step(_step(i, {k: true[k] for k in range(i + 1)}, invert_T(true[i])))
+        # frame 5: the correction has started landing (keyframe 4 moved) but is not yet announced
+        warped_4 = {k: (W @ true[k] if k == 4 else true[k]) for k in range(5)}
+        core.step(_step(5, warped_4, invert_T(true[4])))
+        # frame 6: announced, the whole map moved; frames 6-7 are tracked and keyframed in the moved map
+        core.step(_step(6, {k: W @ true[k] for k in range(5)}, invert_T(W @ true[5]), signals=1))
+        out = core.step(_step(7, {k: W @ true[k] for k in range(8) if k != 5 and k != 6},
+                              invert_T(W @ true[7])))
+        want = np.eye(4) if reject else W
+        np.testing.assert_allclose(out.T_world_cam, want @ true[7], atol=1e-9)
+        kp = core.keyframe_poses()
+        for k in (0, 3, 4, 7):
+            np.testing.assert_allclose(kp[k][1], want @ true[k], atol=1e-9)
+        traj = {round(t * 30): T for t, T, _ in core.trajectory()}
+        np.testing.assert_allclose(traj[6], want @ true[5], atol=1e-9)

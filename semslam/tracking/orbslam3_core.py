@@ -312,12 +312,14 @@ class OrbSlam3Core:
 
     def _culled(self, listed: Dict[int, np.ndarray]) -> List[int]:
         """Active keyframes gone from the list while the map stays; each keeps its pose relative to
-        the nearest listed one."""
+        the nearest listed one already known (a keyframe born in this very snapshot has no pose of
+        the culled one's time to be relative to)."""
         removed = []
         still = set(listed)
+        known = {j: T for j, T in listed.items() if j in self._kf_pose}
         for k in self._active:
             if k not in still and k in self._kf_pose:
-                parent = self._nearest(k, listed)
+                parent = self._nearest(k, known)
                 if parent is not None:
                     self._kf_parent[k] = (parent, invert_T(self._kf_pose[parent]) @ self._kf_pose[k])
                 removed.append(k)

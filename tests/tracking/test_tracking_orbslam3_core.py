@@ -175,6 +175,23 @@ def test_culled_keyframe(steps):
     assert any(abs(t - 27 / 30.0) < 1e-9 for t, _, _ in core.trajectory())
 
 
+def test_keyframe_culled_as_a_nearer_one_is_born():
+    """ORB-SLAM3 may cull a keyframe in the very snapshot that lists a new one nearer to it in
+    frame index (seen monocular on room0: a KeyError ended the run): the culled keyframe's stand-in
+    parent is then the nearest keyframe already known, and its final pose is unchanged."""
+    T = {k: make_T(np.eye(3), np.array([0.1 * k, 0.0, 0.0])) for k in range(12)}
+    core = OrbSlam3Core()
+    core.step(_step(0, {0: T[0]}, invert_T(T[0])))
+    for i in range(1, 10):
+        core.step(_step(i, {0: T[0], 5: T[5]} if i >= 5 else {0: T[0]}, invert_T(T[i])))
+    # frame 10: keyframe 5 is culled while keyframe 9 (nearer to 5 than 0 is) appears
+    out = core.step(_step(10, {0: T[0], 9: T[9]}, invert_T(T[10])))
+    assert out.removed_keyframes == [5] and out.keyframe_id == 9
+    np.testing.assert_allclose(core.keyframe_pose(5), T[5], atol=1e-12)
+    traj = {round(t * 30): P for t, P, _ in core.trajectory()}
+    np.testing.assert_allclose(traj[7], T[7], atol=1e-12)
+
+
 def test_timestamps_must_increase(steps):
     core = OrbSlam3Core()
     core.step(steps[0])

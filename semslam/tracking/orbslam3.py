@@ -268,7 +268,8 @@ class OrbSlam3Tracker:
             while len(self._points) > RECENT_POINTS:
                 self._points.popitem(last=False)
         # the announcement first: ORB-SLAM3 prints it before it starts moving poses, so a snapshot
-        # taken after it cannot hold a correction whose announcement comes only with the next frame
+        # taken after it seldom holds a correction announced only at the next frame (the pipe can
+        # lag, which is why OrbSlam3Core keeps the poses of the snapshot before the last)
         signals = None if self._tap is None else self._tap.take()
         keyframes = self._keyframe_snapshot()
         step = BindingStep(frame.index, float(frame.timestamp), state,

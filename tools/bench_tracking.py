@@ -11,7 +11,7 @@ binding call plus semslam's bookkeeping; the binding call alone is reported as
 ``binding_ms_per_frame``); ATE of the final trajectory against the reference (SE3, or Sim3 with
 ``--monocular``), and of the poses as each frame got them (``ate_online_rmse_m``: a loop
 correction moves the final ones). ``--tracker-set`` overrides ``tracking.orbslam3`` keys in both
-runs (e.g. ``loop_closing=false``); ``--pace-s`` waits that long after each bare frame, as the app's
+runs (e.g. ``loop_correction=apply``); ``--pace-s`` waits that long after each bare frame, as the app's
 lossless mode waits for mapping (ORB-SLAM3's local mapping then keeps up: more keyframes).
 App: ``semslam-app --realtime --preload --tracker orbslam3`` on the same frames,
 mapping on with its default budget. ``--preload`` decodes the frames before playback, as the bare
@@ -181,7 +181,7 @@ def main(argv=None) -> int:
     ap.add_argument("--app-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override for the app run, e.g. runtime.realtime_mapping=yield (repeatable)")
     ap.add_argument("--tracker-set", action="append", default=[], metavar="KEY=VALUE",
-                    help="tracking.orbslam3 override for both runs, e.g. loop_closing=false (repeatable)")
+                    help="tracking.orbslam3 override for both runs, e.g. loop_correction=apply (repeatable)")
     ap.add_argument("--pace-s", type=float, default=0.0, help="seconds to wait after each bare frame (default 0)")
     ap.add_argument("--no-preload", action="store_true", help="the app reads and decodes each frame as it plays it")
     ap.add_argument("--app-timeout", type=float, default=900.0, help="seconds the app may take (default 900)")

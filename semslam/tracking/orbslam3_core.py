@@ -140,7 +140,10 @@ class OrbSlam3Core:
         #: keyframe -> T_world_kf kept through rejected loop corrections (reject_loop_corrections)
         self._frozen: Dict[int, np.ndarray] = {}
         self._raw: Dict[int, np.ndarray] = {}  # the binding's own poses of the last snapshot
-        self._kf_pose_before: Dict[int, np.ndarray] = {}  # _kf_pose one snapshot earlier
+        #: the frozen keyframes listed in ``_raw`` and their positions there, (A,) and (A, 3)
+        self._anchor_ids: List[int] = []
+        self._anchor_pos = np.zeros((0, 3))
+        self._kf_pose_before: Dict[int, np.ndarray] = {}  # _kf_pose one snapshot earlier (reject only)
 
     # --- matching -----------------------------------------------------------------------------
     def _frame_of(self, t: float) -> Optional[int]:
@@ -186,8 +189,8 @@ class OrbSlam3Core:
         raw = self._listed(s.keyframes)
         if self.params.reject_loop_corrections and s.loop_signals:
             self._freeze()
+        self._set_raw(raw)
         listed = self._unwarp(raw)
-        self._raw = raw
         events, removed = self._map_change(s.frame_index, listed)
         merges = self._merges(s.frame_index, listed)
         new_kf: Optional[int] = None
@@ -243,22 +246,28 @@ class OrbSlam3Core:
         for k in self._active:
             self._frozen.setdefault(k, self._kf_pose_before.get(k, self._kf_pose[k]))
 
-    def _carry(self, T_orb: np.ndarray, raw: Dict[int, np.ndarray]) -> np.ndarray:
-        """A binding pose ``T_orb: (4, 4)`` carried by the frozen keyframe of ``raw`` nearest to it
-        (unchanged when none is listed, e.g. in a new map)."""
-        anchors = [j for j in raw if j in self._frozen]
-        if not anchors:
+    def _set_raw(self, raw: Dict[int, np.ndarray]) -> None:
+        """Keep the binding's snapshot and, once something is frozen, where its frozen keyframes
+        are in it (the anchors ``_carry`` picks from, found once per snapshot)."""
+        self._raw = raw
+        self._anchor_ids = [j for j in raw if j in self._frozen]
+        self._anchor_pos = (np.stack([raw[j][:3, 3] for j in self._anchor_ids]) if self._anchor_ids
+                            else np.zeros((0, 3)))
+
+    def _carry(self, T_orb: np.ndarray) -> np.ndarray:
+        """A binding pose ``T_orb: (4, 4)`` of the last snapshot carried by the frozen keyframe
+        nearest to it there (unchanged when none is listed, e.g. in a new map)."""
+        if not self._anchor_ids:
             return T_orb
-        d = np.linalg.norm(np.stack([raw[j][:3, 3] for j in anchors]) - T_orb[:3, 3], axis=1)
-        j = anchors[int(np.argmin(d))]
-        return self._frozen[j] @ invert_T(raw[j]) @ T_orb
+        j = self._anchor_ids[int(np.argmin(np.linalg.norm(self._anchor_pos - T_orb[:3, 3], axis=1)))]
+        return self._frozen[j] @ invert_T(self._raw[j]) @ T_orb
 
     def _unwarp(self, raw: Dict[int, np.ndarray]) -> Dict[int, np.ndarray]:
         """The poses to report for the binding's list ``raw``: frozen keyframes keep theirs, the
         others are carried by their nearest frozen one (``raw`` itself when nothing is frozen)."""
         if not self._frozen:
             return raw
-        return {k: self._frozen[k] if k in self._frozen else self._carry(T, raw) for k, T in raw.items()}
+        return {k: self._frozen[k] if k in self._frozen else self._carry(T) for k, T in raw.items()}
 
     def _map_change(self, frame_index: int, listed: Dict[int, np.ndarray]) -> Tuple[List[MapEvent], List[int]]:
         """The events and removed keyframes of an active map that the list no longer shares a
@@ -336,7 +345,8 @@ class OrbSlam3Core:
         updates: Dict[int, np.ndarray] = {}
         moved_big = 0
         known = [k for k in listed if k in self._kf_pose]
-        self._kf_pose_before = dict(self._kf_pose)
+        if self.params.reject_loop_corrections:  # what _freeze reads; nobody else
+            self._kf_pose_before = dict(self._kf_pose)
         if known:
             moved, dt = self._moved(np.stack([self._kf_reported[k] for k in known]),
                                     np.stack([listed[k] for k in known]))
@@ -389,7 +399,7 @@ class OrbSlam3Core:
             return None
         T_world_cam = invert_T(T_cw)
         if self._frozen:
-            T_world_cam = self._carry(T_world_cam, self._raw)
+            T_world_cam = self._carry(T_world_cam)
         ref = self._reference(s.frame_index)
         if s.frame_index in listed:
             ref = s.frame_index
@@ -412,7 +422,7 @@ class OrbSlam3Core:
             raise ValueError(f"frame {i}: not a fed frame without a pose")
         T_world_cam = np.asarray(T_world_cam, np.float64)
         if self._frozen:
-            T_world_cam = self._carry(T_world_cam, self._raw)
+            T_world_cam = self._carry(T_world_cam)
         ref = self._reference(i)
         T_ref = self._kf_pose[ref] if ref is not None else np.eye(4)
         T = invert_T(T_ref) @ T_world_cam

@@ -5,6 +5,7 @@ interrupted run left (missing files are skipped and said in run.log, never a cra
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 from pathlib import Path
@@ -304,10 +305,14 @@ def scale_block(cfg, tracker_summary: dict) -> Optional[Dict[str, object]]:
 
 
 def workers_block(summaries: Dict[str, dict]) -> Dict[str, Dict[str, object]]:
-    """``{role: {keyframes, iterations, train_s}}`` of the mapper workers' final summaries (the keys
-    each summary has)."""
-    keys = ("keyframes", "iterations", "train_s")
-    return {role: {k: s[k] for k in keys if k in s} for role, s in sorted(summaries.items())
+    """``{role: {keyframes, iterations, train_s, lr}}`` of the mapper workers' final summaries (the
+    keys each summary has; ``lr``: the rate of the last iteration, a number)."""
+    keys = ("keyframes", "iterations", "train_s", "lr")
+
+    def kept(k, v) -> bool:  # a worker that never trained has no rate (NaN is not JSON)
+        return k != "lr" or (isinstance(v, (int, float)) and math.isfinite(v))
+
+    return {role: {k: s[k] for k in keys if k in s and kept(k, s[k])} for role, s in sorted(summaries.items())
             if role.startswith("mapper") and isinstance(s, dict)}
 
 

@@ -131,6 +131,7 @@ class MapperNode(AppNode):
         self.retiring = False
         self.done_sent = False
         self.last_loss = float("nan")
+        self.last_lr = float("nan")  # the rate of the last step (the summary's: the final refinement's end)
         self.latest_pose: Optional[np.ndarray] = None
         yielding = rt.realtime and rt.realtime_mapping == "yield" and not self.endpoints.inline_arrays
         self.gate = StreamGate(rt.yield_idle_s) if yielding else None
@@ -204,6 +205,8 @@ class MapperNode(AppNode):
                 # the stream has ended: every keyframe alike from now on (half the final refinement on
                 # the last few keyframes left the rest of the map under-trained)
                 self.mapper.recent_fraction = 0.0
+                # what it still owes is its last training: the rate decays to mapping.lr_final over it
+                self.mapper.anneal(self.sched.owed)
                 self.done_sent = False
             elif msg.command == "retire":
                 self.retiring = True
@@ -349,6 +352,7 @@ class MapperNode(AppNode):
         if n and self.mapper.keyframe_ids:
             stats = self.mapper.step(n)
             self.last_loss = stats.loss
+            self.last_lr = stats.lr
             # aim at about half a second per step so control messages are seen promptly
             self.train_s += stats.seconds
             per_it = stats.seconds / max(1, n)
@@ -393,7 +397,7 @@ class MapperNode(AppNode):
         m = getattr(self, "mapper", None)
         return {"iterations": int(m.iterations) if m else 0, "keyframes": len(m.keyframe_ids) if m else 0,
                 "map_id": self.map_id if m else -1, "subspace": getattr(self, "subspace", ""),
-                "train_s": round(getattr(self, "train_s", 0.0), 1)}
+                "train_s": round(getattr(self, "train_s", 0.0), 1), "lr": float(getattr(self, "last_lr", "nan"))}
 
     def teardown(self) -> None:
         if getattr(self, "ring", None) is not None:

@@ -7,7 +7,8 @@
         [--holdout-every H] [--keyframes RUN/keyframes.txt [--keyframe-poses {reference,file}]]
 
 Every ``--keyframe-every``-th frame is a keyframe (with its reference pose); the mapper trains for
-``--minutes`` of wall time (evaluation is after and not counted). Held-out frames are all the other
+``--minutes`` of wall time (evaluation is after and not counted), and at most ``--max-iterations``,
+whose second half is a final refinement (the rate decays to ``mapping.lr_final``). Held-out frames are all the other
 frames, every ``--eval-every``-th of them (1 = all): rendered from their reference pose without their
 depth, compared with their colour, depth and labels. Writes into DIR: ``mesh.ply``,
 ``mesh_semantic.ply``, ``grid_XXXXXX.png`` (real vs rendered colour, depth, semantics),
@@ -82,7 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the sequence")
     p.add_argument("--keyframe-every", type=int, default=10, help="every N-th frame is a keyframe (default 10)")
     p.add_argument("--minutes", type=float, default=20.0, help="training wall time in minutes (default 20)")
-    p.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
+    p.add_argument("--max-iterations", type=int, default=None,
+                   help="also stop after this many iterations; the rate decays to mapping.lr_final over their "
+                        "second half")
     p.add_argument("--output", required=True, help="output folder")
     p.add_argument("--labels", default="dataset", help="dataset, inconsistent or folder:PATH (default dataset)")
     p.add_argument(
@@ -394,11 +397,18 @@ def train(mapper: Mapper, args) -> float:
     t0 = time.perf_counter()
     chunk = 10
     last = None
+    # the second half of an iteration budget is its final refinement, as the app's is
+    # (Mapper.anneal); a wall-time budget alone has no known end to decay towards
+    anneal_at = None if args.max_iterations is None or budget <= 0 else args.max_iterations // 2
     while True:
         elapsed = time.perf_counter() - t0
         if elapsed >= budget or (args.max_iterations is not None and mapper.iterations >= args.max_iterations):
             break
+        if mapper.iterations == anneal_at:
+            mapper.anneal(args.max_iterations - mapper.iterations)
         k = chunk if args.max_iterations is None else min(chunk, args.max_iterations - mapper.iterations)
+        if anneal_at is not None and mapper.iterations < anneal_at:
+            k = min(k, anneal_at - mapper.iterations)
         last = mapper.step(k)
         if bar is not None:
             bar.n = min(round(time.perf_counter() - t0), bar.total)

@@ -264,6 +264,10 @@ class MappingConfig:
     lr_decay_iters: int = 10000
     lr_decay_factor: float = 0.1
     lr_min: float = 1e-4
+    #: the rate a final refinement ends at (``Mapper.anneal``: the app's share of
+    #: ``runtime.final_iterations``, the second half of ``tools/map_offline.py --max-iterations``),
+    #: reached by a geometric decay over its iterations; ``lr`` or more: no such decay
+    lr_final: float = 5e-4
 
     def __post_init__(self) -> None:
         for name in ("rays_per_step", "n_uniform", "n_band", "hash_levels", "hash_log2_table_size",
@@ -295,7 +299,7 @@ class MappingConfig:
         if self.recent_window < 1:
             raise ValueError(f"mapping.recent_window must be >= 1, got {self.recent_window}")
         for name in ("band", "near", "truncation", "semantic_robust_scale", "sharpness", "sharpness_final", "lr",
-                     "render_band"):
+                     "lr_final", "render_band"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"mapping.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_color", "w_depth", "w_semantic", "w_sdf", "w_free_space", "w_eikonal", "lr_min", "pose_lr",

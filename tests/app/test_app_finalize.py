@@ -74,9 +74,11 @@ def test_a_folder_without_cube_keys_is_left_out(tmp_path):
 def test_workers_block_takes_the_mapper_summaries():
     summaries = {"tracker": {"frames": 10}, "mapper-0-0_0_0": {"keyframes": 7, "iterations": 140, "train_s": 12.5,
                                                               "other": 1},
-                 "mapper-0-1_0_0": {"iterations": 20}}
+                 "mapper-0-1_0_0": {"iterations": 20, "lr": 5e-4},
+                 "mapper-0-2_0_0": {"iterations": 0, "lr": float("nan")}}
     assert workers_block(summaries) == {"mapper-0-0_0_0": {"keyframes": 7, "iterations": 140, "train_s": 12.5},
-                                        "mapper-0-1_0_0": {"iterations": 20}}
+                                        "mapper-0-1_0_0": {"iterations": 20, "lr": 5e-4},
+                                        "mapper-0-2_0_0": {"iterations": 0}}  # never trained: no rate
 
 
 # --------------------------------------------------------------------------------------------------

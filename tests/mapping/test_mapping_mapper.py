@@ -145,6 +145,34 @@ def test_schedules():
     np.testing.assert_allclose(keyframe_weights(4, 5, 0.0), 0.25)
 
 
+def test_final_refinement_anneals_the_rate_to_lr_final():
+    cfg = MappingConfig(lr=1e-2, lr_warmup_iters=100, lr_decay_iters=1000, lr_decay_factor=0.1, lr_min=1e-5,
+                        lr_final=1e-4)
+    start = lr_at(cfg, 500)
+    # before the refinement nothing changes; over it the rate falls geometrically to lr_final
+    assert lr_at(cfg, 499, (500, 200)) == lr_at(cfg, 499)
+    assert lr_at(cfg, 500, (500, 200)) == pytest.approx(start)
+    assert lr_at(cfg, 600, (500, 200)) == pytest.approx((start * 1e-4) ** 0.5)
+    assert lr_at(cfg, 700, (500, 200)) == pytest.approx(1e-4)
+    assert lr_at(cfg, 5000, (500, 200)) == pytest.approx(1e-4)  # then it holds
+    # a schedule already at or below lr_final goes on as it was
+    assert lr_at(cfg, 10**6, (10**6 - 5, 100)) == pytest.approx(1e-5)
+    # the mapper: anneal(n) starts it at its own iteration count; the last step runs at lr_final
+    m = make_mapper(2, lr_warmup_iters=2, lr_final=1e-3)
+    m.step(3)
+    m.anneal(4)
+    rates = [m.step(1).lr for _ in range(5)]
+    assert rates[0] == pytest.approx(lr_at(m.cfg, 3)) and rates[0] > 5e-3
+    assert all(a > b for a, b in zip(rates[:4], rates[1:4]))
+    assert rates[4] == pytest.approx(1e-3)
+    m.anneal(0)  # no refinement: the schedule again
+    assert m.step(1).lr == pytest.approx(lr_at(m.cfg, 8))
+    with pytest.raises(ValueError, match="iterations >= 0"):
+        m.anneal(-1)
+    with pytest.raises(ValueError, match="lr_final"):
+        MappingConfig(lr_final=0.0)
+
+
 def test_recent_keyframes_are_picked_more_often():
     m = make_mapper(6, recent_window=2, recent_fraction=0.8)
     counts = {}

@@ -32,6 +32,8 @@ class FieldSpec:
     semantic_hidden_layers: int = 2
     #: initial SDF everywhere (metres): positive so the whole volume starts as free space
     init_sdf: float = 0.1
+    #: slope below 0 of the hidden layers' activation (0: ReLU; ``make_mlp``)
+    negative_slope: float = 0.0
 
 
 class SemanticSDFField(nn.Module):
@@ -55,11 +57,13 @@ class SemanticSDFField(nn.Module):
         self.register_buffer("bounds_max", bmax)
         self.register_buffer("inv_extent", torch.tensor(1.0 / extent))
         self.encoding = HashGridEncoding(spec.grid)
+        slope = spec.negative_slope
         self.sdf_net = make_mlp(
-            self.encoding.output_dim, spec.sdf_hidden, spec.sdf_hidden_layers, 1 + spec.geo_feature_dim
+            self.encoding.output_dim, spec.sdf_hidden, spec.sdf_hidden_layers, 1 + spec.geo_feature_dim, slope
         )
-        self.color_net = make_mlp(spec.geo_feature_dim, spec.color_hidden, spec.color_hidden_layers, 3)
-        self.semantic_net = make_mlp(spec.geo_feature_dim, spec.semantic_hidden, spec.semantic_hidden_layers, 3)
+        self.color_net = make_mlp(spec.geo_feature_dim, spec.color_hidden, spec.color_hidden_layers, 3, slope)
+        self.semantic_net = make_mlp(spec.geo_feature_dim, spec.semantic_hidden, spec.semantic_hidden_layers, 3,
+                                     slope)
         with torch.no_grad():
             # Start flat: a small SDF output layer and a positive bias (everything free space), so
             # the first depth-guided iterations carve surfaces instead of removing random blobs.

@@ -83,6 +83,12 @@ class MappingConfig:
     sdf_hidden: int = 32
     color_hidden: int = 32
     semantic_hidden: int = 32
+    #: slope below 0 of the MLPs' hidden activations (0: ReLU). With ReLU, half of the SDF layer's
+    #: units and a third of the colour head's were dead on the surface after 3000 iterations, and
+    #: how many died was the seed's: offline on synthetic/room0 (29 keyframes at reference poses,
+    #: 3000 iterations with the final decay, 10 held-out views at 160x120) seeds 0 and 2 gave PSNR
+    #: 30.0 and 28.1 dB with ReLU, 31.0 and 31.2 with 0.05 (colour loss 0.028 against 0.032-0.036).
+    mlp_negative_slope: float = 0.05
 
     # --- sampling (the profile may change rays and samples per step) ------------------------------
     rays_per_step: int = 1024
@@ -307,6 +313,8 @@ class MappingConfig:
                      "w_depth_smooth", "w_multiview", "multiview_blur_px", "multiview_min_std"):
             if getattr(self, name) < 0:
                 raise ValueError(f"mapping.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.mlp_negative_slope < 1.0:
+            raise ValueError(f"mapping.mlp_negative_slope must be in [0, 1), got {self.mlp_negative_slope}")
         if not 0.0 < self.lr_decay_factor <= 1.0:
             raise ValueError(f"mapping.lr_decay_factor must be in (0, 1], got {self.lr_decay_factor}")
         if self.pose_after < 0:

@@ -70,6 +70,7 @@ def field_spec_from_config(cfg: MappingConfig) -> FieldSpec:
         color_hidden=cfg.color_hidden,
         semantic_hidden=cfg.semantic_hidden,
         init_sdf=cfg.truncation,
+        negative_slope=cfg.mlp_negative_slope,
     )
 
 

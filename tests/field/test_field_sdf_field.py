@@ -29,6 +29,27 @@ def test_shapes_and_ranges():
     assert sum(isinstance(m, torch.nn.Linear) for m in f.semantic_net) == 3
 
 
+def test_leaky_hidden_units_pass_a_gradient_below_zero():
+    # a ReLU unit pushed below 0 on every input gets no gradient again (dead); a leaky one does
+    from semslam.field.mlp import make_mlp
+
+    for slope, alive in ((0.0, False), (0.05, True)):
+        torch.manual_seed(0)
+        net = make_mlp(4, 8, 2, 3, negative_slope=slope)
+        with torch.no_grad():
+            net[0].bias[0] = -100.0  # unit 0 of the first hidden layer: below 0 on every input
+        net(torch.rand(64, 4)).sum().backward()
+        assert (float(net[0].weight.grad[0].abs().sum()) > 0) == alive
+        assert all(isinstance(m, torch.nn.LeakyReLU if slope else torch.nn.ReLU) for m in net[1:-1:2])
+    with pytest.raises(ValueError, match="negative_slope"):
+        make_mlp(4, 8, 1, 3, negative_slope=1.0)
+    spec = FieldSpec(grid=HashGridSpec(levels=2, log2_table_size=8, base_resolution=4, finest_resolution=8),
+                     sdf_hidden=8, color_hidden=8, semantic_hidden=8, negative_slope=0.05)
+    f = SemanticSDFField(spec, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    assert all(m.negative_slope == 0.05 for net in (f.sdf_net, f.color_net, f.semantic_net)
+               for m in net if isinstance(m, torch.nn.LeakyReLU))
+
+
 def test_initial_sdf_is_free_space():
     f = small_field()
     sdf = f.sdf(torch.rand(1000, 3)).detach()

@@ -193,7 +193,9 @@ def test_a_node_stops_when_its_parent_is_gone(endpoints, monkeypatch):
     node = child.CountingNode("orphan", endpoints, cfg)
     parent = os.getppid()
     assert not node.check_stop()
-    monkeypatch.setattr(os, "getppid", lambda: 1)  # what a re-parented child sees
+    # what a re-parented child sees: another parent (init, or a subreaper; a test run that is
+    # itself an orphan already has init as its parent)
+    monkeypatch.setattr(os, "getppid", lambda: 1 if parent != 1 else 2)
     assert node.check_stop() and node.stop_reason == f"parent process {parent} is gone"
     other = child.CountingNode("embedded", endpoints, cfg)
     other.watch_parent = False

@@ -45,6 +45,10 @@ RGB_ONLY: Dict[str, object] = {
     "sharpness": 20.0,
     "edge_ray_fraction": 0.0,  # depth edges: there is no depth
     "mined_samples": 0,  # mined against the measured depth: there is none
+    # the settings this mode was tuned and measured with (2026-12-24): ReLU MLPs and no final decay
+    # of the rate; the leaky units and the decay were measured with depth only
+    "mlp_negative_slope": 0.0,
+    "lr_final": 1.0,
 }
 
 #: the loss terms that read depth: with ``use_depth: false`` they must be 0

@@ -65,6 +65,9 @@ def test_the_switch_and_its_overlay():
     assert not cfg.use_depth
     assert (cfg.w_depth, cfg.w_sdf, cfg.w_free_space) == (0.0, 0.0, 0.0)
     assert cfg.w_eikonal == RGB_ONLY["w_eikonal"] > 0 and cfg.sharpness == RGB_ONLY["sharpness"]
+    # the network and schedule it was measured with: ReLU and no final decay (the depth mode's differ)
+    assert cfg.mlp_negative_slope == 0.0 and cfg.lr_final >= cfg.lr
+    assert MappingConfig().resolved("cpu").mlp_negative_slope > 0 and MappingConfig().lr_final < MappingConfig().lr
     # with depth nothing changes; a value set explicitly wins over the overlay
     assert MappingConfig().resolved("cpu").w_depth == 1.0
     assert MappingConfig(use_depth=False, w_eikonal=0.3).resolved("cpu").w_eikonal == 0.3

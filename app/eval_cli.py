@@ -206,12 +206,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also score the map again from the run's checkpoints: the held-out renders and, where the "
                         "dataset has an exact mesh, the merged mesh, printed as metrics.json's heldout and mesh "
                         "blocks (and written with --json; metrics.json itself is left as the run wrote it)")
+    p.add_argument("--frames", default=None, type=frame_list, metavar="I,J,...",
+                   help="with --map: render these held-out frames (indices into the sequence, none a keyframe of "
+                        "the run) instead of the run's own choice, so that several runs are scored on the same views")
     return p
+
+
+def frame_list(text: str) -> List[int]:
+    """``--frames``: comma-separated frame indices (``4,34,64``), each once, sorted."""
+    try:
+        out = sorted({int(t) for t in text.split(",") if t.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of frame indices: {text!r}") from None
+    if not out:
+        raise argparse.ArgumentTypeError("names no frame")
+    return out
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.frames is not None and not args.map:
+        parser.error("--frames needs --map (it picks the views the map is rendered at)")
     try:
         run = Path(args.run)
         rows, per_map = evaluate_run(run, args.reference, args.align, args.max_diff, args.delta)
@@ -230,7 +246,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.map:
             from semslam_app.finalize import rescore_map
 
-            blocks = rescore_map(run, per_map, log=lambda line: print(line, file=sys.stderr, flush=True))
+            blocks = rescore_map(run, per_map, log=lambda line: print(line, file=sys.stderr, flush=True),
+                                 frames=args.frames)
             print(json.dumps(blocks, indent=2))
         if args.json:
             # the trajectory rows (a list, as without --map); with --map an object of them and the map's blocks

@@ -9,7 +9,7 @@ import math
 import shutil
 import time
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Tuple
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -118,21 +118,36 @@ class HeldoutPlan(NamedTuple):
     pose_of: Dict[float, np.ndarray]
 
 
-def heldout_plan(rt, run: Path, n_frames: int) -> Optional[HeldoutPlan]:
+def heldout_plan(rt, run: Path, n_frames: int, frames: Optional[Sequence[int]] = None) -> Optional[HeldoutPlan]:
     """Which of the ``n_frames`` the run's held-out evaluation renders (``runtime.heldout_*``), from
-    its frames.txt and trajectory.txt; None when it renders none or the run tracked nothing."""
+    its frames.txt and trajectory.txt; None when it renders none or the run tracked nothing.
+
+    ``frames``: these frame indices instead (``semslam-eval RUN --map --frames``: several runs scored
+    on the same views); a frame that is a keyframe of this run, was not tracked or is not in the
+    sequence is a ``DatasetError`` naming it."""
+    from semslam.errors import DatasetError
     from semslam.eval.trajectory import read_tum
 
-    frames = runfolder.read_frames(run)
+    rows = runfolder.read_frames(run)
     est_p = run / runfolder.TRAJECTORY
-    if rt.heldout_max_frames == 0 or not frames or not est_p.is_file() or est_p.stat().st_size == 0:
+    if (rt.heldout_max_frames == 0 and frames is None) or not rows or not est_p.is_file() \
+            or est_p.stat().st_size == 0:
         return None
     est = read_tum(est_p)
     pose_of = {round(float(t), 6): T for t, T in zip(est.timestamps, est.poses)}
-    tracked = [i for i, t, _, _, _ in frames if round(t, 6) in pose_of]
-    kf = [i for i, _, _, _, is_kf in frames if is_kf]
-    pick = heldout_indices(n_frames, kf, tracked, rt.heldout_every, rt.heldout_max_frames)
-    return HeldoutPlan(pick, {i: (t, m) for i, t, m, _, _ in frames}, pose_of)
+    tracked = [i for i, t, _, _, _ in rows if round(t, 6) in pose_of]
+    kf = [i for i, _, _, _, is_kf in rows if is_kf]
+    if frames is None:
+        pick = heldout_indices(n_frames, kf, tracked, rt.heldout_every, rt.heldout_max_frames)
+    else:
+        pick = sorted({int(i) for i in frames})
+        ok, kfs = set(tracked), set(kf)
+        for i in pick:
+            why = ("is not in the sequence" if not 0 <= i < n_frames else "is a keyframe: it trained the map"
+                   if i in kfs else "was not tracked: it has no pose" if i not in ok else None)
+            if why:
+                raise DatasetError(f"held-out frame {i} of run '{run}' {why}")
+    return HeldoutPlan(pick, {i: (t, m) for i, t, m, _, _ in rows}, pose_of)
 
 
 def trained_networks(cubes: Dict[int, List[Tuple[Cube, Path]]]) -> Dict[int, List[Tuple[Cube, Path]]]:
@@ -189,14 +204,16 @@ def heldout_depth_align(cfg) -> str:
     return "scale" if (not cfg.mapping.use_depth or monocular) else "none"
 
 
-def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Path]]]) -> Optional[Dict[str, object]]:
+def heldout_block(cfg, run: Path, seq, log, cubes: Dict[int, List[Tuple[Cube, Path]]],
+                  frames: Optional[Sequence[int]] = None) -> Optional[Dict[str, object]]:
     """Held-out frames rendered from the networks of their map (``semslam.eval.heldout``): each
     network renders only the pixels whose rays cross its grown cube, at the frame's tracked pose
-    moved into its map's grid frame."""
+    moved into its map's grid frame. ``frames``: these frames, not the run's own choice
+    (``heldout_plan``)."""
     from semslam_app.labels import run_palette
 
     rt = cfg.runtime
-    plan = heldout_plan(rt, run, len(seq))
+    plan = heldout_plan(rt, run, len(seq), frames)
     if plan is None:
         return None
     nets = trained_networks(cubes)
@@ -316,10 +333,12 @@ def workers_block(summaries: Dict[str, dict]) -> Dict[str, Dict[str, object]]:
             if role.startswith("mapper") and isinstance(s, dict)}
 
 
-def rescore_map(run: Path, per_map, log) -> Dict[str, object]:
+def rescore_map(run: Path, per_map, log, frames: Optional[Sequence[int]] = None,
+                mesh: bool = True) -> Dict[str, object]:
     """The ``heldout`` and ``mesh`` blocks of a finished run, computed again from its folder (its
     config, checkpoints and sub-meshes; nothing in it is written): ``semslam-eval RUN --map``.
-    ``per_map``: the run's per-map ATE (``semslam_app.eval_cli.run_ate``)."""
+    ``per_map``: the run's per-map ATE (``semslam_app.eval_cli.run_ate``); ``frames``: the held-out
+    frames to render instead of the run's own; ``mesh=False``: the held-out block alone."""
     from semslam.config.loader import load_config
     from semslam_app.cli import open_configured_dataset
 
@@ -327,11 +346,13 @@ def rescore_map(run: Path, per_map, log) -> Dict[str, object]:
     cfg = load_config(run / runfolder.CONFIG)
     seq = open_configured_dataset(cfg)
     cubes = map_cubes(run, log)
-    meshes = merge_run_meshes(run, cubes, log, export=False, merged_into=runfolder.read_merges(run))
     out: Dict[str, object] = {}
-    h = heldout_block(cfg, run, seq, log, cubes)
+    h = heldout_block(cfg, run, seq, log, cubes, frames)
     if h is not None:
         out["heldout"] = h
+    if not mesh:
+        return out
+    meshes = merge_run_meshes(run, cubes, log, export=False, merged_into=runfolder.read_merges(run))
     # the observed part of the exact mesh, sampled once for the mesh block and the seams
     from semslam.eval.mesh import dataset_reference_points
 

@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --keyframes: the dataset's reference poses (default) or the file's, aligned (SE(3)) "
                         "to the reference")
     p.add_argument("--eval-every", type=int, default=5, help="evaluate every N-th held-out frame (default 5; 1 = all)")
+    p.add_argument("--eval-scale", type=float, default=1.0,
+                   help="render and score the held-out frames at this fraction of the camera's resolution "
+                        "(default 1 = full; 0.25 = the app's runtime.heldout_scale)")
     p.add_argument("--grids", type=int, default=3, help="PNG grids for this many evaluated frames (default 3)")
     p.add_argument("--max-distance", type=float, default=SemanticsConfig.max_distance,
                    help="rendered semantic colours farther than this from every palette colour are unknown "
@@ -158,11 +161,12 @@ def _finite_or_none(x: Optional[float]) -> Optional[float]:
 
 def heldout_metrics(mapper: Mapper, ds, held: List[int], palette: Palette, source, *, has_sem: bool,
                     has_gt_labels: bool, max_distance: float, grids_dir: Optional[Path] = None, grids: int = 0,
-                    progress: bool = False) -> Dict:
+                    progress: bool = False, scale: float = 1.0) -> Dict:
     """The ``heldout`` block: ``held`` frames of ``ds`` rendered by ``mapper`` from their reference
-    pose at full resolution and scored by ``semslam.eval.heldout.evaluate_heldout`` (the app's
-    evaluation), plus ``semantic_input_labels``: the label ``source``'s maps of those frames against
-    the dataset's labels. The first ``grids`` frames get a PNG grid in ``grids_dir``."""
+    pose at ``scale`` times the camera's resolution (1: full) and scored by
+    ``semslam.eval.heldout.evaluate_heldout`` (the app's evaluation), plus ``semantic_input_labels``:
+    the label ``source``'s maps of those frames against the dataset's labels. The first ``grids``
+    frames get a PNG grid in ``grids_dir``."""
     sem_in_acc = SemanticAccumulator()
 
     def frames():
@@ -199,7 +203,7 @@ def heldout_metrics(mapper: Mapper, ds, held: List[int], palette: Palette, sourc
             rows.append([palette.encode(res.semantic), palette.encode(res.labels)])
         write_grid(Path(grids_dir) / f"grid_{res.frame.index:06d}.png", rows)
 
-    block = evaluate_heldout(frames(), lambda fr: [render], ds.intrinsics, 1.0, palette if has_sem else None,
+    block = evaluate_heldout(frames(), lambda fr: [render], ds.intrinsics, scale, palette if has_sem else None,
                              max_distance, on_frame=on_frame,
                              depth_align="none" if mapper.cfg.use_depth else "scale")
     if bar is not None:
@@ -473,7 +477,8 @@ def metrics_block(args, mapper: Mapper, info, train_seconds: float, keyframes: i
             "labels": args.labels, "threads": args.threads, "mesh_voxel_m": args.mesh_voxel,
             "bounds": [np.round(mapper.bounds_min, 4).tolist(), np.round(mapper.bounds_max, 4).tolist()],
             "bounds_from": bounds_from,
-            "heldout_indices": held, "holdout_every": args.holdout_every, "mapping": to_dict(mapper.cfg),
+            "heldout_indices": held, "holdout_every": args.holdout_every, "eval_scale": args.eval_scale,
+            "mapping": to_dict(mapper.cfg),
             "class_names": list(class_names) if class_names is not None else None,
         },
     }
@@ -489,6 +494,8 @@ def run(args) -> Dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     if args.keyframe_every < 1 or args.eval_every < 1:
         raise SemslamError("--keyframe-every and --eval-every must be >= 1")
+    if not 0.0 < args.eval_scale <= 1.0:
+        raise SemslamError(f"--eval-scale must be in (0, 1], got {args.eval_scale}")
     configure_cpu(args.threads)
     cfg = mapping_config(args)  # config errors before any data is read
     ds = open_posed_dataset(args)
@@ -525,7 +532,8 @@ def run(args) -> Dict:
     info = save_map(scene.mapper, out_dir, train_seconds)
     heldout = heldout_metrics(scene.mapper, ds, held, labels.palette, labels.source, has_sem=scene.has_sem,
                               has_gt_labels=labels.has_gt_labels, max_distance=args.max_distance,
-                              grids_dir=out_dir, grids=args.grids, progress=_shows_progress(args))
+                              grids_dir=out_dir, grids=args.grids, progress=_shows_progress(args),
+                              scale=args.eval_scale)
     mesh = write_meshes(scene, ds.intrinsics, labels.palette, args.mesh_voxel, out_dir)
     if getattr(ds, "mesh_path", None) is not None:
         _log("mesh metrics against the observed part of the reference mesh...")

@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from semslam.data.frame import RGBDFrame
+from semslam.errors import DatasetError
 from semslam.geometry import Intrinsics, make_T, transform_points
 from semslam.keyframes.atlas import merged_root
 from semslam.keyframes.cube import Cube
@@ -189,6 +190,17 @@ def test_one_map_gives_the_same_heldout_figures_through_the_app_and_map_offline(
     assert tool["semantic_input_labels"]["miou"] == pytest.approx(100.0)
     progress = [line.split(",")[0] for line in lines if "/3 frames" in line]
     assert progress == ["held-out 1/3 frames", "held-out 2/3 frames", "held-out 3/3 frames"]
+    # views named by the caller (`semslam-eval --map --frames`: runs scored on the same views); the
+    # figures of a frame do not depend on the company it is scored in
+    mine = heldout_block(app_cfg, run, seq, lines.append, map_cubes(run, lines.append), frames=[held[1], held[0]])
+    assert mine["frame_indices"] == sorted(held[:2]) and mine["frames"] == 2
+    one = heldout_block(app_cfg, run, seq, lines.append, map_cubes(run, lines.append), frames=[held[0]])
+    two = heldout_block(app_cfg, run, seq, lines.append, map_cubes(run, lines.append), frames=[held[1]])
+    assert mine["psnr_db"] == pytest.approx((one["psnr_db"] + two["psnr_db"]) / 2, rel=1e-6)
+    with pytest.raises(DatasetError, match=f"held-out frame {keyframes[1]} of run .* is a keyframe"):
+        heldout_block(app_cfg, run, seq, lines.append, map_cubes(run, lines.append), frames=[held[0], keyframes[1]])
+    with pytest.raises(DatasetError, match=f"held-out frame {len(seq)} of run .* is not in the sequence"):
+        heldout_block(app_cfg, run, seq, lines.append, map_cubes(run, lines.append), frames=[len(seq)])
 
 
 def test_a_merged_maps_meshes_join_the_survivors_in_mesh_ply(tmp_path):

@@ -192,6 +192,14 @@ def test_semslam_eval_errors(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path / "r")])
     assert "reference trajectory" in capsys.readouterr().err
+    # --frames picks the views of --map's renders: alone, or not a list of indices, it is refused
+    for bad in (["--frames", "4,9"], ["--map", "--frames", "4,x"], ["--map", "--frames", ","]):
+        with pytest.raises(SystemExit) as e:
+            main([str(tmp_path / "r"), *bad])
+        assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--frames needs --map" in err and "not a comma-separated list of frame indices: '4,x'" in err
+    assert "names no frame" in err
 
 
 def test_map_ids_at_nearest_frame_and_per_map_ate():

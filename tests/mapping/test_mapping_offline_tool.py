@@ -46,6 +46,14 @@ def test_map_offline_writes_every_output(tmp_path, map_offline):
     assert m2["train"]["from_checkpoint"] == str(out / "checkpoint.pt")
     assert m2["heldout"]["depth_l1_cm"] == pytest.approx(m["heldout"]["depth_l1_cm"], rel=1e-3)
     assert m2["heldout"]["semantic"]["miou"] == pytest.approx(m["heldout"]["semantic"]["miou"], abs=0.5)
+    # --eval-scale: the same map scored at half the resolution (the app's protocol is a quarter)
+    half = tmp_path / "half"
+    assert tool.main(["--dataset", "synthetic/small", "--output", str(half), "--from-checkpoint",
+                      str(out / "checkpoint.pt"), "--eval-every", "25", "--grids", "0", "--mesh-voxel", "0.1",
+                      "--no-progress", "--labels", "inconsistent", "--eval-scale", "0.5"]) == 0
+    m3 = json.loads((half / "metrics.json").read_text())
+    assert m3["heldout"]["resolution"] == [r // 2 for r in m["heldout"]["resolution"]]
+    assert m3["run"]["eval_scale"] == 0.5 and m3["heldout"]["frames"] == h["frames"]
     # a checkpoint of another network size is a one-line error
     rc = tool.main(
         [
@@ -74,3 +82,7 @@ def test_map_offline_bad_input_is_one_line(tmp_path, capsys, map_offline):
     )
     assert rc == 2
     assert "unknown config key 'mapping.nokey'" in capsys.readouterr().err
+    rc = tool.main(["--dataset", "synthetic/small", "--output", str(tmp_path / "z"), "--eval-scale", "1.5",
+                    "--no-progress"])
+    assert rc == 2
+    assert "--eval-scale must be in (0, 1], got 1.5" in capsys.readouterr().err

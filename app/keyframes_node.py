@@ -31,7 +31,7 @@ from typing import Dict, List, Optional, Set, Tuple
 
 import numpy as np
 
-from semslam.geometry import Intrinsics
+from semslam.geometry import Intrinsics, invert_T, transform_points
 from semslam.ipc.arrays import to_array
 from semslam.ipc.keyframe_store import keyframe_arrays
 from semslam.ipc.messages import (
@@ -194,6 +194,8 @@ class KeyframesNode(AppNode):
         self._take_turns()
         for wk, ids in sorted(routing.removed.items()):
             self._to_worker(wk, KeyframeRemovedMsg(keyframe_ids=ids, map_id=wk[0]))
+        for wk, T in sorted(routing.reanchored.items()):
+            self._reanchored(wk, T)
         for wk, ids in sorted(routing.updated.items()):
             cube = self.core.cube(*wk)
             self._to_worker(wk, PoseUpdatesMsg(map_id=wk[0], poses={
@@ -210,6 +212,19 @@ class KeyframesNode(AppNode):
                 # waiting for its map's grid (its budget is given when the grid is placed), or no live
                 # worker owes it anything: the tracker need not wait
                 self._ack([new_kf])
+
+    def _reanchored(self, wk: WorkerKey, T_new_old: np.ndarray) -> None:
+        """A pose update moved ``wk``'s cube with its keyframes: the worker takes its moved cube (a
+        parked or reviving one gets it in its start spec), the viewer its box."""
+        self._to_worker(wk, AssignMsg(map_id=wk[0], subspace=key_id(wk[1]), keyframe_ids=self.core.keyframes_of(*wk),
+                                      cube=self.core.cube(*wk).to_dict()))
+        if self._role(wk) in self.described:
+            self._publish_cube(wk)
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(T_new_old[:3, :3]) - 1) / 2, -1, 1))))
+        centre = self.core.cube(*wk).local_to_map(np.zeros((1, 3)))[0]
+        before = transform_points(invert_T(T_new_old), centre[None])[0]
+        self._log(f"pose update: {self._role(wk)} moved with its keyframes: its centre by "
+                  f"{np.linalg.norm(centre - before) * 100:.1f} cm, {angle:.2f} deg")
 
     def _take_turns(self) -> None:
         to_park, to_unpark = self.turns.turns()

@@ -184,8 +184,9 @@ class MapperNode(AppNode):
                     m.remove_keyframe(k)
                     self.sched.on_removed()
         elif isinstance(msg, AssignMsg) and msg.cube:
-            # its map was merged into another: the same network and grid-frame poses, its grid frame
-            # moved (``Cube.reanchored``): meshes and worker.json go out in the new map frame
+            # its map was merged into another, or a loop closure moved its keyframes together: the
+            # same network and grid-frame poses, its grid frame moved (``Cube.reanchored``): meshes
+            # and worker.json go out in the new map frame
             self.cube = Cube.from_dict(msg.cube)
             self._write_state()
         elif isinstance(msg, AssignMsg) and msg.full:

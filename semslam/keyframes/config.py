@@ -34,6 +34,10 @@ class KeyframesConfig:
     - ``final_cubes``: ``auto`` at the end of the stream also places a cube for surface outside
       every cube below ``min_share`` (at least 0.5 m^2 of it in one lattice cell): the last views
       of a short run must not fall outside the map (``MapGrid.close_stream``).
+    - ``reanchor_min_move_m`` / ``reanchor_max_residual``: a pose update (a loop closure) that moves
+      a cube's keyframes by more than ``reanchor_min_move_m`` on average, and that one rigid motion
+      explains to within ``reanchor_max_residual`` of that move, moves the cube (its grid frame, its
+      network's surface) with them (``KeyframeManagerCore.reanchor_cubes``); 0 turns it off.
     """
 
     subspace_size: float = 5.0
@@ -47,6 +51,8 @@ class KeyframesConfig:
     min_share: float = 0.05
     keyframe_share: float = 0.02
     final_cubes: bool = True
+    reanchor_min_move_m: float = 0.01
+    reanchor_max_residual: float = 0.5
 
     def __post_init__(self) -> None:
         if not self.subspace_size > 0:
@@ -65,6 +71,9 @@ class KeyframesConfig:
                 raise ConfigError(f"keyframes.cubes[{i}] must be [x, y, z], got {list(c)}")
         if self.placement_keyframes < 1:
             raise ConfigError(f"keyframes.placement_keyframes must be >= 1, got {self.placement_keyframes}")
+        if self.reanchor_min_move_m < 0 or self.reanchor_max_residual < 0:
+            raise ConfigError("keyframes.reanchor_min_move_m and keyframes.reanchor_max_residual must be >= 0, got "
+                              f"{self.reanchor_min_move_m}, {self.reanchor_max_residual}")
         for name in ("min_share", "keyframe_share"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ConfigError(f"keyframes.{name} must be in [0, 1), got {getattr(self, name)}")

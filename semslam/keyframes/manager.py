@@ -107,6 +107,9 @@ class Routing:
     - ``nearest``: keyframes that saw nothing inside any cube and went to the nearest one.
     - ``backfilled``: earlier keyframes given to a cube placed after them (also in ``added``): their
       budget for that network is still owed, since they bought theirs before it existed.
+    - ``reanchored``: workers whose cube a pose update moved rigidly with its keyframes
+      (``KeyframeManagerCore.update_poses``): ``T_new_old (4, 4)`` in the map frame each; send the
+      worker its moved cube (its network and grid-frame poses stay).
     """
 
     added: Dict[WorkerKey, List[int]] = field(default_factory=dict)
@@ -118,6 +121,7 @@ class Routing:
     deferred: List[int] = field(default_factory=list)
     nearest: List[int] = field(default_factory=list)
     backfilled: Dict[WorkerKey, List[int]] = field(default_factory=dict)
+    reanchored: Dict[WorkerKey, np.ndarray] = field(default_factory=dict)
 
     def merge(self, other: "Routing") -> "Routing":
         """Append ``other``'s entries to this routing (in place) and return it."""
@@ -130,6 +134,8 @@ class Routing:
         self.unknown.extend(other.unknown)
         self.deferred.extend(other.deferred)
         self.nearest.extend(other.nearest)
+        for wk, T in other.reanchored.items():  # moved twice: the second motion after the first
+            self.reanchored[wk] = T @ self.reanchored[wk] if wk in self.reanchored else T
         return self
 
     @property
@@ -315,9 +321,19 @@ class KeyframeManagerCore:
                 self._assign(info, key, kf_id, routing)
                 _add(routing.backfilled, (map_id, key), kf_id)
 
-    def update_poses(self, updates: Mapping[int, np.ndarray]) -> Routing:
-        """Apply new poses ``{kf id: (4, 4) T_world_cam}`` and re-assign the moved keyframes."""
+    def update_poses(self, updates: Mapping[int, np.ndarray], reanchor: bool = True) -> Routing:
+        """Apply new poses ``{kf id: (4, 4) T_world_cam}`` and re-assign the moved keyframes.
+
+        ``reanchor``: first, a cube whose keyframes the update moves together (a loop closure
+        bending the drifted part of the trajectory back) is moved with them (``reanchor_cubes``),
+        so its network's surface follows its keyframes and only what no rigid motion explains is
+        left for it to re-learn."""
+        for kf_id in updates:  # one message: every pose checked before any is applied
+            if kf_id in self._keyframes:
+                check_rigid(updates[kf_id], f"pose update of keyframe {kf_id}")
         routing = Routing()
+        if reanchor:
+            routing.reanchored = self.reanchor_cubes(updates)
         for kf_id in sorted(updates):
             rec = self._keyframes.get(kf_id)
             if rec is None:
@@ -345,6 +361,44 @@ class KeyframeManagerCore:
                 self._assign(info, key, kf_id, routing)
             rec.subspaces = new
         return routing
+
+    def reanchor_cubes(self, updates: Mapping[int, np.ndarray]) -> Dict[WorkerKey, np.ndarray]:
+        """Move each placed cube whose keyframes ``updates`` moves together by the one rigid motion
+        that best explains it (``semslam.geometry.rigid_motion`` over all the cube's keyframes, the
+        ones not in ``updates`` staying put); returns ``{(map id, key): T_new_old}`` of those moved.
+
+        A cube moves when its keyframes' camera centres move by more than
+        ``keyframes.reanchor_min_move_m`` on average and the rigid motion leaves at most
+        ``keyframes.reanchor_max_residual`` of that (a cube half of whose keyframes stay while the
+        rest move, as where a loop closes, is left alone). A network learnt at drifted poses holds
+        its surface where they put it; moved with its keyframes it keeps that surface in place
+        relative to them instead of learning it again at the corrected poses."""
+        from semslam.geometry import rigid_motion
+
+        cfg = self.config
+        out: Dict[WorkerKey, np.ndarray] = {}
+        if cfg.reanchor_max_residual <= 0:
+            return out
+        for map_id, info in sorted(self.atlas.maps.items()):
+            grid = self._grids.get(map_id)
+            if grid is None or not grid.placed:
+                continue
+            for key in sorted_keys(info.subspaces):
+                ids = sorted(k for k in info.subspaces[key] if k in self._keyframes)
+                if len(ids) < 3 or not any(k in updates for k in ids) or key not in grid.cubes:
+                    continue
+                before = np.stack([self._keyframes[k].T_world_cam for k in ids])
+                after = np.stack([np.asarray(updates[k], np.float64) if k in updates else before[i]
+                                  for i, k in enumerate(ids)])
+                shift = float(np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1).mean())
+                if shift < cfg.reanchor_min_move_m:
+                    continue
+                T, res_m, _ = rigid_motion(before, after)
+                if float(res_m.mean()) > cfg.reanchor_max_residual * shift:
+                    continue
+                grid.cubes[key] = grid.cubes[key].reanchored(T)
+                out[(map_id, key)] = T
+        return out
 
     def remove_keyframe(self, kf_id: int) -> Routing:
         """Forget keyframe ``kf_id`` (culled by the tracker); its workers are told."""
@@ -417,7 +471,8 @@ class KeyframeManagerCore:
                 if k not in poses:  # not re-listed: it moved with its map
                     self._keyframes[k].T_world_cam = T @ self._keyframes[k].T_world_cam
         change = self.atlas.merge(absorbed, into)
-        routing = self.update_poses({k: v for k, v in poses.items() if k in self._keyframes})
+        # the absorbed grid moved as one above; the welding window's corrections are pose updates
+        routing = self.update_poses({k: v for k, v in poses.items() if k in self._keyframes}, reanchor=False)
         rigid = {}
         for m in moved_maps:
             for wk in self.atlas.workers(m):

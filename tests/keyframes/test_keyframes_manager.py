@@ -214,3 +214,52 @@ def test_config_validation():
     for bad in ({"subspace_size": 0}, {"near": 5.0, "far": 1.0}, {"stride": 0}, {"margin": 3.0}):
         with pytest.raises(ConfigError):
             from_dict(KeyframesConfig, bad)
+
+
+def test_a_pose_update_that_moves_a_cubes_keyframes_together_moves_the_cube():
+    """A loop closure bends a drifted stretch back: a cube whose keyframes all moved by one rigid
+    motion moves with them, so in its grid frame (its network's) they did not move; a cube whose
+    keyframes moved apart, or barely, stays where it is."""
+    from scipy.spatial.transform import Rotation
+
+    wk = (0, (0, 0, 0))
+    # five keyframes looking along +x at a surface 1 m ahead: all in cube (0, 0, 0)
+    poses = np.stack([_at(1.0 + 0.3 * i, 2.0 + 0.2 * (i % 2), 2.5 - 0.1 * i) for i in range(5)])
+
+    def core(**cfg):
+        m = KeyframeManagerCore(dataclasses.replace(CFG, **cfg))
+        for i, T in enumerate(poses):
+            m.add_keyframe(i, 0, float(i), T, NARROW, _depth(1.0))
+        assert m.workers() == [wk]
+        return m
+
+    T = make_T(Rotation.from_euler("z", 0.6, degrees=True).as_matrix(), [0.02, -0.01, 0.015])
+    m = core()
+    before = m.cube(*wk)
+    r = m.update_poses({i: T @ P for i, P in enumerate(poses)})
+    assert list(r.reanchored) == [wk] and r.updated == {wk: [0, 1, 2, 3, 4]}
+    np.testing.assert_allclose(r.reanchored[wk], T, atol=1e-9)
+    after = m.cube(*wk)
+    np.testing.assert_allclose(after.center, before.center)
+    for P in poses:  # the worker is sent the same grid-frame poses: its network need not move
+        np.testing.assert_allclose(after.pose_to_grid(T @ P), before.pose_to_grid(P), atol=1e-9)
+
+    # two of the five moved by 5 cm, three stayed (where a loop closes): no one motion explains it
+    m = core()
+    moved = {i: make_T(R_LOOK_X, poses[i][:3, 3] + [0.0, 0.05, 0.0]) for i in (3, 4)}
+    r = m.update_poses(moved)
+    assert not r.reanchored and r.updated == {wk: [3, 4]}
+    np.testing.assert_allclose(m.cube(*wk).T_map_grid, before.T_map_grid)
+    # a rigid move of 5 mm (local bundle adjustment): below keyframes.reanchor_min_move_m
+    small = make_T(np.eye(3), [0.005, 0.0, 0.0])
+    assert not core().update_poses({i: small @ P for i, P in enumerate(poses)}).reanchored
+    # turned off, and a bad setting
+    assert not core(reanchor_max_residual=0.0).update_poses({i: T @ P for i, P in enumerate(poses)}).reanchored
+    with pytest.raises(ConfigError, match="reanchor_min_move_m"):
+        KeyframesConfig(reanchor_min_move_m=-1.0)
+    # a bad pose anywhere in the message: nothing is applied, no cube moves
+    m = core()
+    with pytest.raises(DatasetError, match="keyframe 4"):
+        m.update_poses({**{i: T @ P for i, P in enumerate(poses[:4])}, 4: np.ones((4, 4))})
+    np.testing.assert_allclose(m.cube(*wk).T_map_grid, before.T_map_grid)
+    np.testing.assert_allclose(m.keyframe(0).T_world_cam, poses[0])

@@ -31,7 +31,7 @@ from typing import Dict, List, Optional, Set, Tuple
 
 import numpy as np
 
-from semslam.geometry import Intrinsics, invert_T, transform_points
+from semslam.geometry import Intrinsics, invert_T, rotation_angle_deg, transform_points
 from semslam.ipc.arrays import to_array
 from semslam.ipc.keyframe_store import keyframe_arrays
 from semslam.ipc.messages import (
@@ -213,14 +213,19 @@ class KeyframesNode(AppNode):
                 # worker owes it anything: the tracker need not wait
                 self._ack([new_kf])
 
-    def _reanchored(self, wk: WorkerKey, T_new_old: np.ndarray) -> None:
-        """A pose update moved ``wk``'s cube with its keyframes: the worker takes its moved cube (a
-        parked or reviving one gets it in its start spec), the viewer its box."""
+    def _send_cube(self, wk: WorkerKey) -> None:
+        """``wk``'s cube moved (a merge, or a pose update that moved its keyframes together): a live
+        worker takes it now, a parked or reviving one gets it in its start spec; the viewer its box
+        (a worker not started yet has none)."""
         self._to_worker(wk, AssignMsg(map_id=wk[0], subspace=key_id(wk[1]), keyframe_ids=self.core.keyframes_of(*wk),
                                       cube=self.core.cube(*wk).to_dict()))
         if self._role(wk) in self.described:
             self._publish_cube(wk)
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(T_new_old[:3, :3]) - 1) / 2, -1, 1))))
+
+    def _reanchored(self, wk: WorkerKey, T_new_old: np.ndarray) -> None:
+        """A pose update moved ``wk``'s cube with its keyframes by ``T_new_old``: sent and logged."""
+        self._send_cube(wk)
+        angle = float(rotation_angle_deg(T_new_old[:3, :3]))
         centre = self.core.cube(*wk).local_to_map(np.zeros((1, 3)))[0]
         before = transform_points(invert_T(T_new_old), centre[None])[0]
         self._log(f"pose update: {self._role(wk)} moved with its keyframes: its centre by "
@@ -260,14 +265,10 @@ class KeyframesNode(AppNode):
         for wk in res.change.start_workers:
             self._revive(wk)
         for wk in sorted(res.rigid):
-            # a live worker takes its moved cube now; a parked or reviving one gets it in its start spec
-            self._to_worker(wk, AssignMsg(map_id=wk[0], subspace=key_id(wk[1]),
-                                          keyframe_ids=self.core.keyframes_of(*wk), cube=self.core.cube(*wk).to_dict()))
-            if self._role(wk) in self.described:  # its box moves with its map (a worker not started yet has none)
-                self._publish_cube(wk)
+            self._send_cube(wk)
         self._route(res.routing)
         t = res.T_new_old[:3, 3]
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(res.T_new_old[:3, :3]) - 1) / 2, -1, 1))))
+        angle = float(rotation_angle_deg(res.T_new_old[:3, :3]))
         moved = [self._role(wk) for wk, r in sorted(res.rigid.items()) if r]
         other = [self._role(wk) for wk, r in sorted(res.rigid.items()) if not r]
         self._log(f"map {msg.from_map} merged into map {msg.map_id} at frame {msg.frame_index}: {res.keyframes} "

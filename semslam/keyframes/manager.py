@@ -328,18 +328,15 @@ class KeyframeManagerCore:
         bending the drifted part of the trajectory back) is moved with them (``reanchor_cubes``),
         so its network's surface follows its keyframes and only what no rigid motion explains is
         left for it to re-learn."""
-        for kf_id in updates:  # one message: every pose checked before any is applied
-            if kf_id in self._keyframes:
-                check_rigid(updates[kf_id], f"pose update of keyframe {kf_id}")
-        routing = Routing()
+        # one message: every pose checked before any is applied
+        checked = {k: check_rigid(T, f"pose update of keyframe {k}") for k, T in updates.items()
+                   if k in self._keyframes}
+        routing = Routing(unknown=sorted(k for k in updates if k not in checked))
         if reanchor:
-            routing.reanchored = self.reanchor_cubes(updates)
-        for kf_id in sorted(updates):
-            rec = self._keyframes.get(kf_id)
-            if rec is None:
-                routing.unknown.append(kf_id)
-                continue
-            rec.T_world_cam = check_rigid(updates[kf_id], f"pose update of keyframe {kf_id}")
+            routing.reanchored = self.reanchor_cubes(checked)
+        for kf_id in sorted(checked):
+            rec = self._keyframes[kf_id]
+            rec.T_world_cam = checked[kf_id]
             grid = self.grid(rec.map_id)
             if not grid.placed:  # still waiting for placement: only its recorded surface moves
                 for p in grid.pending:
@@ -363,9 +360,10 @@ class KeyframeManagerCore:
         return routing
 
     def reanchor_cubes(self, updates: Mapping[int, np.ndarray]) -> Dict[WorkerKey, np.ndarray]:
-        """Move each placed cube whose keyframes ``updates`` moves together by the one rigid motion
-        that best explains it (``semslam.geometry.rigid_motion`` over all the cube's keyframes, the
-        ones not in ``updates`` staying put); returns ``{(map id, key): T_new_old}`` of those moved.
+        """Move each placed cube whose keyframes ``updates`` (checked rigid poses) moves together by
+        the one rigid motion that best explains it (``semslam.geometry.rigid_motion`` over all the
+        cube's keyframes, the ones not in ``updates`` staying put); returns ``{(map id, key):
+        T_new_old}`` of those moved.
 
         A cube moves when its keyframes' camera centres move by more than
         ``keyframes.reanchor_min_move_m`` on average and the rigid motion leaves at most
@@ -388,8 +386,7 @@ class KeyframeManagerCore:
                 if len(ids) < 3 or not any(k in updates for k in ids) or key not in grid.cubes:
                     continue
                 before = np.stack([self._keyframes[k].T_world_cam for k in ids])
-                after = np.stack([np.asarray(updates[k], np.float64) if k in updates else before[i]
-                                  for i, k in enumerate(ids)])
+                after = np.stack([updates[k] if k in updates else before[i] for i, k in enumerate(ids)])
                 shift = float(np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1).mean())
                 if shift < cfg.reanchor_min_move_m:
                     continue

@@ -172,6 +172,21 @@ class KeyframesNode(AppNode):
                 out.setdefault((k, wk), backfill_budget(per_kf, self.core.keyframe(k).shares.get(wk[1], 0.0)))
         return out
 
+    def _relearn_budgets(self, routing: Routing) -> Dict[Tuple[int, WorkerKey], int]:
+        """Iterations each live worker owes again on the keyframes a pose update moved in its frame
+        (``routing.moved``): their pixels' part of ``runtime.iterations_per_moved_keyframe``; none
+        on a keyframe whose budget there is still owed (it is learnt at its new pose anyway)."""
+        per = self.cfg.runtime.iterations_per_moved_keyframe
+        out: Dict[Tuple[int, WorkerKey], int] = {}
+        for wk, ids in routing.moved.items():
+            role = self._role(wk)
+            if per <= 0 or role in self.retired:
+                continue
+            for k in ids:
+                if (k, role) not in self.assigned:
+                    out[(k, wk)] = backfill_budget(per, self.core.keyframe(k).shares.get(wk[1], 0.0))
+        return out
+
     def _route(self, routing: Routing, new_kf: Optional[int] = None) -> None:
         """Send what ``routing`` says to the workers; ``new_kf``: the keyframe the tracker just gave
         (lossless: acknowledged once every live worker spent its share on it)."""
@@ -187,9 +202,14 @@ class KeyframesNode(AppNode):
             self._log(f"map {wk[0]}: subspace {key_id(wk[1])} placed after {len(ids)} keyframes that see it: "
                       "they go to it too")
         budgets = self._budgets(routing)
-        for (k, wk), n in budgets.items():
+        relearn = self._relearn_budgets(routing)
+        for (k, wk), n in list(budgets.items()) + list(relearn.items()):
             self.assigned[(k, self._role(wk))] = n
             self.turns.owe(self._role(wk), n)
+        for wk in sorted({wk for _, wk in relearn}):
+            ks = [k for k, w in relearn if w == wk]
+            self._log(f"pose update: {len(ks)} keyframe(s) of {self._role(wk)} moved in its frame: "
+                      f"{sum(relearn[(k, wk)] for k in ks)} iterations owed on them again")
         # turns first: a worker must know whether it trains before the keyframe it trains on arrives
         self._take_turns()
         for wk, ids in sorted(routing.removed.items()):
@@ -199,7 +219,8 @@ class KeyframesNode(AppNode):
         for wk, ids in sorted(routing.updated.items()):
             cube = self.core.cube(*wk)
             self._to_worker(wk, PoseUpdatesMsg(map_id=wk[0], poses={
-                k: cube.pose_to_grid(self.core.keyframe(k).T_world_cam) for k in ids}))
+                k: cube.pose_to_grid(self.core.keyframe(k).T_world_cam) for k in ids},
+                iterations={k: relearn[(k, wk)] for k in ids if (k, wk) in relearn}))
         for wk, ids in sorted(routing.added.items()):
             for k in ids:
                 self._to_worker(wk, self._keyframe_for(k, wk, budgets.get((k, wk), 0)))

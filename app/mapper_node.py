@@ -177,6 +177,10 @@ class MapperNode(AppNode):
             for k, T in msg.poses.items():
                 if k in m.keyframe_ids:
                     m.update_pose(k, T)
+            acks = []
+            for k, n in sorted(msg.iterations.items()):
+                acks += self.sched.owe_again(k, n, held=k in m.keyframe_ids)
+            self._ack(acks)
         elif isinstance(msg, KeyframeRemovedMsg):
             for k in msg.keyframe_ids:
                 self.cull_depths.pop(k, None)

@@ -14,6 +14,9 @@ class RuntimeConfig:
     mapping. Without it the source runs as fast as tracking goes (lossless backpressure): each
     keyframe buys ``iterations_per_keyframe`` iterations, split over the networks it feeds in
     proportion to its pixels in each, and the tracker hands over the next keyframe once they ran.
+    A keyframe that a pose update (a loop closure) moved in a network's frame
+    (``keyframes.relearn_min_move_m``) buys ``iterations_per_moved_keyframe`` again, split the
+    same way (0: nothing): its network learns what it sees at the corrected pose.
     At the end ``final_iterations`` more are split over the networks: ``1 - final_balance`` of them
     in proportion to their keyframes, the rest to those furthest behind in iterations per keyframe
     (``semslam.keyframes.grid.final_split``). With ``idle_training`` a worker owed nothing trains on
@@ -55,6 +58,7 @@ class RuntimeConfig:
     realtime: bool = False
     # the Quick-start run's budget (the README's Budgets paragraph says what it buys)
     iterations_per_keyframe: int = 50
+    iterations_per_moved_keyframe: int = 50
     final_iterations: int = 3000
     final_balance: float = 0.5
     idle_training: bool = True
@@ -95,7 +99,7 @@ class RuntimeConfig:
         return None
 
     def __post_init__(self) -> None:
-        for name in ("iterations_per_keyframe", "final_iterations", "max_restarts"):
+        for name in ("iterations_per_keyframe", "iterations_per_moved_keyframe", "final_iterations", "max_restarts"):
             if getattr(self, name) < 0:
                 raise ValueError(f"runtime.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("max_training_workers", "viewer_frame_every", "heldout_every"):

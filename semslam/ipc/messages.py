@@ -152,16 +152,24 @@ class KeyframeMsg(Message):
 @register
 @dataclass
 class PoseUpdatesMsg(Message):
-    """tracker -> manager -> workers: new poses of keyframes of map ``map_id`` (local BA, loop closing)."""
+    """tracker -> manager -> workers: new poses of keyframes of map ``map_id`` (local BA, loop closing).
+
+    ``iterations`` (manager -> worker): keyframe id -> the iterations this worker owes it again,
+    for the keyframes the update moved in its network's frame (``Routing.moved``)."""
 
     KIND: ClassVar[str] = "pose_updates"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     map_id: int
     poses: Dict[int, np.ndarray] = field(default_factory=dict)
+    iterations: Dict[int, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.poses = {int(k): _pose(v, f"pose update of keyframe {k}", optional=False) for k, v in self.poses.items()}
+        self.iterations = {int(k): int(n) for k, n in self.iterations.items()}
+        unknown = sorted(set(self.iterations) - set(self.poses))
+        if unknown:
+            raise ProtocolError(f"pose update owes iterations on keyframes without a new pose: {unknown}")
 
 
 @register

@@ -38,6 +38,9 @@ class KeyframesConfig:
       a cube's keyframes by more than ``reanchor_min_move_m`` on average, and that one rigid motion
       explains to within ``reanchor_max_residual`` of that move, moves the cube (its grid frame, its
       network's surface) with them (``KeyframeManagerCore.reanchor_cubes``); 0 turns it off.
+    - ``relearn_min_move_m``: a keyframe whose seen surface a pose update still moves by at least
+      this much (mean, in its cube's grid frame, after any re-anchoring) is ``moved`` there: its
+      network is owed ``runtime.iterations_per_moved_keyframe`` on it again; 0 turns it off.
     """
 
     subspace_size: float = 5.0
@@ -53,6 +56,7 @@ class KeyframesConfig:
     final_cubes: bool = True
     reanchor_min_move_m: float = 0.01
     reanchor_max_residual: float = 0.5
+    relearn_min_move_m: float = 0.01
 
     def __post_init__(self) -> None:
         if not self.subspace_size > 0:
@@ -71,6 +75,8 @@ class KeyframesConfig:
                 raise ConfigError(f"keyframes.cubes[{i}] must be [x, y, z], got {list(c)}")
         if self.placement_keyframes < 1:
             raise ConfigError(f"keyframes.placement_keyframes must be >= 1, got {self.placement_keyframes}")
+        if self.relearn_min_move_m < 0:
+            raise ConfigError(f"keyframes.relearn_min_move_m must be >= 0, got {self.relearn_min_move_m}")
         if self.reanchor_min_move_m < 0 or self.reanchor_max_residual < 0:
             raise ConfigError("keyframes.reanchor_min_move_m and keyframes.reanchor_max_residual must be >= 0, got "
                               f"{self.reanchor_min_move_m}, {self.reanchor_max_residual}")

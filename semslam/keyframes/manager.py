@@ -110,6 +110,9 @@ class Routing:
     - ``reanchored``: workers whose cube a pose update moved rigidly with its keyframes
       (``KeyframeManagerCore.update_poses``): ``T_new_old (4, 4)`` in the map frame each; send the
       worker its moved cube (its network and grid-frame poses stay).
+    - ``moved``: keyframes of ``updated`` whose seen surface moved in that worker's grid frame by at
+      least ``keyframes.relearn_min_move_m`` (on average): what its network learnt from them sits
+      where they no longer put it, so they are owed a budget again.
     """
 
     added: Dict[WorkerKey, List[int]] = field(default_factory=dict)
@@ -122,11 +125,12 @@ class Routing:
     nearest: List[int] = field(default_factory=list)
     backfilled: Dict[WorkerKey, List[int]] = field(default_factory=dict)
     reanchored: Dict[WorkerKey, np.ndarray] = field(default_factory=dict)
+    moved: Dict[WorkerKey, List[int]] = field(default_factory=dict)
 
     def merge(self, other: "Routing") -> "Routing":
         """Append ``other``'s entries to this routing (in place) and return it."""
         for mine, theirs in ((self.added, other.added), (self.updated, other.updated), (self.removed, other.removed),
-                             (self.backfilled, other.backfilled)):
+                             (self.backfilled, other.backfilled), (self.moved, other.moved)):
             for wk, ids in theirs.items():
                 mine.setdefault(wk, []).extend(ids)
         self.start_workers.extend(w for w in other.start_workers if w not in self.start_workers)
@@ -327,15 +331,18 @@ class KeyframeManagerCore:
         ``reanchor``: first, a cube whose keyframes the update moves together (a loop closure
         bending the drifted part of the trajectory back) is moved with them (``reanchor_cubes``),
         so its network's surface follows its keyframes and only what no rigid motion explains is
-        left for it to re-learn."""
+        left for it to re-learn; the keyframes whose surface still moves in a cube's frame are
+        ``moved`` there."""
         # one message: every pose checked before any is applied
         checked = {k: check_rigid(T, f"pose update of keyframe {k}") for k, T in updates.items()
                    if k in self._keyframes}
         routing = Routing(unknown=sorted(k for k in updates if k not in checked))
+        cubes_before = {m: dict(g.cubes) for m, g in self._grids.items()}
         if reanchor:
             routing.reanchored = self.reanchor_cubes(checked)
         for kf_id in sorted(checked):
             rec = self._keyframes[kf_id]
+            T_before = rec.T_world_cam
             rec.T_world_cam = checked[kf_id]
             grid = self.grid(rec.map_id)
             if not grid.placed:  # still waiting for placement: only its recorded surface moves
@@ -351,6 +358,13 @@ class KeyframeManagerCore:
             info = self.atlas.map(rec.map_id)
             for key in sorted_keys(old & new):
                 _add(routing.updated, (rec.map_id, key), kf_id)
+                before, after = cubes_before[rec.map_id].get(key), grid.cubes.get(key)
+                if before is not None and after is not None and self.config.relearn_min_move_m > 0:
+                    ends = rec.ends_cam if rec.has_depth and len(rec.ends_cam) else np.zeros((1, 3))
+                    shift = np.linalg.norm(transform_points(after.pose_to_grid(rec.T_world_cam), ends)
+                                           - transform_points(before.pose_to_grid(T_before), ends), axis=1)
+                    if float(shift.mean()) >= self.config.relearn_min_move_m:
+                        _add(routing.moved, (rec.map_id, key), kf_id)
             for key in sorted_keys(old - new):
                 info.subspaces[key].discard(kf_id)
                 _add(routing.removed, (rec.map_id, key), kf_id)

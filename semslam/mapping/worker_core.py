@@ -48,10 +48,11 @@ class WorkerSchedule:
     budget, chosen by the keyframe manager); once they have run the keyframe is acknowledged
     (``ran`` returns its id): in lossless mode that is the tracker's backpressure. A keyframe the
     worker already holds (sent again after a restart), or one that owes nothing, is acknowledged at
-    once. With nothing owed the worker trains on while ``idle_training`` (always in realtime mode)
-    and it is not parked. Parking (not its turn) holds training but waives nothing. ``finish(n)``
-    starts the final refinement of ``n`` iterations; ``finished`` is then true once they and every
-    owed budget ran.
+    once. A keyframe that a pose update moved in the network's frame is owed a budget again
+    (``owe_again``), queued the same way. With nothing owed the worker trains on while
+    ``idle_training`` (always in realtime mode) and it is not parked. Parking (not its turn) holds
+    training but waives nothing. ``finish(n)`` starts the final refinement of ``n`` iterations;
+    ``finished`` is then true once they and every owed budget ran.
     """
 
     realtime: bool
@@ -85,6 +86,15 @@ class WorkerSchedule:
         if added:
             self.num_keyframes += 1
         if not is_new or iterations <= 0:
+            return [int(kf_id)]
+        self._owed.append([int(kf_id), int(iterations)])
+        return []
+
+    def owe_again(self, kf_id: int, iterations: int, held: bool = True) -> List[int]:
+        """A pose update moved keyframe ``kf_id`` in this network's frame: ``iterations`` more are
+        owed on it, queued like a new keyframe's budget. Returns ids to ack now (nothing owed, or
+        ``held`` false: the worker no longer holds it)."""
+        if not held or iterations <= 0:
             return [int(kf_id)]
         self._owed.append([int(kf_id), int(iterations)])
         return []

@@ -105,6 +105,19 @@ def test_worker_schedule_lossless_budget_and_acks():
     assert s.finished and s.iterations == 18
 
 
+def test_a_moved_keyframe_is_owed_its_budget_again():
+    s = _sched()
+    s.on_keyframe(1, is_new=True, added=True, iterations=4)
+    assert s.ran(4) == [1]
+    assert s.owe_again(1, 6) == [] and s.owed == 6  # a loop closure moved it in this network's frame
+    s.on_keyframe(2, is_new=True, added=True, iterations=3)  # a new keyframe queues behind it
+    assert s.iterations_allowed(10) == 6
+    assert s.ran(7) == [1] and s.owed == 2
+    assert s.owe_again(5, 6, held=False) == [5]  # removed meanwhile: acked, nothing owed
+    assert s.owe_again(2, 0) == [2] and s.owed == 2
+    assert s.ran(2) == [2] and s.iterations == 13
+
+
 def test_idle_training_trains_on_with_nothing_owed():
     s = _sched(idle=True)
     s.on_keyframe(1, is_new=True, added=True, iterations=2)

@@ -114,7 +114,9 @@ def test_poses_stay_float64_4x4_and_enums_typed():
     assert out.T_world_cam.dtype == np.float64 and out.T_world_cam.shape == (4, 4)
     assert out.state is TrackState.OK
     upd = decode(encode(M.PoseUpdatesMsg(2, {5: _pose(0.4)})))
-    assert list(upd.poses) == [5] and np.allclose(upd.poses[5], _pose(0.4))
+    assert list(upd.poses) == [5] and np.allclose(upd.poses[5], _pose(0.4)) and upd.iterations == {}
+    upd = decode(encode(M.PoseUpdatesMsg(2, {5: _pose(0.4), 6: _pose(0.5)}, iterations={6: 25})))
+    assert upd.iterations == {6: 25} and sorted(upd.poses) == [5, 6]
 
 
 def test_envelope_is_a_plain_msgpack_map():
@@ -155,7 +157,9 @@ def test_malformed_input():
     with pytest.raises(ProtocolError, match="does not match its schema"):
         decode(_raw("stop", 1, {"reason": "x", "bogus": 1}))
     with pytest.raises(ProtocolError, match=r"\(4, 4\)"):
-        decode(_raw("pose_updates", 1, {"map_id": 0, "poses": {1: [[1.0, 0.0]]}}))
+        decode(_raw("pose_updates", 2, {"map_id": 0, "poses": {1: [[1.0, 0.0]]}}))
+    with pytest.raises(ProtocolError, match=r"without a new pose: \[2\]"):
+        decode(_raw("pose_updates", 2, {"map_id": 0, "poses": {1: np.eye(4).tolist()}, "iterations": {2: 5}}))
     with pytest.raises(ProtocolError, match="must be one of"):
         decode(_raw("track", 1, {"frame_index": 1, "timestamp": 0.0, "state": "dancing", "map_id": 0}))
 

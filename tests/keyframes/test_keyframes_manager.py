@@ -263,3 +263,38 @@ def test_a_pose_update_that_moves_a_cubes_keyframes_together_moves_the_cube():
         m.update_poses({**{i: T @ P for i, P in enumerate(poses[:4])}, 4: np.ones((4, 4))})
     np.testing.assert_allclose(m.cube(*wk).T_map_grid, before.T_map_grid)
     np.testing.assert_allclose(m.keyframe(0).T_world_cam, poses[0])
+
+
+def test_keyframes_that_a_pose_update_moves_in_their_cubes_frame_are_moved():
+    """``Routing.moved``: the keyframes whose seen surface moved by ``relearn_min_move_m`` or more
+    in the grid frame of their cube (what its network learnt from them is off by that much); a
+    cube re-anchored with its keyframes has none (they did not move in its frame)."""
+    from scipy.spatial.transform import Rotation
+
+    wk = (0, (0, 0, 0))
+    poses = np.stack([_at(1.0 + 0.3 * i, 2.0 + 0.2 * (i % 2), 2.5 - 0.1 * i) for i in range(5)])
+
+    def core(**cfg):
+        m = KeyframeManagerCore(dataclasses.replace(CFG, **cfg))
+        for i, T in enumerate(poses):
+            m.add_keyframe(i, 0, float(i), T, NARROW, _depth(1.0))
+        return m
+
+    # where a loop closes: the last two moved by 3 cm and 2 cm, the first three by 1 mm
+    upd = {i: make_T(R_LOOK_X, poses[i][:3, 3] + [0.0, d, 0.0]) for i, d in enumerate([0.001] * 3 + [0.03, 0.02])}
+    r = core().update_poses(upd)
+    assert not r.reanchored and r.updated == {wk: [0, 1, 2, 3, 4]} and r.moved == {wk: [3, 4]}
+    # a rotation of 1 deg about the camera centre moves a surface 1 m ahead by 1.7 cm: moved
+    turn = {0: poses[0] @ make_T(Rotation.from_euler("y", 1.0, degrees=True).as_matrix(), [0.0, 0.0, 0.0])}
+    assert core().update_poses(turn).moved == {wk: [0]}
+    assert core(relearn_min_move_m=0.02).update_poses(turn).moved == {}
+    # all five moved together: the cube moves with them, none moved in its frame
+    T = make_T(Rotation.from_euler("z", 0.6, degrees=True).as_matrix(), [0.02, -0.01, 0.015])
+    r = core().update_poses({i: T @ P for i, P in enumerate(poses)})
+    assert list(r.reanchored) == [wk] and r.moved == {}
+    # ... unless re-anchoring is off: then all five moved in it
+    assert core(reanchor_max_residual=0.0).update_poses({i: T @ P for i, P in enumerate(poses)}).moved == {
+        wk: [0, 1, 2, 3, 4]}
+    assert core(relearn_min_move_m=0.0).update_poses(upd).moved == {}
+    with pytest.raises(ConfigError, match="relearn_min_move_m"):
+        KeyframesConfig(relearn_min_move_m=-0.01)

@@ -178,9 +178,11 @@ class KeyframesNode(AppNode):
         on a keyframe whose budget there is still owed (it is learnt at its new pose anyway)."""
         per = self.cfg.runtime.iterations_per_moved_keyframe
         out: Dict[Tuple[int, WorkerKey], int] = {}
+        if per <= 0:
+            return out
         for wk, ids in routing.moved.items():
             role = self._role(wk)
-            if per <= 0 or role in self.retired:
+            if role in self.retired:
                 continue
             for k in ids:
                 if (k, role) not in self.assigned:

@@ -85,16 +85,17 @@ class WorkerSchedule:
         worker owes it. Returns ids to ack now."""
         if added:
             self.num_keyframes += 1
-        if not is_new or iterations <= 0:
-            return [int(kf_id)]
-        self._owed.append([int(kf_id), int(iterations)])
-        return []
+        return self._owe(kf_id, iterations if is_new else 0)
 
     def owe_again(self, kf_id: int, iterations: int, held: bool = True) -> List[int]:
         """A pose update moved keyframe ``kf_id`` in this network's frame: ``iterations`` more are
         owed on it, queued like a new keyframe's budget. Returns ids to ack now (nothing owed, or
         ``held`` false: the worker no longer holds it)."""
-        if not held or iterations <= 0:
+        return self._owe(kf_id, iterations if held else 0)
+
+    def _owe(self, kf_id: int, iterations: int) -> List[int]:
+        """Queue ``iterations`` on ``kf_id``; nothing owed: the id to ack now."""
+        if iterations <= 0:
             return [int(kf_id)]
         self._owed.append([int(kf_id), int(iterations)])
         return []

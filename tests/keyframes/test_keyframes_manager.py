@@ -216,22 +216,26 @@ def test_config_validation():
             from_dict(KeyframesConfig, bad)
 
 
+# five keyframes looking along +x at a surface 1 m ahead: all in cube (0, 0, 0)
+FIVE_POSES = np.stack([_at(1.0 + 0.3 * i, 2.0 + 0.2 * (i % 2), 2.5 - 0.1 * i) for i in range(5)])
+
+
+def _five_keyframes(**cfg) -> KeyframeManagerCore:
+    """A manager (``CFG`` with ``cfg``) holding the keyframes of ``FIVE_POSES``, in one cube."""
+    m = KeyframeManagerCore(dataclasses.replace(CFG, **cfg))
+    for i, T in enumerate(FIVE_POSES):
+        m.add_keyframe(i, 0, float(i), T, NARROW, _depth(1.0))
+    assert m.workers() == [(0, (0, 0, 0))]
+    return m
+
+
 def test_a_pose_update_that_moves_a_cubes_keyframes_together_moves_the_cube():
     """A loop closure bends a drifted stretch back: a cube whose keyframes all moved by one rigid
     motion moves with them, so in its grid frame (its network's) they did not move; a cube whose
     keyframes moved apart, or barely, stays where it is."""
     from scipy.spatial.transform import Rotation
 
-    wk = (0, (0, 0, 0))
-    # five keyframes looking along +x at a surface 1 m ahead: all in cube (0, 0, 0)
-    poses = np.stack([_at(1.0 + 0.3 * i, 2.0 + 0.2 * (i % 2), 2.5 - 0.1 * i) for i in range(5)])
-
-    def core(**cfg):
-        m = KeyframeManagerCore(dataclasses.replace(CFG, **cfg))
-        for i, T in enumerate(poses):
-            m.add_keyframe(i, 0, float(i), T, NARROW, _depth(1.0))
-        assert m.workers() == [wk]
-        return m
+    wk, poses, core = (0, (0, 0, 0)), FIVE_POSES, _five_keyframes
 
     T = make_T(Rotation.from_euler("z", 0.6, degrees=True).as_matrix(), [0.02, -0.01, 0.015])
     m = core()
@@ -271,14 +275,7 @@ def test_keyframes_that_a_pose_update_moves_in_their_cubes_frame_are_moved():
     cube re-anchored with its keyframes has none (they did not move in its frame)."""
     from scipy.spatial.transform import Rotation
 
-    wk = (0, (0, 0, 0))
-    poses = np.stack([_at(1.0 + 0.3 * i, 2.0 + 0.2 * (i % 2), 2.5 - 0.1 * i) for i in range(5)])
-
-    def core(**cfg):
-        m = KeyframeManagerCore(dataclasses.replace(CFG, **cfg))
-        for i, T in enumerate(poses):
-            m.add_keyframe(i, 0, float(i), T, NARROW, _depth(1.0))
-        return m
+    wk, poses, core = (0, (0, 0, 0)), FIVE_POSES, _five_keyframes
 
     # where a loop closes: the last two moved by 3 cm and 2 cm, the first three by 1 mm
     upd = {i: make_T(R_LOOK_X, poses[i][:3, 3] + [0.0, d, 0.0]) for i, d in enumerate([0.001] * 3 + [0.03, 0.02])}

@@ -355,6 +355,7 @@ class MapperNode(AppNode):
             self.wait(0.05)
             n = 0
         if n and self.mapper.keyframe_ids:
+            self.mapper.focus_ids = self.sched.relearning or None
             stats = self.mapper.step(n)
             self.last_loss = stats.loss
             self.last_lr = stats.lr

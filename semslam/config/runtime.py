@@ -58,7 +58,12 @@ class RuntimeConfig:
     realtime: bool = False
     # the Quick-start run's budget (the README's Budgets paragraph says what it buys)
     iterations_per_keyframe: int = 50
-    iterations_per_moved_keyframe: int = 50
+    #: 2x a new keyframe's: a network that learnt a stretch at poses a loop closure then moved holds
+    #: it worse than one that saw it at the final poses, and more training after the loop narrows
+    #: that (synthetic/room0, a trial's first network continued at its final poses, 10 held-out views
+    #: at 160x120: +1500 iterations took its seed-3 run from 30.65 to 31.65 dB and seed 0's from
+    #: 32.36 to 32.80; +3000 to 32.15 and 33.18)
+    iterations_per_moved_keyframe: int = 100
     final_iterations: int = 3000
     final_balance: float = 0.5
     idle_training: bool = True

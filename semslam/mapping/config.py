@@ -73,6 +73,8 @@ class MappingConfig:
     Keyframe choice per iteration: with probability ``recent_fraction`` one of the ``recent_window``
     newest keyframes (uniformly), otherwise any keyframe (uniformly). So keyframe k of n has weight
     ``(1 - f) / n + f * [k among the newest w] / min(w, n)``. ``recent_fraction = 0`` is uniform.
+    While a worker spends the iterations owed again on keyframes a loop closure moved, that share
+    goes to those keyframes instead of the newest (``Mapper.focus_ids``).
     """
 
     profile: Literal["auto", "cpu", "paper"] = "auto"

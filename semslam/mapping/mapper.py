@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 import cv2
 import numpy as np
@@ -179,11 +179,17 @@ def lr_at(cfg: MappingConfig, it: int, anneal: Optional[Tuple[int, int]] = None)
     return lr_start * (cfg.lr_final / lr_start) ** done
 
 
-def keyframe_weights(n: int, recent_window: int, recent_fraction: float) -> np.ndarray:
-    """Selection probabilities ``(n,)`` of keyframes in insertion order (last = newest)."""
+def keyframe_weights(n: int, recent_window: int, recent_fraction: float,
+                     focus: Optional[np.ndarray] = None) -> np.ndarray:
+    """Selection probabilities ``(n,)`` of keyframes in insertion order (last = newest):
+    ``recent_fraction`` of them on the ``recent_window`` newest, or, given ``focus: (F,) int``
+    (indices, F >= 1), on those instead; the rest uniform."""
     w = np.full(n, (1.0 - recent_fraction) / n)
-    k = min(recent_window, n)
-    w[n - k :] += recent_fraction / k
+    if focus is not None and len(focus):
+        w[np.asarray(focus, dtype=np.int64)] += recent_fraction / len(focus)
+    else:
+        k = min(recent_window, n)
+        w[n - k :] += recent_fraction / k
     return w / w.sum()
 
 
@@ -234,6 +240,9 @@ class Mapper:
         #: share of keyframe picks from the ``cfg.recent_window`` newest (``cfg.recent_fraction``);
         #: a caller sets 0 once no keyframe will come (the final refinement: newest means nothing then)
         self.recent_fraction = self.cfg.recent_fraction
+        #: keyframe ids that share of picks goes to instead of the newest, while set (a worker
+        #: learning again the keyframes a loop closure moved: the owed iterations are theirs)
+        self.focus_ids: Optional[Set[int]] = None
         #: ``(start, n)`` of the final refinement's decay of the rate (``anneal``), or None
         self._anneal: Optional[Tuple[int, int]] = None
         #: a mapper without depth fits its geometric initialisation at its first step
@@ -420,7 +429,10 @@ class Mapper:
 
     def _pick_keyframes(self) -> List[_Keyframe]:
         ids = self.keyframe_ids
-        p = keyframe_weights(len(ids), self.cfg.recent_window, self.recent_fraction)
+        focus = None
+        if self.focus_ids:
+            focus = np.array([i for i, k in enumerate(ids) if k in self.focus_ids], dtype=np.int64)
+        p = keyframe_weights(len(ids), self.cfg.recent_window, self.recent_fraction, focus)
         k = self.cfg.keyframes_per_step
         picks = self._rng.choice(len(ids), size=k, p=p, replace=True)
         return [self._keyframes[ids[i]] for i in picks]

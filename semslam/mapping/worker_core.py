@@ -64,7 +64,7 @@ class WorkerSchedule:
     parked: bool = False
     num_keyframes: int = 0
     iterations: int = 0
-    _owed: Deque[List[int]] = field(default_factory=deque)  # [kf_id, remaining]
+    _owed: Deque[List[int]] = field(default_factory=deque)  # [kf_id, remaining, owed again (0/1)]
     _final_left: Optional[int] = None
     _last: Dict[str, float] = field(default_factory=dict)
     _dirty: bool = False  # trained since the last checkpoint
@@ -85,19 +85,19 @@ class WorkerSchedule:
         worker owes it. Returns ids to ack now."""
         if added:
             self.num_keyframes += 1
-        return self._owe(kf_id, iterations if is_new else 0)
+        return self._owe(kf_id, iterations if is_new else 0, again=False)
 
     def owe_again(self, kf_id: int, iterations: int, held: bool = True) -> List[int]:
         """A pose update moved keyframe ``kf_id`` in this network's frame: ``iterations`` more are
         owed on it, queued like a new keyframe's budget. Returns ids to ack now (nothing owed, or
         ``held`` false: the worker no longer holds it)."""
-        return self._owe(kf_id, iterations if held else 0)
+        return self._owe(kf_id, iterations if held else 0, again=True)
 
-    def _owe(self, kf_id: int, iterations: int) -> List[int]:
+    def _owe(self, kf_id: int, iterations: int, again: bool) -> List[int]:
         """Queue ``iterations`` on ``kf_id``; nothing owed: the id to ack now."""
         if iterations <= 0:
             return [int(kf_id)]
-        self._owed.append([int(kf_id), int(iterations)])
+        self._owed.append([int(kf_id), int(iterations), int(again)])
         return []
 
     def on_removed(self) -> None:
@@ -118,7 +118,17 @@ class WorkerSchedule:
     @property
     def owed(self) -> int:
         """Iterations still owed: keyframe budgets plus what is left of the final refinement."""
-        return sum(r for _, r in self._owed) + (self._final_left or 0)
+        return sum(r for _, r, _ in self._owed) + (self._final_left or 0)
+
+    @property
+    def relearning(self) -> Set[int]:
+        """While the budget running now is one owed again (``owe_again``): the ids of every keyframe
+        still owed one, which the mapper's picks then favour over the newest (``Mapper.focus_ids``;
+        spread over them all, the loop's stretch gets the iterations it bought, not the last few
+        keyframes). Empty otherwise."""
+        if not self._owed or not self._owed[0][2]:
+            return set()
+        return {k for k, _, again in self._owed if again}
 
     @property
     def finishing(self) -> bool:

@@ -118,6 +118,21 @@ def test_a_moved_keyframe_is_owed_its_budget_again():
     assert s.ran(2) == [2] and s.iterations == 13
 
 
+def test_while_a_moved_keyframes_budget_runs_the_moved_ones_are_the_focus():
+    s = _sched()
+    s.on_keyframe(1, is_new=True, added=True, iterations=4)
+    assert s.relearning == set()  # a new keyframe's budget: the newest are favoured, as ever
+    s.owe_again(2, 3)
+    s.owe_again(3, 3)
+    assert s.relearning == set()  # not yet: keyframe 1's own budget runs first
+    s.ran(4)
+    assert s.relearning == {2, 3}
+    s.on_keyframe(4, is_new=True, added=True, iterations=2)
+    assert s.ran(3) == [2] and s.relearning == {3}
+    assert s.ran(3) == [3] and s.relearning == set()  # keyframe 4's new budget runs now
+    assert s.ran(2) == [4] and s.relearning == set() and s.owed == 0
+
+
 def test_idle_training_trains_on_with_nothing_owed():
     s = _sched(idle=True)
     s.on_keyframe(1, is_new=True, added=True, iterations=2)

@@ -143,6 +143,12 @@ def test_schedules():
     assert w.sum() == pytest.approx(1.0)
     assert w[-1] == pytest.approx(0.05 + 0.25) and w[0] == pytest.approx(0.05)
     np.testing.assert_allclose(keyframe_weights(4, 5, 0.0), 0.25)
+    # focused (keyframes a loop closure moved, learnt again): their share replaces the newest's
+    w = keyframe_weights(10, recent_window=2, recent_fraction=0.5, focus=np.array([0, 3, 4, 5]))
+    assert w.sum() == pytest.approx(1.0)
+    assert w[0] == pytest.approx(0.05 + 0.125) and w[9] == pytest.approx(0.05) and w[1] == pytest.approx(0.05)
+    np.testing.assert_allclose(keyframe_weights(4, 2, 0.5, focus=np.array([], dtype=np.int64)),
+                               keyframe_weights(4, 2, 0.5))
 
 
 def test_final_refinement_anneals_the_rate_to_lr_final():
@@ -191,6 +197,16 @@ def test_recent_keyframes_are_picked_more_often():
         k = [i for i in ids if m._keyframes[i] is kf][0]
         counts[k] = counts.get(k, 0) + 1
     assert counts[5] + counts[4] < 0.45 * 600 and min(counts.get(k, 0) for k in ids) > 50
+    # relearning the keyframes a loop closure moved: the recent share goes to them, not the newest
+    m.recent_fraction = 0.8
+    m.focus_ids = {ids[0], ids[1], 999}  # an id the mapper no longer holds is ignored
+    counts = {}
+    for _ in range(600):
+        kf = m._pick_keyframes()[0]
+        k = [i for i in ids if m._keyframes[i] is kf][0]
+        counts[k] = counts.get(k, 0) + 1
+    assert counts.get(ids[0], 0) + counts.get(ids[1], 0) > 0.75 * 600
+    assert counts.get(ids[5], 0) < 0.1 * 600
 
 
 def test_tiny_scene_converges_and_renders():

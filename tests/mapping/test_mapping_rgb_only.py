@@ -254,7 +254,7 @@ def test_depth_smoothness_spares_planes_and_large_steps_and_pulls_small_ones():
         d = torch.tensor([2.0, 2.0, 2.0 * (1 + rel)] * 3, requires_grad=True)
         cost = depth_smoothness(d, torch.arange(9)[None], 0.05)
         x2 = (1.0 / (1 + rel) - 1.0) ** 2
-        assert float(cost) == pytest.approx(0.5 * x2 / (x2 + 0.05**2), rel=1e-4)
+        assert float(cost.detach()) == pytest.approx(0.5 * x2 / (x2 + 0.05**2), rel=1e-4)
         cost.backward()
         grads[rel] = float(d.grad[2])
     assert 0 < grads[0.6] < 0.05 * grads[0.05]
